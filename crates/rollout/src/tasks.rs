@@ -1,0 +1,73 @@
+//! Task selection: `--tasks` takes a suite (`tabletop_spatial`), a set (`tabletop_40`,
+//! `libero_40`) or a comma-separated list of task names, resolved against the Python registry.
+
+use anyhow::{anyhow, bail, Result};
+use pyo3::prelude::*;
+use std::collections::BTreeMap;
+
+use crate::python;
+
+/// One task as the environment package describes it.
+#[derive(Clone, Debug)]
+pub struct TaskInfo {
+    pub name: String,
+    pub suite: String,
+    pub instruction: String,
+    pub max_steps: u32,
+}
+
+/// Suite name -> task names, from `vla_rl_envs.suites()`.
+pub fn suites() -> Result<BTreeMap<String, Vec<String>>> {
+    python::init()?;
+    Python::attach(|py| {
+        let envs =
+            py.import("vla_rl_envs").map_err(|e| anyhow!("importing vla_rl_envs: {e} (run `make setup`)"))?;
+        let suites = envs.call_method0("suites").map_err(|e| anyhow!("vla_rl_envs.suites(): {e}"))?;
+        Ok(suites.extract()?)
+    })
+}
+
+pub fn task_info(name: &str) -> Result<TaskInfo> {
+    python::init()?;
+    Python::attach(|py| {
+        let envs = py.import("vla_rl_envs")?;
+        let info = envs.call_method1("task_info", (name,)).map_err(|e| anyhow!("{e}"))?;
+        Ok(TaskInfo {
+            name: info.get_item("name")?.extract()?,
+            suite: info.get_item("suite")?.extract()?,
+            instruction: info.get_item("instruction")?.extract()?,
+            max_steps: info.get_item("max_steps")?.extract()?,
+        })
+    })
+}
+
+/// Resolves a `--tasks` value to task names, in a stable order, without duplicates.
+pub fn resolve(spec: &str) -> Result<Vec<String>> {
+    let suites = suites()?;
+    let all: Vec<&String> = suites.values().flatten().collect();
+    let mut tasks: Vec<String> = Vec::new();
+    for part in spec.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        if let Some(names) = suites.get(part) {
+            tasks.extend(names.iter().cloned());
+        } else if all.contains(&&part.to_string()) {
+            tasks.push(part.to_string());
+        } else if part.starts_with("libero") {
+            bail!(
+                "`{part}` is a real-LIBERO suite, which is not available in this build yet; \
+                 built-in suites: {}",
+                suites.keys().cloned().collect::<Vec<_>>().join(", ")
+            );
+        } else {
+            bail!(
+                "unknown task or suite `{part}`; suites: {} (`vla-rl envs list` shows every task)",
+                suites.keys().cloned().collect::<Vec<_>>().join(", ")
+            );
+        }
+    }
+    if tasks.is_empty() {
+        bail!("--tasks is empty");
+    }
+    let mut seen = std::collections::HashSet::new();
+    tasks.retain(|t| seen.insert(t.clone()));
+    Ok(tasks)
+}

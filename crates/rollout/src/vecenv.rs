@@ -1,0 +1,454 @@
+//! `VecEnv`: N environments in K worker processes, stepped as one batch.
+//!
+//! Each worker serves a contiguous block of environments. A step sends every worker its actions,
+//! then collects the replies against a deadline. A worker that dies, hangs past the deadline, or
+//! breaks the protocol is killed and started again; the episodes it was running end as truncated
+//! with the reason in [`EnvStep::fault`], and the run goes on.
+
+use std::io::{BufReader, BufWriter};
+use std::path::PathBuf;
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, Context, Result};
+use crossbeam_channel::{Receiver, RecvTimeoutError};
+use rayon::prelude::*;
+
+use crate::protocol::{
+    read_message, write_message, Request, ResetSpec, Response, SlotInfo, SlotLayout, SlotStep,
+};
+use crate::shm::{ObsRef, SharedObs};
+use crate::worker::WORKER_ENV;
+
+/// What to do with an action component outside [-1, 1] (NaN is always an error).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OutOfRange {
+    Reject,
+    Clip,
+}
+
+#[derive(Clone, Debug)]
+pub struct VecEnvConfig {
+    /// Task of each environment's first episode; its length is the number of environments.
+    pub tasks: Vec<String>,
+    pub image_size: u32,
+    pub wrist_camera: bool,
+    pub workers: usize,
+    /// Longest a worker may take to step all its environments before it is declared hung.
+    pub step_timeout: Duration,
+    /// Longest a worker may take to start and create its environments.
+    pub start_timeout: Duration,
+    pub out_of_range: OutOfRange,
+    /// Executable run as a worker (with `VLA_RL_ENV_WORKER=1`); default: this program.
+    pub worker_exe: Option<PathBuf>,
+    /// Consecutive failed restarts of one worker after which the engine gives up.
+    pub max_restarts: usize,
+}
+
+impl VecEnvConfig {
+    pub fn new(tasks: Vec<String>, image_size: u32, workers: usize) -> Self {
+        Self {
+            tasks,
+            image_size,
+            wrist_camera: false,
+            workers,
+            step_timeout: Duration::from_secs(30),
+            start_timeout: Duration::from_secs(120),
+            out_of_range: OutOfRange::Reject,
+            worker_exe: None,
+            max_restarts: 3,
+        }
+    }
+}
+
+/// One environment's outcome of a step.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct EnvStep {
+    pub reward: f32,
+    /// The episode ended by the task's own criterion (success).
+    pub terminated: bool,
+    /// The episode was cut: step limit, a raised exception, or a worker fault. Bootstrap from
+    /// the final observation's value, except for faults (the final observation is not valid).
+    pub truncated: bool,
+    pub success: bool,
+    pub episode_step: u32,
+    /// The episode ended and the env was reset: `obs` holds the next episode's first observation
+    /// and, unless `fault` is set, `final_obs` the last observation of the finished episode.
+    pub reset: bool,
+    /// Why the episode ended abnormally: a Python exception or a worker fault.
+    pub fault: Option<String>,
+}
+
+/// Counters a run reports.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct FaultStats {
+    pub worker_restarts: u64,
+    /// Episodes ended by a worker fault or an exception in the environment.
+    pub lost_episodes: u64,
+}
+
+struct WorkerProc {
+    child: Child,
+    stdin: BufWriter<ChildStdin>,
+    replies: Receiver<Result<Response>>,
+    slots: std::ops::Range<usize>,
+    failed_restarts: usize,
+}
+
+pub struct VecEnv {
+    config: VecEnvConfig,
+    shm: SharedObs,
+    workers: Vec<WorkerProc>,
+    /// The task each environment is running now, and the spec its next episode starts with.
+    tasks: Vec<String>,
+    infos: Vec<SlotInfo>,
+    stats: FaultStats,
+}
+
+impl VecEnv {
+    /// Starts the workers and creates the environments; they still need a [`VecEnv::reset`].
+    pub fn new(config: VecEnvConfig) -> Result<Self> {
+        let n = config.tasks.len();
+        if n == 0 {
+            bail!("no environments: give at least one task");
+        }
+        let workers = config.workers.clamp(1, n);
+        let probe = probe_proprio_dim(&config)?;
+        let layout = SlotLayout {
+            image_size: config.image_size,
+            wrist_camera: config.wrist_camera,
+            proprio_len: probe,
+        };
+        let shm = SharedObs::create(layout, n)?;
+        let mut env = VecEnv {
+            tasks: config.tasks.clone(),
+            infos: Vec::new(),
+            workers: Vec::new(),
+            shm,
+            stats: FaultStats::default(),
+            config: VecEnvConfig { workers, ..config },
+        };
+        let per = n.div_ceil(workers);
+        for w in 0..workers {
+            let slots = (w * per)..((w + 1) * per).min(n);
+            let (proc_, infos) = env.start_worker(slots)?;
+            env.workers.push(proc_);
+            env.infos.extend(infos);
+        }
+        Ok(env)
+    }
+
+    pub fn num_envs(&self) -> usize {
+        self.tasks.len()
+    }
+    pub fn layout(&self) -> SlotLayout {
+        self.shm.layout()
+    }
+    pub fn task(&self, env: usize) -> &str {
+        &self.tasks[env]
+    }
+    pub fn instruction(&self, env: usize) -> &str {
+        &self.infos[env].instruction
+    }
+    pub fn max_steps(&self, env: usize) -> u32 {
+        self.infos[env].max_steps
+    }
+    pub fn stats(&self) -> FaultStats {
+        self.stats
+    }
+    /// Process ids of the workers (for monitoring, and for fault tests).
+    pub fn worker_pids(&self) -> Vec<u32> {
+        self.workers.iter().map(|w| w.child.id()).collect()
+    }
+    /// The current observation of `env`.
+    pub fn obs(&self, env: usize) -> ObsRef<'_> {
+        self.shm.obs(env, false)
+    }
+    /// The last observation of the episode that `env` finished at the latest step with `reset`.
+    pub fn final_obs(&self, env: usize) -> ObsRef<'_> {
+        self.shm.obs(env, true)
+    }
+
+    /// Copies all current images into `dst` ([N, H, W, 3] uint8), environments in parallel.
+    pub fn copy_images(&self, dst: &mut [u8]) {
+        let len = self.shm.layout().image_len();
+        assert_eq!(dst.len(), len * self.num_envs(), "destination is not [N, H, W, 3]");
+        dst.par_chunks_mut(len).enumerate().for_each(|(env, out)| out.copy_from_slice(self.obs(env).image));
+    }
+
+    /// Starts a new episode in every environment.
+    pub fn reset(&mut self, specs: &[ResetSpec]) -> Result<()> {
+        self.check_len(specs.len(), "reset specs")?;
+        for w in 0..self.workers.len() {
+            let slots = self.workers[w].slots.clone();
+            let resets: Vec<_> = slots.clone().map(|s| (s, specs[s].clone())).collect();
+            let reply = self.request(w, Request::Reset { resets: resets.clone() }, self.config.start_timeout);
+            let infos = match reply {
+                Ok(Response::Reset { infos }) => infos,
+                Ok(Response::Failed { message }) => bail!("resetting envs {slots:?}: {message}"),
+                Ok(other) => bail!("worker {w} answered {other:?} to Reset"),
+                Err(fault) => {
+                    self.restart(w, &fault)?;
+                    match self.request(w, Request::Reset { resets }, self.config.start_timeout) {
+                        Ok(Response::Reset { infos }) => infos,
+                        other => bail!("resetting envs {slots:?} after a restart: {other:?}"),
+                    }
+                }
+            };
+            for (s, spec) in slots.zip(specs[self.workers[w].slots.clone()].iter()) {
+                self.tasks[s] = spec.task.clone();
+            }
+            for info in infos {
+                let slot = info.slot;
+                self.infos[slot] = info;
+            }
+        }
+        Ok(())
+    }
+
+    /// Steps every environment with its action. `next[i]` is how env i starts over if its
+    /// episode ends at this step (auto-reset).
+    pub fn step(&mut self, actions: &[[f32; 7]], next: &[ResetSpec]) -> Result<Vec<EnvStep>> {
+        self.check_len(actions.len(), "actions")?;
+        self.check_len(next.len(), "next-episode specs")?;
+        let actions = self.checked_actions(actions)?;
+        // Send to all workers first, so they step in parallel, then collect.
+        let deadline = Instant::now() + self.config.step_timeout;
+        let mut sent: Vec<Result<(), String>> = Vec::with_capacity(self.workers.len());
+        for w in 0..self.workers.len() {
+            let batch = self.workers[w].slots.clone().map(|s| (s, actions[s], next[s].clone())).collect();
+            sent.push(self.send(w, &Request::Step { actions: batch }));
+        }
+        let mut out = vec![EnvStep::default(); self.num_envs()];
+        for (w, sent) in sent.into_iter().enumerate() {
+            let reply = sent.and_then(|()| self.receive(w, deadline));
+            match reply {
+                Ok(Response::Step { steps }) => {
+                    for s in steps {
+                        if s.reset {
+                            self.tasks[s.slot] = next[s.slot].task.clone();
+                        }
+                        if s.error.is_some() {
+                            self.stats.lost_episodes += 1;
+                        }
+                        let slot = s.slot;
+                        out[slot] = from_slot_step(s);
+                    }
+                }
+                Ok(other) => self.fault(w, &format!("answered {other:?} to Step"), next, &mut out)?,
+                Err(reason) => self.fault(w, &reason, next, &mut out)?,
+            }
+        }
+        Ok(out)
+    }
+
+    fn check_len(&self, len: usize, what: &str) -> Result<()> {
+        if len != self.num_envs() {
+            bail!("{len} {what} for {} environments", self.num_envs());
+        }
+        Ok(())
+    }
+
+    fn checked_actions(&self, actions: &[[f32; 7]]) -> Result<Vec<[f32; 7]>> {
+        let mut checked = actions.to_vec();
+        for (env, action) in checked.iter_mut().enumerate() {
+            for (i, a) in action.iter_mut().enumerate() {
+                if !a.is_finite() {
+                    bail!("env {env} ({}): action[{i}] is {a}", self.tasks[env]);
+                }
+                if a.abs() > 1.0 {
+                    match self.config.out_of_range {
+                        OutOfRange::Reject => bail!(
+                            "env {env} ({}): action[{i}] = {a} is outside [-1, 1] (allow clipping with out_of_range = clip)",
+                            self.tasks[env]
+                        ),
+                        OutOfRange::Clip => *a = a.clamp(-1.0, 1.0),
+                    }
+                }
+            }
+        }
+        Ok(checked)
+    }
+
+    /// A worker failed mid-step: restart it and end its episodes as truncated faults.
+    fn fault(&mut self, w: usize, reason: &str, next: &[ResetSpec], out: &mut [EnvStep]) -> Result<()> {
+        let slots = self.workers[w].slots.clone();
+        self.restart(w, reason)?;
+        let resets: Vec<_> = slots.clone().map(|s| (s, next[s].clone())).collect();
+        match self.request(w, Request::Reset { resets }, self.config.start_timeout) {
+            Ok(Response::Reset { infos }) => {
+                for info in infos {
+                    let slot = info.slot;
+                    self.infos[slot] = info;
+                }
+            }
+            other => bail!("worker {w} could not reset envs {slots:?} after a restart: {other:?}"),
+        }
+        let message = format!("worker {w} {reason}; restarted");
+        eprintln!("[rollout] {message} (envs {slots:?}: episodes truncated)");
+        for s in slots {
+            self.tasks[s] = next[s].task.clone();
+            self.stats.lost_episodes += 1;
+            out[s] =
+                EnvStep { truncated: true, reset: true, fault: Some(message.clone()), ..EnvStep::default() };
+        }
+        Ok(())
+    }
+
+    fn restart(&mut self, w: usize, reason: &str) -> Result<()> {
+        let slots = self.workers[w].slots.clone();
+        let _ = self.workers[w].child.kill();
+        let _ = self.workers[w].child.wait();
+        self.stats.worker_restarts += 1;
+        let failed_before = self.workers[w].failed_restarts;
+        match self.start_worker(slots.clone()) {
+            Ok((proc_, _)) => {
+                self.workers[w] = proc_;
+                Ok(())
+            }
+            Err(e) if failed_before + 1 < self.config.max_restarts => {
+                self.workers[w].failed_restarts = failed_before + 1;
+                eprintln!("[rollout] restarting worker {w} failed ({e:#}); trying again");
+                self.restart(w, reason)
+            }
+            Err(e) => {
+                Err(e.context(format!("worker {w} (envs {slots:?}) {reason}, and could not be restarted")))
+            }
+        }
+    }
+
+    fn start_worker(&self, slots: std::ops::Range<usize>) -> Result<(WorkerProc, Vec<SlotInfo>)> {
+        let tasks: Vec<String> = slots.clone().map(|s| self.tasks[s].clone()).collect();
+        let mut worker = spawn_worker(&self.config, slots.clone())?;
+        let init = Request::Init {
+            shm_fd: self.shm.raw_fd(),
+            total_slots: self.num_envs(),
+            layout: self.shm.layout(),
+            slots: slots.clone().collect(),
+            tasks,
+        };
+        write_message(&mut worker.stdin, &init).context("sending Init to a new worker")?;
+        match recv(&worker.replies, Instant::now() + self.config.start_timeout) {
+            Ok(Response::Ready { infos, .. }) => Ok((worker, infos)),
+            Ok(Response::Failed { message }) => bail!("creating envs {slots:?}: {message}"),
+            Ok(other) => bail!("worker answered {other:?} to Init"),
+            Err(reason) => bail!("worker for envs {slots:?} {reason}"),
+        }
+    }
+
+    fn send(&mut self, w: usize, request: &Request) -> Result<(), String> {
+        write_message(&mut self.workers[w].stdin, request)
+            .map_err(|e| format!("could not be written to ({e})"))
+    }
+
+    fn receive(&mut self, w: usize, deadline: Instant) -> Result<Response, String> {
+        let result = recv(&self.workers[w].replies, deadline);
+        if result.is_err() {
+            // Say how it died when it did.
+            if let Ok(Some(status)) = self.workers[w].child.try_wait() {
+                return Err(format!("exited ({status})"));
+            }
+        }
+        result
+    }
+
+    fn request(&mut self, w: usize, request: Request, timeout: Duration) -> Result<Response, String> {
+        self.send(w, &request)?;
+        self.receive(w, Instant::now() + timeout)
+    }
+
+    /// Fault injection for tests: the worker stops answering, as a hung simulator would.
+    pub fn inject_hang(&mut self, w: usize) -> Result<()> {
+        self.send(w, &Request::Hang).map_err(|e| anyhow!("worker {w} {e}"))
+    }
+}
+
+impl Drop for VecEnv {
+    fn drop(&mut self) {
+        for w in &mut self.workers {
+            let _ = write_message(&mut w.stdin, &Request::Close);
+        }
+        let deadline = Instant::now() + Duration::from_secs(2);
+        for w in &mut self.workers {
+            while Instant::now() < deadline {
+                if let Ok(Some(_)) = w.child.try_wait() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            let _ = w.child.kill();
+            let _ = w.child.wait();
+        }
+    }
+}
+
+fn from_slot_step(s: SlotStep) -> EnvStep {
+    EnvStep {
+        reward: s.reward,
+        terminated: s.terminated,
+        truncated: s.truncated,
+        success: s.success,
+        episode_step: s.episode_step,
+        reset: s.reset,
+        fault: s.error,
+    }
+}
+
+fn recv(replies: &Receiver<Result<Response>>, deadline: Instant) -> Result<Response, String> {
+    match replies.recv_deadline(deadline) {
+        Ok(Ok(response)) => Ok(response),
+        Ok(Err(e)) => Err(format!("broke the protocol ({e:#})")),
+        Err(RecvTimeoutError::Timeout) => Err("did not answer in time (hung)".into()),
+        Err(RecvTimeoutError::Disconnected) => Err("closed its output (crashed)".into()),
+    }
+}
+
+/// Starts a worker process and a thread that turns its stdout into a channel of replies, so
+/// that the engine can wait for any worker with a deadline.
+fn spawn_worker(config: &VecEnvConfig, slots: std::ops::Range<usize>) -> Result<WorkerProc> {
+    let exe = match &config.worker_exe {
+        Some(exe) => exe.clone(),
+        None => std::env::current_exe().context("locating this executable to run workers")?,
+    };
+    let mut child = Command::new(&exe)
+        .env(WORKER_ENV, "1")
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .with_context(|| format!("starting env worker {}", exe.display()))?;
+    let stdin = BufWriter::new(child.stdin.take().expect("piped stdin"));
+    let mut stdout = BufReader::new(child.stdout.take().expect("piped stdout"));
+    let (tx, replies) = crossbeam_channel::bounded(1);
+    std::thread::Builder::new().name(format!("env-worker-{}", child.id())).spawn(move || loop {
+        match read_message::<Response>(&mut stdout) {
+            Ok(Some(response)) => {
+                if tx.send(Ok(response)).is_err() {
+                    return;
+                }
+            }
+            Ok(None) => return,
+            Err(e) => {
+                let _ = tx.send(Err(e));
+                return;
+            }
+        }
+    })?;
+    Ok(WorkerProc { child, stdin, replies, slots, failed_restarts: 0 })
+}
+
+/// Asks a short-lived worker for the proprio size of the first task (it sizes shared memory).
+fn probe_proprio_dim(config: &VecEnvConfig) -> Result<usize> {
+    let mut worker = spawn_worker(config, 0..0)?;
+    let probe = Request::Probe { task: config.tasks[0].clone(), image_size: config.image_size };
+    write_message(&mut worker.stdin, &probe)?;
+    let reply = recv(&worker.replies, Instant::now() + config.start_timeout);
+    let _ = write_message(&mut worker.stdin, &Request::Close);
+    let _ = worker.child.wait();
+    match reply {
+        Ok(Response::Probed { proprio_dim }) => Ok(proprio_dim),
+        Ok(Response::Failed { message }) => Err(anyhow!("{message}")),
+        Ok(other) => bail!("worker answered {other:?} to Probe"),
+        Err(reason) => bail!("the probe worker {reason}"),
+    }
+}

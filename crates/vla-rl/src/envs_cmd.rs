@@ -1,0 +1,159 @@
+//! `vla-rl envs ...`: list the tasks, benchmark the engine, record expert demonstrations.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Result};
+use clap::{Args, Subcommand};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use rollout::{python, tasks, OutOfRange, ResetSpec, VecEnv, VecEnvConfig};
+
+#[derive(Subcommand)]
+pub enum EnvsCommand {
+    /// Suites, tasks and their instructions.
+    List,
+    /// Step N environments in K workers with random actions; print throughput and latency.
+    Bench(BenchArgs),
+    /// Record scripted-expert demonstrations (format: envs/README.md).
+    Record(RecordArgs),
+}
+
+#[derive(Args)]
+pub struct BenchArgs {
+    #[arg(long, default_value = "tabletop_40")]
+    pub tasks: String,
+    #[arg(long, default_value_t = 2)]
+    pub workers: usize,
+    #[arg(long, default_value_t = 8)]
+    pub envs: usize,
+    #[arg(long, default_value_t = 200)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 128)]
+    pub image_size: u32,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+#[derive(Args)]
+pub struct RecordArgs {
+    #[arg(long, default_value = "tabletop_40")]
+    pub tasks: String,
+    /// Episodes per task.
+    #[arg(long, default_value_t = 10)]
+    pub episodes: usize,
+    #[arg(long)]
+    pub out: std::path::PathBuf,
+    #[arg(long, default_value_t = 128)]
+    pub image_size: u32,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Std of Gaussian noise added to the expert's actions.
+    #[arg(long, default_value_t = 0.0)]
+    pub noise_std: f64,
+}
+
+pub fn run(command: EnvsCommand) -> Result<()> {
+    match command {
+        EnvsCommand::List => list(),
+        EnvsCommand::Bench(args) => bench(args),
+        EnvsCommand::Record(args) => record(args),
+    }
+}
+
+fn list() -> Result<()> {
+    for (suite, names) in tasks::suites()? {
+        println!("{suite} ({} tasks)", names.len());
+        if suite.ends_with("_40") {
+            continue; // a set of the suites above
+        }
+        for name in names {
+            let info = tasks::task_info(&name)?;
+            println!("  {name:<55} {:>4} steps  \"{}\"", info.max_steps, info.instruction);
+        }
+    }
+    Ok(())
+}
+
+/// A small deterministic generator for benchmark actions (no model needed).
+struct SplitMix(u64);
+impl SplitMix {
+    fn next_f32(&mut self) -> f32 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32
+    }
+}
+
+fn bench(args: BenchArgs) -> Result<()> {
+    let names = tasks::resolve(&args.tasks)?;
+    let env_tasks: Vec<String> = (0..args.envs).map(|i| names[i % names.len()].clone()).collect();
+    let mut config = VecEnvConfig::new(env_tasks.clone(), args.image_size, args.workers);
+    config.out_of_range = OutOfRange::Clip;
+    let started = Instant::now();
+    let mut env = VecEnv::new(config)?;
+    let mut episode = 0u64;
+    let mut next_spec = |task: &str| {
+        episode += 1;
+        ResetSpec { task: task.to_string(), init_state: None, seed: args.seed.wrapping_add(episode) }
+    };
+    let specs: Vec<ResetSpec> = env_tasks.iter().map(|t| next_spec(t)).collect();
+    env.reset(&specs)?;
+    eprintln!(
+        "{} envs in {} workers ready in {:.1} s",
+        args.envs,
+        env.worker_pids().len(),
+        started.elapsed().as_secs_f64()
+    );
+    let mut rng = SplitMix(args.seed);
+    let mut latencies = Vec::with_capacity(args.steps);
+    let mut episodes_done = 0usize;
+    let t0 = Instant::now();
+    for _ in 0..args.steps {
+        let actions: Vec<[f32; 7]> =
+            (0..args.envs).map(|_| std::array::from_fn(|_| 2.0 * rng.next_f32() - 1.0)).collect();
+        let next: Vec<ResetSpec> = (0..args.envs).map(|i| next_spec(env.task(i))).collect();
+        let t = Instant::now();
+        let steps = env.step(&actions, &next)?;
+        latencies.push(t.elapsed());
+        episodes_done += steps.iter().filter(|s| s.reset).count();
+    }
+    let total = t0.elapsed().as_secs_f64();
+    latencies.sort();
+    let pct = |p: f64| latencies[((latencies.len() as f64 - 1.0) * p).round() as usize];
+    let ms = |d: Duration| d.as_secs_f64() * 1e3;
+    println!(
+        "{} envs, {} workers, {}x{} images: {:.1} env-steps/s; batch step p50 {:.2} ms, p99 {:.2} ms; {} episodes ended; faults {:?}",
+        args.envs,
+        env.worker_pids().len(),
+        args.image_size,
+        args.image_size,
+        (args.envs * args.steps) as f64 / total,
+        ms(pct(0.5)),
+        ms(pct(0.99)),
+        episodes_done,
+        env.stats()
+    );
+    Ok(())
+}
+
+fn record(args: RecordArgs) -> Result<()> {
+    let names = tasks::resolve(&args.tasks)?;
+    python::init()?;
+    Python::attach(|py| -> Result<()> {
+        let record = py.import("vla_rl_envs.record").map_err(|e| anyhow!("{e}"))?;
+        let kwargs = PyDict::new(py);
+        kwargs.set_item("image_size", args.image_size)?;
+        kwargs.set_item("seed", args.seed)?;
+        kwargs.set_item("noise_std", args.noise_std)?;
+        kwargs.set_item("progress", true)?;
+        let out = args.out.to_string_lossy().into_owned();
+        record
+            .call_method("record", (names, args.episodes, out), Some(&kwargs))
+            .map_err(|e| anyhow!("recording demonstrations: {e}"))?;
+        Ok(())
+    })?;
+    println!("demonstrations written to {} (index.json lists them)", args.out.display());
+    Ok(())
+}
