@@ -1,0 +1,174 @@
+//! Generalised advantage estimation over a rollout of T steps x N environments.
+//!
+//! Termination and truncation are different: a terminated episode has no future (its next value
+//! is 0), a truncated one does (its next value is V of the final observation, bootstrapped), and
+//! in both cases the advantage does not flow back across the episode boundary, because the
+//! buffer's next row already belongs to a new episode (auto-reset).
+
+/// How an environment's episode stands after a step.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum StepEnd {
+    /// The episode goes on: the next row's value is the bootstrap.
+    Continue,
+    /// Ended by the task (success or failure criterion): no future reward.
+    Terminated,
+    /// Cut by a step limit or a fault: bootstrap with `V(final observation)`.
+    Truncated { bootstrap_value: f32 },
+}
+
+/// Advantages and returns, row-major [T][N] like the inputs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Advantages {
+    pub advantages: Vec<f32>,
+    /// `advantages + values`: the value-function targets.
+    pub returns: Vec<f32>,
+}
+
+/// GAE(γ, λ). `rewards`, `values`, `ends` are row-major [T][N]; `last_values` [N] are the values
+/// of the observations after the last step (for environments whose last step was `Continue`).
+pub fn gae(
+    rewards: &[f32],
+    values: &[f32],
+    ends: &[StepEnd],
+    last_values: &[f32],
+    gamma: f32,
+    lambda: f32,
+) -> Advantages {
+    let n = last_values.len();
+    assert!(n > 0 && rewards.len() % n == 0, "rewards are not [T][{n}]");
+    assert_eq!(values.len(), rewards.len(), "values and rewards differ in length");
+    assert_eq!(ends.len(), rewards.len(), "ends and rewards differ in length");
+    let steps = rewards.len() / n;
+    let mut advantages = vec![0.0f32; rewards.len()];
+    let mut running = vec![0.0f32; n];
+    for t in (0..steps).rev() {
+        for e in 0..n {
+            let i = t * n + e;
+            let following = if t + 1 < steps { values[i + n] } else { last_values[e] };
+            let (next_value, continues) = match ends[i] {
+                StepEnd::Continue => (following, 1.0),
+                StepEnd::Terminated => (0.0, 0.0),
+                StepEnd::Truncated { bootstrap_value } => (bootstrap_value, 0.0),
+            };
+            let delta = rewards[i] + gamma * next_value - values[i];
+            running[e] = delta + gamma * lambda * continues * running[e];
+            advantages[i] = running[e];
+        }
+    }
+    let returns = advantages.iter().zip(values).map(|(a, v)| a + v).collect();
+    Advantages { advantages, returns }
+}
+
+/// Normalises advantages to zero mean and unit std (an option of the PPO update).
+pub fn normalize(advantages: &mut [f32]) {
+    let n = advantages.len() as f64;
+    if n < 2.0 {
+        return;
+    }
+    let mean = advantages.iter().map(|&a| a as f64).sum::<f64>() / n;
+    let var = advantages.iter().map(|&a| (a as f64 - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    let std = var.sqrt().max(1e-8);
+    for a in advantages {
+        *a = ((*a as f64 - mean) / std) as f32;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The textbook definition, one environment, written as sums of discounted deltas.
+    fn reference(
+        rewards: &[f32],
+        values: &[f32],
+        next_values: &[f32],
+        cuts: &[bool],
+        g: f32,
+        l: f32,
+    ) -> Vec<f32> {
+        let t = rewards.len();
+        (0..t)
+            .map(|s| {
+                let mut sum = 0.0;
+                let mut w = 1.0;
+                for k in s..t {
+                    sum += w * (rewards[k] + g * next_values[k] - values[k]);
+                    if cuts[k] {
+                        break;
+                    }
+                    w *= g * l;
+                }
+                sum
+            })
+            .collect()
+    }
+
+    #[test]
+    fn matches_the_definition_with_a_terminated_and_a_truncated_episode() {
+        let rewards = [0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.5];
+        let values = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7];
+        let ends = [
+            StepEnd::Continue,
+            StepEnd::Continue,
+            StepEnd::Terminated,
+            StepEnd::Continue,
+            StepEnd::Truncated { bootstrap_value: 0.9 },
+            StepEnd::Continue,
+            StepEnd::Continue,
+        ];
+        let last = [0.8];
+        let (g, l) = (0.99, 0.95);
+        let out = gae(&rewards, &values, &ends, &last, g, l);
+        let next_values = [0.2, 0.3, 0.0, 0.5, 0.9, 0.7, 0.8];
+        let cuts = [false, false, true, false, true, false, false];
+        let expected = reference(&rewards, &values, &next_values, &cuts, g, l);
+        for (a, b) in out.advantages.iter().zip(&expected) {
+            assert!((a - b).abs() < 1e-6, "{:?} vs {expected:?}", out.advantages);
+        }
+        for i in 0..7 {
+            assert!((out.returns[i] - out.advantages[i] - values[i]).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn truncation_bootstraps_and_termination_does_not() {
+        let values = [0.5];
+        let terminated = gae(&[0.0], &values, &[StepEnd::Terminated], &[10.0], 0.9, 0.9);
+        let truncated =
+            gae(&[0.0], &values, &[StepEnd::Truncated { bootstrap_value: 2.0 }], &[10.0], 0.9, 0.9);
+        assert!((terminated.advantages[0] - (-0.5)).abs() < 1e-6);
+        assert!((truncated.advantages[0] - (0.9 * 2.0 - 0.5)).abs() < 1e-6);
+    }
+
+    #[test]
+    fn environments_are_independent_columns() {
+        // Two envs interleaved row-major: each column must equal its single-env result.
+        let r = [[0.0, 1.0], [1.0, 0.0], [0.0, 0.0]];
+        let v = [[0.3, 0.1], [0.2, 0.4], [0.6, 0.5]];
+        let e = [
+            [StepEnd::Continue, StepEnd::Terminated],
+            [StepEnd::Terminated, StepEnd::Continue],
+            [StepEnd::Continue, StepEnd::Continue],
+        ];
+        let last = [0.7, 0.2];
+        let flat = |x: &[[f32; 2]; 3]| x.iter().flatten().copied().collect::<Vec<_>>();
+        let ends: Vec<StepEnd> = e.iter().flatten().copied().collect();
+        let both = gae(&flat(&r), &flat(&v), &ends, &last, 0.97, 0.9);
+        for col in 0..2 {
+            let column = |x: &[[f32; 2]; 3]| x.iter().map(|row| row[col]).collect::<Vec<_>>();
+            let ends: Vec<StepEnd> = e.iter().map(|row| row[col]).collect();
+            let one = gae(&column(&r), &column(&v), &ends, &[last[col]], 0.97, 0.9);
+            let picked: Vec<f32> = (0..3).map(|t| both.advantages[t * 2 + col]).collect();
+            assert_eq!(picked, one.advantages);
+        }
+    }
+
+    #[test]
+    fn normalized_advantages_have_zero_mean_unit_std() {
+        let mut a = vec![1.0, 2.0, 3.0, 10.0];
+        normalize(&mut a);
+        let mean: f32 = a.iter().sum::<f32>() / 4.0;
+        let var: f32 = a.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / 3.0;
+        assert!(mean.abs() < 1e-6 && (var - 1.0).abs() < 1e-5);
+    }
+}
