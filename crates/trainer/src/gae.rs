@@ -35,7 +35,7 @@ pub fn gae(
     lambda: f32,
 ) -> Advantages {
     let n = last_values.len();
-    assert!(n > 0 && rewards.len() % n == 0, "rewards are not [T][{n}]");
+    assert!(n > 0 && rewards.len().is_multiple_of(n), "rewards are not [T][{n}]");
     assert_eq!(values.len(), rewards.len(), "values and rewards differ in length");
     assert_eq!(ends.len(), rewards.len(), "ends and rewards differ in length");
     let steps = rewards.len() / n;
@@ -125,8 +125,8 @@ mod tests {
         for (a, b) in out.advantages.iter().zip(&expected) {
             assert!((a - b).abs() < 1e-6, "{:?} vs {expected:?}", out.advantages);
         }
-        for i in 0..7 {
-            assert!((out.returns[i] - out.advantages[i] - values[i]).abs() < 1e-6);
+        for ((ret, adv), v) in out.returns.iter().zip(&out.advantages).zip(&values) {
+            assert!((ret - adv - v).abs() < 1e-6);
         }
     }
 
