@@ -2,4 +2,5 @@
 //! curriculum and evaluation statistics. The PPO update itself lives with the actor it trains.
 pub mod curriculum;
 pub mod gae;
+pub mod ppo;
 pub mod stats;
