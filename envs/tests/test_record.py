@@ -1,0 +1,63 @@
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+from safetensors import safe_open
+
+import vla_rl_envs as V
+from vla_rl_envs.env import PROPRIO_DIM
+from vla_rl_envs.record import load_episode, record
+
+TASKS = ["tabletop_goal/lift_blue_can", "tabletop_spatial/pick_left_bowl_to_plate"]
+
+
+def test_record_format_roundtrip(tmp_path):
+    out = str(tmp_path / "demos")
+    idx = record(TASKS, 2, out, image_size=64, seed=0, progress=False)
+    with open(os.path.join(out, "index.json")) as f:
+        index = json.load(f)
+    assert index["episodes"] == idx and len(idx) == 4
+    for e in idx:
+        path = os.path.join(out, e["path"])
+        suite, short = e["task"].split("/")
+        assert e["path"].startswith(f"{suite}/{short}/") and e["path"].endswith(".safetensors")
+        t, meta = load_episode(path)
+        T = e["length"]
+        assert t["images"].dtype == np.uint8 and t["images"].shape == (T, 64, 64, 3)
+        assert t["actions"].dtype == np.float32 and t["actions"].shape == (T, 7)
+        assert t["proprio"].dtype == np.float32 and t["proprio"].shape == (T, PROPRIO_DIM)
+        assert t["rewards"].dtype == np.float32 and t["rewards"].shape == (T,)
+        assert t["gripper_events"].dtype == np.int64
+        for k in ("task", "suite", "instruction", "success", "init_state", "seed", "image_size"):
+            assert k in meta
+        assert meta["task"] == e["task"] and meta["suite"] == suite and meta["image_size"] == "64"
+        assert meta["instruction"] == V.task_info(e["task"])["instruction"]
+        assert meta["success"] == ("true" if e["success"] else "false")
+        assert e["success"] and t["rewards"][-1] == 1.0 and t["rewards"][:-1].sum() == 0
+        closed = t["actions"][:, 6] > 0
+        prev = np.concatenate([[False], closed[:-1]])
+        assert list(t["gripper_events"]) == list(np.nonzero(closed != prev)[0])
+        # images[0] is the reset observation of that init state
+        env = V.make(e["task"], image_size=64)
+        obs = env.reset(init_state=int(meta["init_state"]))
+        assert obs["image"].tobytes() == t["images"][0].tobytes()
+        assert np.array_equal(obs["proprio"], t["proprio"][0])
+        # velocity is derivable from proprio
+        assert np.abs(np.diff(t["proprio"][:, :3], axis=0)).max() > 0.005
+        with safe_open(path, "np") as f:
+            assert set(f.keys()) == {"images", "actions", "proprio", "gripper_events", "rewards"}
+
+
+def test_record_cli(tmp_path):
+    out = str(tmp_path / "cli")
+    r = subprocess.run([sys.executable, "-m", "vla_rl_envs.record", "--tasks", "tabletop_goal/lift_green_block",
+                        "--episodes", "1", "--out", out, "--image-size", "64", "--init-states", "random",
+                        "--no-progress"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    with open(os.path.join(out, "index.json")) as f:
+        idx = json.load(f)["episodes"]
+    assert len(idx) == 1 and os.path.exists(os.path.join(out, idx[0]["path"]))
+    _t, meta = load_episode(os.path.join(out, idx[0]["path"]))
+    assert meta["init_state"] == "random" and meta["seed"] == "0"
