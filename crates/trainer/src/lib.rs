@@ -4,3 +4,4 @@ pub mod curriculum;
 pub mod gae;
 pub mod ppo;
 pub mod stats;
+pub mod tensorboard;
