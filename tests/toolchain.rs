@@ -24,7 +24,7 @@ fn tch_linear_gradient_matches_finite_differences() {
     assert!(analytic.abs().max().double_value(&[]) > 1e-3, "gradient is unexpectedly ~0");
 
     let eps = 1e-6;
-    let mut numeric = Tensor::zeros([3, 5], (Kind::Double, Device::Cpu));
+    let numeric = Tensor::zeros([3, 5], (Kind::Double, Device::Cpu));
     for i in 0..3 {
         for j in 0..5 {
             let old = linear.ws.double_value(&[i, j]);

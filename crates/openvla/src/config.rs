@@ -1,0 +1,492 @@
+//! `OpenVlaConfig`: mirrors the HF `config.json` of `openvla/openvla-7b` (`model_type: "openvla"`).
+//!
+//! The released file only names its vision towers by timm id; their dimensions are derived here
+//! from the known ids. Any other size states them in the optional `vision_config` field (see
+//! docs/CHECKPOINTS.md). Unknown JSON fields are kept in `extra` so a config round-trips.
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+/// Dimensions of one timm ViT tower (pre-LN, qkv bias, LayerNorm eps 1e-6).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VitDims {
+    pub width: i64,
+    pub depth: i64,
+    pub heads: i64,
+    pub mlp_dim: i64,
+    pub patch_size: i64,
+    /// DINOv2 register tokens (4 for `*_reg4_dinov2`).
+    #[serde(default)]
+    pub num_registers: i64,
+    /// Class token present (DINOv2 yes, SigLIP no).
+    #[serde(default)]
+    pub class_token: bool,
+    /// LayerScale `ls1`/`ls2` with `scale_factor` (DINOv2 yes, SigLIP no).
+    #[serde(default)]
+    pub layer_scale: bool,
+    /// SigLIP's attention-pool head `attn_pool.*` is stored in the checkpoint (unused for features).
+    #[serde(default)]
+    pub attn_pool: bool,
+}
+
+impl VitDims {
+    /// Tokens before the patches (class + registers); dropped from the features.
+    pub fn num_prefix_tokens(&self) -> i64 {
+        self.class_token as i64 + self.num_registers
+    }
+
+    /// Dimensions of a known timm model id (pretrained tag after '.' ignored).
+    pub fn from_timm_id(id: &str) -> Option<VitDims> {
+        let base = id.split('.').next().unwrap_or(id);
+        match base {
+            "vit_large_patch14_reg4_dinov2" => Some(VitDims {
+                width: 1024,
+                depth: 24,
+                heads: 16,
+                mlp_dim: 4096,
+                patch_size: 14,
+                num_registers: 4,
+                class_token: true,
+                layer_scale: true,
+                attn_pool: false,
+            }),
+            "vit_so400m_patch14_siglip_224" => Some(VitDims {
+                width: 1152,
+                depth: 27,
+                heads: 16,
+                // timm: int(1152 * 3.7362)
+                mlp_dim: 4304,
+                patch_size: 14,
+                num_registers: 0,
+                class_token: false,
+                layer_scale: false,
+                attn_pool: true,
+            }),
+            _ => None,
+        }
+    }
+}
+
+/// Explicit tower dimensions (optional; required for ids `VitDims::from_timm_id` does not know).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct VisionConfig {
+    /// `vision_backbone.featurizer` (DINOv2 in OpenVLA).
+    #[serde(alias = "dino", default, skip_serializing_if = "Option::is_none")]
+    pub featurizer: Option<VitDims>,
+    /// `vision_backbone.fused_featurizer` (SigLIP in OpenVLA).
+    #[serde(alias = "siglip", default, skip_serializing_if = "Option::is_none")]
+    pub fused_featurizer: Option<VitDims>,
+}
+
+fn d_hidden() -> i64 {
+    4096
+}
+fn d_inter() -> i64 {
+    11008
+}
+fn d_layers() -> i64 {
+    32
+}
+fn d_heads() -> i64 {
+    32
+}
+fn d_eps() -> f64 {
+    1e-6
+}
+fn d_theta() -> f64 {
+    10000.0
+}
+fn d_vocab() -> i64 {
+    32000
+}
+fn d_maxpos() -> i64 {
+    2048
+}
+fn d_bos() -> i64 {
+    1
+}
+fn d_eos() -> i64 {
+    2
+}
+fn d_act() -> String {
+    "silu".into()
+}
+
+/// Llama `text_config`. Defaults are `transformers.LlamaConfig`'s, because the released OpenVLA
+/// config only stores the fields that differ (vocab_size, pad_token_id).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TextConfig {
+    #[serde(default = "d_hidden")]
+    pub hidden_size: i64,
+    #[serde(default = "d_inter")]
+    pub intermediate_size: i64,
+    #[serde(default = "d_layers")]
+    pub num_hidden_layers: i64,
+    #[serde(default = "d_heads")]
+    pub num_attention_heads: i64,
+    /// `None` = multi-head attention (as many KV heads as query heads).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub num_key_value_heads: Option<i64>,
+    #[serde(default = "d_eps")]
+    pub rms_norm_eps: f64,
+    #[serde(default = "d_theta")]
+    pub rope_theta: f64,
+    #[serde(default = "d_vocab")]
+    pub vocab_size: i64,
+    #[serde(default = "d_maxpos")]
+    pub max_position_embeddings: i64,
+    #[serde(default = "d_bos")]
+    pub bos_token_id: i64,
+    #[serde(default = "d_eos")]
+    pub eos_token_id: i64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pad_token_id: Option<i64>,
+    #[serde(default = "d_act")]
+    pub hidden_act: String,
+    #[serde(default)]
+    pub attention_bias: bool,
+    #[serde(default)]
+    pub tie_word_embeddings: bool,
+    #[serde(flatten)]
+    pub extra: BTreeMap<String, Value>,
+}
+
+impl TextConfig {
+    pub fn kv_heads(&self) -> i64 {
+        self.num_key_value_heads.unwrap_or(self.num_attention_heads)
+    }
+    pub fn head_dim(&self) -> i64 {
+        self.hidden_size / self.num_attention_heads
+    }
+}
+
+/// Action statistics of one dataset (`norm_stats[name].action` / dataset_statistics.json).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActionStats {
+    pub q01: Vec<f64>,
+    pub q99: Vec<f64>,
+    /// Which dimensions are un-normalised; missing = all.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mask: Option<Vec<bool>>,
+    #[serde(flatten)]
+    pub extra: BTreeMap<String, Value>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DatasetStats {
+    pub action: ActionStats,
+    #[serde(flatten)]
+    pub extra: BTreeMap<String, Value>,
+}
+
+fn d_bins() -> i64 {
+    256
+}
+fn d_true() -> bool {
+    true
+}
+fn d_pad_multiple() -> i64 {
+    64
+}
+fn d_pad_id() -> i64 {
+    32000
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OpenVlaConfig {
+    pub vision_backbone_id: String,
+    pub llm_backbone_id: String,
+    pub arch_specifier: String,
+    #[serde(default)]
+    pub image_resize_strategy: String,
+    /// One (square) input size per tower.
+    pub image_sizes: Vec<i64>,
+    pub timm_model_ids: Vec<String>,
+    #[serde(default = "d_true")]
+    pub use_fused_vision_backbone: bool,
+    #[serde(default = "d_bins")]
+    pub n_action_bins: i64,
+    #[serde(default = "d_pad_id")]
+    pub pad_token_id: i64,
+    #[serde(default = "d_pad_multiple")]
+    pub pad_to_multiple_of: i64,
+    pub text_config: TextConfig,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub norm_stats: Option<BTreeMap<String, DatasetStats>>,
+    /// Explicit tower dimensions (not in the released file; see docs/CHECKPOINTS.md).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vision_config: Option<VisionConfig>,
+    #[serde(flatten)]
+    pub extra: BTreeMap<String, Value>,
+}
+
+/// Resolved dimensions of the whole model.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelDims {
+    pub featurizer: VitDims,
+    pub fused_featurizer: Option<VitDims>,
+    pub image_size: i64,
+    pub num_patches: i64,
+    /// Concatenated vision channels (projector input).
+    pub vision_dim: i64,
+}
+
+impl OpenVlaConfig {
+    pub fn from_json_str(s: &str) -> Result<Self> {
+        let cfg: OpenVlaConfig = serde_json::from_str(s).context("parsing OpenVLA config.json")?;
+        cfg.dims()?;
+        Ok(cfg)
+    }
+
+    pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let s = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        Self::from_json_str(&s).with_context(|| format!("in {}", path.display()))
+    }
+
+    pub fn to_json_string(&self) -> Result<String> {
+        Ok(serde_json::to_string_pretty(self)?)
+    }
+
+    /// Tower dimensions: explicit `vision_config` first, then the known timm ids.
+    pub fn dims(&self) -> Result<ModelDims> {
+        let n_towers = if self.use_fused_vision_backbone { 2 } else { 1 };
+        if self.timm_model_ids.len() < n_towers {
+            bail!(
+                "config: timm_model_ids has {} entries, {} needed (use_fused_vision_backbone={})",
+                self.timm_model_ids.len(),
+                n_towers,
+                self.use_fused_vision_backbone
+            );
+        }
+        let explicit = self.vision_config.clone().unwrap_or_default();
+        let tower = |i: usize, e: Option<VitDims>| -> Result<VitDims> {
+            let id = &self.timm_model_ids[i];
+            e.or_else(|| VitDims::from_timm_id(id)).with_context(|| {
+                format!(
+                    "unknown vision backbone timm id `{id}` (vision_backbone_id `{}`): state its dimensions in \
+                     config.vision_config.{}",
+                    self.vision_backbone_id,
+                    if i == 0 { "featurizer" } else { "fused_featurizer" }
+                )
+            })
+        };
+        let featurizer = tower(0, explicit.featurizer)?;
+        let fused =
+            if self.use_fused_vision_backbone { Some(tower(1, explicit.fused_featurizer)?) } else { None };
+        let image_size = *self.image_sizes.first().context("config: image_sizes is empty")?;
+        if self.image_sizes.iter().any(|&s| s != image_size) {
+            bail!("config: towers with different image_sizes {:?} are not supported", self.image_sizes);
+        }
+        let grid = |d: &VitDims| -> Result<i64> {
+            if d.patch_size <= 0 || image_size % d.patch_size != 0 {
+                bail!("config: image size {image_size} is not a multiple of patch size {}", d.patch_size);
+            }
+            if d.heads <= 0 || d.width % d.heads != 0 {
+                bail!("config: ViT width {} not divisible by heads {}", d.width, d.heads);
+            }
+            Ok((image_size / d.patch_size).pow(2))
+        };
+        let num_patches = grid(&featurizer)?;
+        if let Some(f) = &fused {
+            if grid(f)? != num_patches {
+                bail!("config: the two towers give different patch counts");
+            }
+        }
+        let t = &self.text_config;
+        if t.num_attention_heads <= 0
+            || t.hidden_size % t.num_attention_heads != 0
+            || t.num_attention_heads % t.kv_heads() != 0
+        {
+            bail!(
+                "config: text_config hidden_size {} / heads {} / kv heads {} are inconsistent",
+                t.hidden_size,
+                t.num_attention_heads,
+                t.kv_heads()
+            );
+        }
+        if t.head_dim() % 2 != 0 {
+            bail!("config: RoPE needs an even head_dim, got {}", t.head_dim());
+        }
+        if !self.arch_specifier.ends_with("fused-gelu-mlp") {
+            bail!("config: arch_specifier `{}` not supported (only *fused-gelu-mlp)", self.arch_specifier);
+        }
+        let vision_dim = featurizer.width + fused.as_ref().map_or(0, |f| f.width);
+        Ok(ModelDims { featurizer, fused_featurizer: fused, image_size, num_patches, vision_dim })
+    }
+
+    /// Hidden size of the projector's first layer (`fused-gelu-mlp`: 4 x vision dim).
+    pub fn projector_hidden(&self) -> Result<i64> {
+        Ok(4 * self.dims()?.vision_dim)
+    }
+
+    /// Vocabulary of the tokenizer without the padding rows (ids of action tokens count down
+    /// from here): `pad_token_id` is the first padded id (32000 for Llama-2).
+    pub fn tokenizer_vocab_size(&self) -> i64 {
+        self.pad_token_id
+    }
+
+    /// Number of parameters, computed from the dimensions only (nothing allocated). Counts every
+    /// tensor stored in the checkpoint, including unused ones (ViT final norms, SigLIP attn_pool).
+    pub fn num_parameters(&self) -> Result<u64> {
+        let d = self.dims()?;
+        let mut n = vit_params(&d.featurizer, d.num_patches);
+        if let Some(f) = &d.fused_featurizer {
+            n += vit_params(f, d.num_patches);
+        }
+        let t = &self.text_config;
+        let (v, h) = (d.vision_dim, t.hidden_size);
+        let ph = self.projector_hidden()?;
+        n += v * ph + ph + ph * h + h + h * h + h;
+        let kv = t.kv_heads() * t.head_dim();
+        let layer = h * h * 2 + h * kv * 2 + 3 * h * t.intermediate_size + 2 * h;
+        n += t.vocab_size * h * 2 + t.num_hidden_layers * layer + h;
+        Ok(n as u64)
+    }
+
+    /// Named built-in configs: `openvla-7b`, `tiny` (64 px, patch 8), `tiny-224` (224 px, patch 14).
+    pub fn builtin(name: &str) -> Result<Self> {
+        match name {
+            "openvla-7b" => Self::from_json_str(OPENVLA_7B_JSON),
+            "tiny" => Ok(tiny_config(64, 8)),
+            "tiny-224" => Ok(tiny_config(224, 14)),
+            _ => bail!("unknown built-in model config `{name}` (known: {})", BUILTIN_NAMES.join(", ")),
+        }
+    }
+}
+
+pub const BUILTIN_NAMES: &[&str] = &["openvla-7b", "tiny", "tiny-224"];
+
+fn vit_params(d: &VitDims, num_patches: i64) -> i64 {
+    let w = d.width;
+    let mut n = w * 3 * d.patch_size * d.patch_size + w; // patch_embed.proj
+    n += (d.num_prefix_tokens() + num_patches) * w; // cls, reg, pos_embed
+    let block = 4 * w /* norms */ + 3 * w * w + 3 * w + w * w + w + 2 * w * d.mlp_dim + d.mlp_dim + w
+        + if d.layer_scale { 2 * w } else { 0 };
+    n += d.depth * block + 2 * w; // + final norm
+    if d.attn_pool {
+        // latent, q, kv, proj, norm, mlp
+        n += w + (w * w + w) + (2 * w * w + 2 * w) + (w * w + w) + 2 * w + 2 * w * d.mlp_dim + d.mlp_dim + w;
+    }
+    n
+}
+
+/// The released `openvla/openvla-7b` config.json, norm_stats reduced to `bridge_orig`'s action
+/// quantiles (all the model needs).
+pub const OPENVLA_7B_JSON: &str = r#"{
+  "arch_specifier": "no-align+fused-gelu-mlp",
+  "architectures": ["OpenVLAForActionPrediction"],
+  "hf_llm_id": "meta-llama/Llama-2-7b-hf",
+  "image_resize_strategy": "resize-naive",
+  "image_sizes": [224, 224],
+  "llm_backbone_id": "llama2-7b-pure",
+  "llm_max_length": 2048,
+  "model_type": "openvla",
+  "n_action_bins": 256,
+  "norm_stats": {
+    "bridge_orig": {
+      "action": {
+        "mask": [true, true, true, true, true, true, false],
+        "q01": [-0.02872725307941437, -0.04170349963009357, -0.026093858778476715, -0.08092105075716972, -0.09288699507713317, -0.20718276381492615, 0.0],
+        "q99": [0.028309678435325586, 0.040855254605412394, 0.040161586627364146, 0.08192047759890528, 0.07792850524187081, 0.20382574498653397, 1.0]
+      }
+    }
+  },
+  "output_projector_states": false,
+  "pad_to_multiple_of": 64,
+  "pad_token_id": 32000,
+  "text_config": {
+    "model_type": "llama",
+    "pad_token_id": 32000,
+    "torch_dtype": "bfloat16",
+    "vocab_size": 32064
+  },
+  "timm_model_ids": ["vit_large_patch14_reg4_dinov2.lvd142m", "vit_so400m_patch14_siglip_224"],
+  "timm_override_act_layers": [null, null],
+  "torch_dtype": "bfloat16",
+  "transformers_version": "4.40.1",
+  "use_fused_vision_backbone": true,
+  "vision_backbone_id": "dinosiglip-vit-so-224px"
+}"#;
+
+/// Tiny random-weight model for CPU RL and tests: real vocabulary (32064, so action ids are the
+/// real ones), two small towers, a 2-layer GQA Llama.
+fn tiny_config(image: i64, patch: i64) -> OpenVlaConfig {
+    let mut norm_stats = BTreeMap::new();
+    // q01=-1, q99=1: un-normalisation is the identity, for envs that take actions in [-1, 1].
+    norm_stats.insert(
+        "identity".to_string(),
+        DatasetStats {
+            action: ActionStats {
+                q01: vec![-1.0; 7],
+                q99: vec![1.0; 7],
+                mask: Some(vec![true, true, true, true, true, true, false]),
+                extra: BTreeMap::new(),
+            },
+            extra: BTreeMap::new(),
+        },
+    );
+    let mut text_extra = BTreeMap::new();
+    text_extra.insert("model_type".to_string(), Value::from("llama"));
+    let mut extra = BTreeMap::new();
+    extra.insert("model_type".to_string(), Value::from("openvla"));
+    OpenVlaConfig {
+        vision_backbone_id: format!("dinosiglip-tiny-{image}px"),
+        llm_backbone_id: "llama2-tiny".into(),
+        arch_specifier: "no-align+fused-gelu-mlp".into(),
+        image_resize_strategy: "resize-naive".into(),
+        image_sizes: vec![image, image],
+        timm_model_ids: vec!["tiny_dinov2_reg4".into(), "tiny_siglip".into()],
+        use_fused_vision_backbone: true,
+        n_action_bins: 256,
+        pad_token_id: 32000,
+        pad_to_multiple_of: 64,
+        text_config: TextConfig {
+            hidden_size: 128,
+            intermediate_size: 344,
+            num_hidden_layers: 2,
+            num_attention_heads: 4,
+            num_key_value_heads: Some(2),
+            rms_norm_eps: 1e-6,
+            rope_theta: 10000.0,
+            vocab_size: 32064,
+            max_position_embeddings: 2048,
+            bos_token_id: 1,
+            eos_token_id: 2,
+            pad_token_id: Some(32000),
+            hidden_act: "silu".into(),
+            attention_bias: false,
+            tie_word_embeddings: false,
+            extra: text_extra,
+        },
+        norm_stats: Some(norm_stats),
+        vision_config: Some(VisionConfig {
+            featurizer: Some(VitDims {
+                width: 64,
+                depth: 3,
+                heads: 4,
+                mlp_dim: 256,
+                patch_size: patch,
+                num_registers: 4,
+                class_token: true,
+                layer_scale: true,
+                attn_pool: false,
+            }),
+            fused_featurizer: Some(VitDims {
+                width: 96,
+                depth: 3,
+                heads: 4,
+                mlp_dim: 384,
+                patch_size: patch,
+                num_registers: 0,
+                class_token: false,
+                layer_scale: false,
+                attn_pool: true,
+            }),
+        }),
+        extra,
+    }
+}

@@ -1,0 +1,244 @@
+//! Llama-2 decoder as in HF `modeling_llama.py`, under `language_model.*`.
+//!
+//! Positions and masks are explicit so left- or right-padded batches give the same result as
+//! unpadded single examples; a per-layer KV cache serves the 6 cached decode steps.
+use tch::nn;
+use tch::{Kind, Tensor};
+
+use crate::config::TextConfig;
+use crate::layers::{Linear, RmsNorm, WeightInit};
+
+/// Per-layer cached keys/values, [B, kv_heads, T_past, head_dim] each.
+#[derive(Debug, Default)]
+pub struct KvCache {
+    pub layers: Vec<Option<(Tensor, Tensor)>>,
+}
+
+impl KvCache {
+    pub fn new(n_layers: usize) -> KvCache {
+        KvCache { layers: (0..n_layers).map(|_| None).collect() }
+    }
+    /// Number of cached positions.
+    pub fn len(&self) -> i64 {
+        self.layers.first().and_then(|l| l.as_ref()).map_or(0, |(k, _)| k.size()[2])
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// HF rotate_half convention: the two halves of head_dim are the (real, imaginary) pairs.
+fn rotate_half(x: &Tensor) -> Tensor {
+    let d = *x.size().last().unwrap();
+    let x1 = x.narrow(-1, 0, d / 2);
+    let x2 = x.narrow(-1, d / 2, d / 2);
+    Tensor::cat(&[-x2, x1], -1)
+}
+
+/// cos/sin [B, 1, T, head_dim] for integer positions [B, T]; computed in f32 like HF.
+fn rope(position_ids: &Tensor, head_dim: i64, theta: f64, kind: Kind) -> (Tensor, Tensor) {
+    let dev = position_ids.device();
+    let inv_freq =
+        Tensor::arange_start_step(0, head_dim, 2, (Kind::Int64, dev)).to_kind(Kind::Float) / head_dim as f64;
+    let inv_freq = Tensor::pow_scalar(theta, &inv_freq).reciprocal();
+    let freqs = position_ids.to_kind(Kind::Float).unsqueeze(-1) * inv_freq.view([1, 1, -1]);
+    let emb = Tensor::cat(&[&freqs, &freqs], -1).unsqueeze(1);
+    (emb.cos().to_kind(kind), emb.sin().to_kind(kind))
+}
+
+#[derive(Debug)]
+struct Attention {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    o_proj: Linear,
+    heads: i64,
+    kv_heads: i64,
+    head_dim: i64,
+}
+
+impl Attention {
+    fn forward(
+        &self,
+        x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        mask: &Tensor,
+        cache: Option<&mut Option<(Tensor, Tensor)>>,
+    ) -> Tensor {
+        let (b, t, _) = x.size3().unwrap();
+        let shape = |y: Tensor, h: i64| y.view([b, t, h, self.head_dim]).transpose(1, 2);
+        let q = shape(self.q_proj.forward(x), self.heads);
+        let k = shape(self.k_proj.forward(x), self.kv_heads);
+        let v = shape(self.v_proj.forward(x), self.kv_heads);
+        let q = &q * cos + rotate_half(&q) * sin;
+        let mut k = &k * cos + rotate_half(&k) * sin;
+        let mut v = v;
+        if let Some(slot) = cache {
+            if let Some((pk, pv)) = slot.as_ref() {
+                k = Tensor::cat(&[pk, &k], 2);
+                v = Tensor::cat(&[pv, &v], 2);
+            }
+            *slot = Some((k.shallow_clone(), v.shallow_clone()));
+        }
+        let rep = self.heads / self.kv_heads;
+        let (k, v) = if rep > 1 {
+            (k.repeat_interleave_self_int(rep, 1, None), v.repeat_interleave_self_int(rep, 1, None))
+        } else {
+            (k, v)
+        };
+        let o = Tensor::scaled_dot_product_attention(&q, &k, &v, Some(mask), 0.0, false, None, false);
+        self.o_proj.forward(&o.transpose(1, 2).reshape([b, t, self.heads * self.head_dim]))
+    }
+}
+
+#[derive(Debug)]
+struct Mlp {
+    gate_proj: Linear,
+    up_proj: Linear,
+    down_proj: Linear,
+}
+
+#[derive(Debug)]
+struct DecoderLayer {
+    input_layernorm: RmsNorm,
+    self_attn: Attention,
+    post_attention_layernorm: RmsNorm,
+    mlp: Mlp,
+}
+
+#[derive(Debug)]
+pub struct Llama {
+    pub config: TextConfig,
+    pub embed_tokens: Tensor,
+    layers: Vec<DecoderLayer>,
+    norm: RmsNorm,
+    pub lm_head: Linear,
+}
+
+impl Llama {
+    /// `p` is the `language_model` path: creates `model.*` and `lm_head.weight`.
+    pub fn new(p: nn::Path, c: &TextConfig, init: WeightInit) -> Llama {
+        let (h, i) = (c.hidden_size, c.intermediate_size);
+        let hd = c.head_dim();
+        let m = &p / "model";
+        let embed_tokens = (&m / "embed_tokens").var("weight", &[c.vocab_size, h], init.weight());
+        let layers = (0..c.num_hidden_layers)
+            .map(|l| {
+                let lp = &m / "layers" / l;
+                let a = &lp / "self_attn";
+                let f = &lp / "mlp";
+                let bias = c.attention_bias;
+                DecoderLayer {
+                    input_layernorm: RmsNorm::new(&lp / "input_layernorm", h, c.rms_norm_eps, init),
+                    self_attn: Attention {
+                        q_proj: Linear::new(&a / "q_proj", h, c.num_attention_heads * hd, bias, init),
+                        k_proj: Linear::new(&a / "k_proj", h, c.kv_heads() * hd, bias, init),
+                        v_proj: Linear::new(&a / "v_proj", h, c.kv_heads() * hd, bias, init),
+                        o_proj: Linear::new(&a / "o_proj", c.num_attention_heads * hd, h, bias, init),
+                        heads: c.num_attention_heads,
+                        kv_heads: c.kv_heads(),
+                        head_dim: hd,
+                    },
+                    post_attention_layernorm: RmsNorm::new(
+                        &lp / "post_attention_layernorm",
+                        h,
+                        c.rms_norm_eps,
+                        init,
+                    ),
+                    mlp: Mlp {
+                        gate_proj: Linear::new(&f / "gate_proj", h, i, false, init),
+                        up_proj: Linear::new(&f / "up_proj", h, i, false, init),
+                        down_proj: Linear::new(&f / "down_proj", i, h, false, init),
+                    },
+                }
+            })
+            .collect();
+        let norm = RmsNorm::new(&m / "norm", h, c.rms_norm_eps, init);
+        let lm_head = if c.tie_word_embeddings {
+            Linear { weight: embed_tokens.shallow_clone(), bias: None, lora: None }
+        } else {
+            Linear::new(&p / "lm_head", h, c.vocab_size, false, init)
+        };
+        Llama { config: c.clone(), embed_tokens, layers, norm, lm_head }
+    }
+
+    pub fn embed(&self, ids: &Tensor) -> Tensor {
+        Tensor::embedding(&self.embed_tokens, ids, -1, false, false)
+    }
+
+    /// Runs the decoder over `embeds` [B,T,H] at `position_ids` [B,T]. `key_mask` [B, past+T]
+    /// (bool, true = real token) covers the cached and new positions. Returns the final-normed
+    /// hidden states [B,T,H]; the cache, if given, is extended by T.
+    pub fn forward_embeds(
+        &self,
+        embeds: &Tensor,
+        position_ids: &Tensor,
+        key_mask: &Tensor,
+        mut cache: Option<&mut KvCache>,
+    ) -> Tensor {
+        let (b, t, _) = embeds.size3().unwrap();
+        let past = cache.as_ref().map_or(0, |c| c.len());
+        let dev = embeds.device();
+        let (cos, sin) = rope(position_ids, self.config.head_dim(), self.config.rope_theta, embeds.kind());
+        // Query i (absolute past+i) sees key j <= past+i that is real; always itself, so padded
+        // query rows stay finite (their outputs are never used).
+        let qi = Tensor::arange_start(past, past + t, (Kind::Int64, dev)).view([t, 1]);
+        let kj = Tensor::arange(past + t, (Kind::Int64, dev)).view([1, past + t]);
+        let causal = kj.le_tensor(&qi);
+        let diag = kj.eq_tensor(&qi);
+        let mask = (causal.view([1, 1, t, past + t]).logical_and(&key_mask.to_kind(Kind::Bool).view([
+            b,
+            1,
+            1,
+            past + t,
+        ])))
+        .logical_or(&diag.view([1, 1, t, past + t]));
+        let mut x = embeds.shallow_clone();
+        for (li, layer) in self.layers.iter().enumerate() {
+            let slot = cache.as_mut().map(|c| &mut c.layers[li]);
+            let h = layer.self_attn.forward(&layer.input_layernorm.forward(&x), &cos, &sin, &mask, slot);
+            // Out of place on purpose: `+=` would overwrite a tensor autograd saved for backward.
+            x = &x + h;
+            let y = layer.post_attention_layernorm.forward(&x);
+            let m = &layer.mlp;
+            let f = m.down_proj.forward(&(m.gate_proj.forward(&y).silu() * m.up_proj.forward(&y)));
+            x = &x + f;
+        }
+        self.norm.forward(&x)
+    }
+
+    /// f32 logits of (already normed) hidden states [..., H] -> [..., vocab].
+    pub fn logits(&self, hidden: &Tensor) -> Tensor {
+        self.lm_head.forward(hidden).to_kind(Kind::Float)
+    }
+
+    /// Logits restricted to a contiguous id range (only those rows of lm_head are multiplied).
+    pub fn logits_range(&self, hidden: &Tensor, start: i64, len: i64) -> Tensor {
+        self.lm_head.forward_rows(hidden, start, len).to_kind(Kind::Float)
+    }
+
+    pub fn num_layers(&self) -> usize {
+        self.layers.len()
+    }
+
+    /// Every linear layer with its full checkpoint module name (`language_model.model.layers.0.
+    /// self_attn.q_proj`, ..., `language_model.lm_head`), for LoRA.
+    pub fn linears_mut(&mut self) -> Vec<(String, &mut Linear)> {
+        let mut out = Vec::new();
+        for (i, l) in self.layers.iter_mut().enumerate() {
+            let pre = format!("language_model.model.layers.{i}");
+            let a = &mut l.self_attn;
+            out.push((format!("{pre}.self_attn.q_proj"), &mut a.q_proj));
+            out.push((format!("{pre}.self_attn.k_proj"), &mut a.k_proj));
+            out.push((format!("{pre}.self_attn.v_proj"), &mut a.v_proj));
+            out.push((format!("{pre}.self_attn.o_proj"), &mut a.o_proj));
+            let m = &mut l.mlp;
+            out.push((format!("{pre}.mlp.gate_proj"), &mut m.gate_proj));
+            out.push((format!("{pre}.mlp.up_proj"), &mut m.up_proj));
+            out.push((format!("{pre}.mlp.down_proj"), &mut m.down_proj));
+        }
+        out.push(("language_model.lm_head".to_string(), &mut self.lm_head));
+        out
+    }
+}

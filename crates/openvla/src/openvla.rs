@@ -1,0 +1,285 @@
+//! The full OpenVLA model: vision backbone -> projector -> Llama, with the patch embeddings
+//! inserted right after BOS: cat(emb[:, :1], patches, emb[:, 1:]), fully causal attention.
+//!
+//! Also the actor API used by RL: batched action sampling (prefill + cached decode steps) and
+//! teacher-forced scoring of given action tokens (with gradients).
+use anyhow::{bail, ensure, Context, Result};
+use tch::nn;
+use tch::{Device, Kind, Tensor};
+
+use crate::config::{ModelDims, OpenVlaConfig};
+use crate::layers::WeightInit;
+use crate::llama::{KvCache, Llama};
+use crate::preprocess::PromptBatch;
+use crate::projector::Projector;
+use crate::vision::VisionBackbone;
+
+#[derive(Debug)]
+pub struct OpenVla {
+    pub config: OpenVlaConfig,
+    pub dims: ModelDims,
+    pub vision_backbone: VisionBackbone,
+    pub projector: Projector,
+    pub language_model: Llama,
+}
+
+/// How action tokens are chosen.
+#[derive(Debug, Clone)]
+pub struct SampleOptions {
+    /// <= 0: greedy (log-probs/entropy then refer to the temperature-1 distribution).
+    pub temperature: f64,
+    /// Softmax over the 256 action tokens only (default), or over the whole vocabulary.
+    pub restrict_to_actions: bool,
+    /// Tokens per action (7 for LIBERO: xyz, rpy, gripper).
+    pub action_dim: i64,
+}
+
+impl Default for SampleOptions {
+    fn default() -> Self {
+        SampleOptions { temperature: 1.0, restrict_to_actions: true, action_dim: 7 }
+    }
+}
+
+/// Result of `sample` / `score`. All [B, action_dim] except `hidden`.
+#[derive(Debug)]
+pub struct ActionOutput {
+    /// Token ids (Int64).
+    pub tokens: Tensor,
+    /// log pi(token) under the temperature-scaled (and restricted, if so) distribution, f32.
+    pub log_probs: Tensor,
+    /// Entropy of that distribution, f32.
+    pub entropy: Tensor,
+    /// Final-normed LLM hidden state [B, hidden] at the position predicting the first action
+    /// token (input for a value head), in the model's kind.
+    pub hidden: Tensor,
+}
+
+/// Multimodal LLM inputs.
+pub struct MultimodalInputs {
+    pub embeds: Tensor,
+    /// [B, T+P] bool, true = real.
+    pub mask: Tensor,
+    /// [B, T+P] int64 RoPE positions (0 at each example's first real token).
+    pub positions: Tensor,
+}
+
+impl OpenVla {
+    /// Creates all variables under `root` with the checkpoint's names.
+    pub fn new(root: &nn::Path, config: &OpenVlaConfig, init: WeightInit) -> Result<OpenVla> {
+        let dims = config.dims()?;
+        let vision_backbone = VisionBackbone::new(root / "vision_backbone", &dims, init);
+        let projector =
+            Projector::new(root / "projector", dims.vision_dim, config.text_config.hidden_size, init);
+        let language_model = Llama::new(root / "language_model", &config.text_config, init);
+        Ok(OpenVla { config: config.clone(), dims, vision_backbone, projector, language_model })
+    }
+
+    pub fn device(&self) -> Device {
+        self.language_model.embed_tokens.device()
+    }
+    pub fn kind(&self) -> Kind {
+        self.language_model.embed_tokens.kind()
+    }
+
+    /// First action token id and count: ids [pad_token_id - n_bins, pad_token_id).
+    pub fn action_token_range(&self) -> (i64, i64) {
+        (self.config.tokenizer_vocab_size() - self.config.n_action_bins, self.config.n_action_bins)
+    }
+
+    /// [B,6,H,W] -> projected patch embeddings [B, P, hidden].
+    pub fn patch_embeddings(&self, pixel_values: &Tensor) -> Result<Tensor> {
+        let pv = pixel_values.to_device(self.device()).to_kind(self.kind());
+        Ok(self.projector.forward(&self.vision_backbone.forward(&pv)?))
+    }
+
+    /// Embeddings with patches inserted after each example's first real token (BOS), so left
+    /// padding stays on the left: [pads, BOS, patches, rest].
+    pub fn multimodal_inputs(
+        &self,
+        pixel_values: &Tensor,
+        input_ids: &Tensor,
+        attention_mask: &Tensor,
+    ) -> Result<MultimodalInputs> {
+        let dev = self.device();
+        let (b, t) = input_ids.size2().context("input_ids must be [B, T]")?;
+        ensure!(
+            attention_mask.size() == [b, t],
+            "attention_mask {:?} does not match input_ids [{b}, {t}]",
+            attention_mask.size()
+        );
+        let pb = pixel_values.size().first().copied().unwrap_or(-1);
+        ensure!(pb == b, "pixel_values batch {pb} != prompt batch {b}");
+        let ids = input_ids.to_device(dev);
+        let mask = attention_mask.to_device(dev).to_kind(Kind::Bool);
+        let patches = self.patch_embeddings(pixel_values)?;
+        let p = patches.size()[1];
+        let emb = self.language_model.embed(&ids);
+        let first: Vec<i64> =
+            Vec::try_from(mask.to_kind(Kind::Int64).argmax(1, false).to_device(Device::Cpu))?;
+        let ones = Tensor::ones([p], (Kind::Bool, dev));
+        let mut es = Vec::with_capacity(b as usize);
+        let mut ms = Vec::with_capacity(b as usize);
+        for (i, &f) in first.iter().enumerate() {
+            let (e, m) = (emb.get(i as i64), mask.get(i as i64));
+            es.push(Tensor::cat(
+                &[e.narrow(0, 0, f + 1), patches.get(i as i64), e.narrow(0, f + 1, t - f - 1)],
+                0,
+            ));
+            ms.push(Tensor::cat(
+                &[m.narrow(0, 0, f + 1), ones.shallow_clone(), m.narrow(0, f + 1, t - f - 1)],
+                0,
+            ));
+        }
+        let embeds = Tensor::stack(&es, 0);
+        let mask = Tensor::stack(&ms, 0);
+        let positions = positions_from_mask(&mask);
+        Ok(MultimodalInputs { embeds, mask, positions })
+    }
+
+    /// Full-sequence f32 logits [B, T+P, vocab] (parity checks and debugging).
+    pub fn forward(
+        &self,
+        pixel_values: &Tensor,
+        input_ids: &Tensor,
+        attention_mask: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let ones;
+        let mask = match attention_mask {
+            Some(m) => m,
+            None => {
+                ones = input_ids.ones_like().to_kind(Kind::Bool);
+                &ones
+            }
+        };
+        let mm = self.multimodal_inputs(pixel_values, input_ids, mask)?;
+        let h = self.language_model.forward_embeds(&mm.embeds, &mm.positions, &mm.mask, None);
+        Ok(self.language_model.logits(&h))
+    }
+
+    fn head_logits(&self, h: &Tensor, opts: &SampleOptions) -> Tensor {
+        if opts.restrict_to_actions {
+            let (s, n) = self.action_token_range();
+            self.language_model.logits_range(h, s, n)
+        } else {
+            self.language_model.logits(h)
+        }
+    }
+
+    /// Samples `action_dim` tokens per example: prefill + (action_dim - 1) cached steps, no grad.
+    pub fn sample(
+        &self,
+        pixel_values: &Tensor,
+        prompts: &PromptBatch,
+        opts: &SampleOptions,
+    ) -> Result<ActionOutput> {
+        tch::no_grad(|| {
+            let mm = self.multimodal_inputs(pixel_values, &prompts.input_ids, &prompts.attention_mask)?;
+            let mut cache = KvCache::new(self.language_model.num_layers());
+            let h = self.language_model.forward_embeds(&mm.embeds, &mm.positions, &mm.mask, Some(&mut cache));
+            let last = last_real_index(&mm.mask);
+            let first_hidden =
+                h.gather(1, &last.view([-1, 1, 1]).expand([-1, 1, h.size()[2]], false), false).squeeze_dim(1);
+            let mut pos = mm.positions.gather(1, &last.view([-1, 1]), false);
+            let mut mask = mm.mask;
+            let mut cur = first_hidden.shallow_clone();
+            let (mut toks, mut lps, mut ents) = (vec![], vec![], vec![]);
+            let offset = if opts.restrict_to_actions { self.action_token_range().0 } else { 0 };
+            for step in 0..opts.action_dim {
+                let logits = self.head_logits(&cur, opts);
+                let (idx, lp, ent) = choose(&logits, opts.temperature);
+                let tok = &idx + offset;
+                toks.push(tok.shallow_clone());
+                lps.push(lp);
+                ents.push(ent);
+                if step + 1 == opts.action_dim {
+                    break;
+                }
+                pos += 1;
+                mask = Tensor::cat(&[&mask, &mask.ones_like().narrow(1, 0, 1)], 1);
+                let emb = self.language_model.embed(&tok.view([-1, 1]));
+                cur = self.language_model.forward_embeds(&emb, &pos, &mask, Some(&mut cache)).squeeze_dim(1);
+            }
+            Ok(ActionOutput {
+                tokens: Tensor::stack(&toks, 1),
+                log_probs: Tensor::stack(&lps, 1),
+                entropy: Tensor::stack(&ents, 1),
+                hidden: first_hidden,
+            })
+        })
+    }
+
+    /// Teacher-forced log-probs/entropy of given action tokens [B, action_dim] (with gradients).
+    pub fn score(
+        &self,
+        pixel_values: &Tensor,
+        prompts: &PromptBatch,
+        tokens: &Tensor,
+        opts: &SampleOptions,
+    ) -> Result<ActionOutput> {
+        let dev = self.device();
+        let (b, a) = tokens.size2().context("action tokens must be [B, action_dim]")?;
+        ensure!(a == opts.action_dim, "action tokens have {a} columns, action_dim is {}", opts.action_dim);
+        let tokens = tokens.to_device(dev).to_kind(Kind::Int64);
+        let (start, n) = self.action_token_range();
+        let idx = if opts.restrict_to_actions {
+            let i = &tokens - start;
+            let bad = i.lt(0).logical_or(&i.ge(n)).any().int64_value(&[]);
+            if bad != 0 {
+                bail!(
+                    "score: tokens outside the action range [{start}, {}) with restrict_to_actions",
+                    start + n
+                );
+            }
+            i
+        } else {
+            tokens.shallow_clone()
+        };
+        let mm = self.multimodal_inputs(pixel_values, &prompts.input_ids, &prompts.attention_mask)?;
+        let l = mm.embeds.size()[1];
+        let last = last_real_index(&mm.mask);
+        let prev = tokens.narrow(1, 0, a - 1);
+        let embeds = Tensor::cat(&[&mm.embeds, &self.language_model.embed(&prev)], 1);
+        let mask = Tensor::cat(&[&mm.mask, &prev.ones_like().to_kind(Kind::Bool)], 1);
+        let positions = positions_from_mask(&mask);
+        let h = self.language_model.forward_embeds(&embeds, &positions, &mask, None);
+        // Predicting positions: last real prompt position, then each appended action token.
+        let tail =
+            Tensor::arange_start(l, l + a - 1, (Kind::Int64, dev)).view([1, -1]).expand([b, -1], false);
+        let at = Tensor::cat(&[last.view([-1, 1]), tail], 1);
+        let hs = h.gather(1, &at.unsqueeze(-1).expand([-1, -1, h.size()[2]], false), false);
+        let logits = self.head_logits(&hs, opts);
+        let (logp, ent) = log_softmax_entropy(&logits, opts.temperature);
+        let log_probs = logp.gather(2, &idx.unsqueeze(-1), false).squeeze_dim(-1);
+        Ok(ActionOutput { tokens, log_probs, entropy: ent, hidden: hs.select(1, 0) })
+    }
+}
+
+/// RoPE positions: 0 at the first real token, counting real tokens only.
+pub fn positions_from_mask(mask: &Tensor) -> Tensor {
+    (mask.to_kind(Kind::Int64).cumsum(1, Kind::Int64) - 1).clamp_min(0)
+}
+
+/// Index of the last real position of each row of a [B, T] mask -> [B] int64.
+fn last_real_index(mask: &Tensor) -> Tensor {
+    let t = mask.size()[1];
+    (t - 1) - mask.to_kind(Kind::Int64).flip([1]).argmax(1, false)
+}
+
+fn log_softmax_entropy(logits: &Tensor, temperature: f64) -> (Tensor, Tensor) {
+    let tau = if temperature > 0.0 { temperature } else { 1.0 };
+    let logp = (logits / tau).log_softmax(-1, Kind::Float);
+    let ent = -(logp.exp() * &logp).sum_dim_intlist(-1, false, Kind::Float);
+    (logp, ent)
+}
+
+/// Picks an index per row of [B, V] logits: greedy (temperature <= 0) or a temperature sample.
+fn choose(logits: &Tensor, temperature: f64) -> (Tensor, Tensor, Tensor) {
+    let (logp, ent) = log_softmax_entropy(logits, temperature);
+    let idx = if temperature > 0.0 {
+        logp.exp().multinomial(1, true).squeeze_dim(1)
+    } else {
+        logits.argmax(-1, false)
+    };
+    let lp = logp.gather(1, &idx.view([-1, 1]), false).squeeze_dim(1);
+    (idx, lp, ent)
+}
