@@ -51,12 +51,9 @@ pub fn resolve(spec: &str) -> Result<Vec<String>> {
             tasks.extend(names.iter().cloned());
         } else if all.contains(&&part.to_string()) {
             tasks.push(part.to_string());
-        } else if part.starts_with("libero") {
-            bail!(
-                "`{part}` is a real-LIBERO suite, which is not available in this build yet; \
-                 built-in suites: {}",
-                suites.keys().cloned().collect::<Vec<_>>().join(", ")
-            );
+        } else if part.starts_with("libero") && !suites.contains_key("libero_40") {
+            // LIBERO's suites are in the registry once `make libero` has set it up; say why not.
+            bail!("`{part}` is a real-LIBERO task or suite: {}", libero_unavailable()?);
         } else {
             bail!(
                 "unknown task or suite `{part}`; suites: {} (`vla-rl envs list` shows every task)",
@@ -70,4 +67,48 @@ pub fn resolve(spec: &str) -> Result<Vec<String>> {
     let mut seen = std::collections::HashSet::new();
     tasks.retain(|t| seen.insert(t.clone()));
     Ok(tasks)
+}
+
+/// Why real LIBERO cannot be used here, from `vla_rl_envs.libero.available()`: a reason that ends
+/// with the fix ("run `make libero`").
+fn libero_unavailable() -> Result<String> {
+    python::init()?;
+    Python::attach(|py| {
+        let libero =
+            py.import("vla_rl_envs.libero").map_err(|e| anyhow!("importing vla_rl_envs.libero: {e}"))?;
+        let (ok, why): (bool, String) = libero
+            .call_method0("available")
+            .map_err(|e| anyhow!("vla_rl_envs.libero.available(): {e}"))?
+            .extract()?;
+        Ok(if ok { format!("LIBERO is set up ({why}) but lists no such task or suite") } else { why })
+    })
+}
+
+/// Records scripted-expert demonstrations of `tasks` into `out` (format `vla_rl_envs.demos.v1`,
+/// envs/README.md), with a progress bar; episode e of a task starts from fixed init state e % 50.
+pub fn record_demos(
+    tasks: &[String],
+    episodes_per_task: usize,
+    out: &std::path::Path,
+    image_size: u32,
+    seed: u64,
+    noise_std: f64,
+) -> Result<()> {
+    python::init()?;
+    Python::attach(|py| -> Result<()> {
+        let record = py.import("vla_rl_envs.record").map_err(|e| anyhow!("{e}"))?;
+        let kwargs = pyo3::types::PyDict::new(py);
+        kwargs.set_item("image_size", image_size)?;
+        kwargs.set_item("seed", seed)?;
+        kwargs.set_item("noise_std", noise_std)?;
+        kwargs.set_item("progress", true)?;
+        record
+            .call_method(
+                "record",
+                (tasks.to_vec(), episodes_per_task, out.to_string_lossy().as_ref()),
+                Some(&kwargs),
+            )
+            .map_err(|e| anyhow!("recording demonstrations into {}: {e}", out.display()))?;
+        Ok(())
+    })
 }

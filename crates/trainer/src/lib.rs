@@ -1,7 +1,14 @@
 //! The trainer's building blocks that do not depend on a model: advantage estimation, the task
 //! curriculum and evaluation statistics. The PPO update itself lives with the actor it trains.
+pub mod config;
 pub mod curriculum;
+pub mod demos;
+pub mod eval;
 pub mod gae;
+pub mod pipeline;
+pub mod policy;
 pub mod ppo;
+pub mod rl;
+pub mod sft;
 pub mod stats;
 pub mod tensorboard;

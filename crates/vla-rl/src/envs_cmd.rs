@@ -2,11 +2,9 @@
 
 use std::time::{Duration, Instant};
 
-use anyhow::{anyhow, Result};
+use anyhow::Result;
 use clap::{Args, Subcommand};
-use pyo3::prelude::*;
-use pyo3::types::PyDict;
-use rollout::{python, tasks, OutOfRange, ResetSpec, VecEnv, VecEnvConfig};
+use rollout::{tasks, OutOfRange, ResetSpec, VecEnv, VecEnvConfig};
 
 #[derive(Subcommand)]
 pub enum EnvsCommand {
@@ -140,20 +138,7 @@ fn bench(args: BenchArgs) -> Result<()> {
 
 fn record(args: RecordArgs) -> Result<()> {
     let names = tasks::resolve(&args.tasks)?;
-    python::init()?;
-    Python::attach(|py| -> Result<()> {
-        let record = py.import("vla_rl_envs.record").map_err(|e| anyhow!("{e}"))?;
-        let kwargs = PyDict::new(py);
-        kwargs.set_item("image_size", args.image_size)?;
-        kwargs.set_item("seed", args.seed)?;
-        kwargs.set_item("noise_std", args.noise_std)?;
-        kwargs.set_item("progress", true)?;
-        let out = args.out.to_string_lossy().into_owned();
-        record
-            .call_method("record", (names, args.episodes, out), Some(&kwargs))
-            .map_err(|e| anyhow!("recording demonstrations: {e}"))?;
-        Ok(())
-    })?;
+    tasks::record_demos(&names, args.episodes, &args.out, args.image_size, args.seed, args.noise_std)?;
     println!("demonstrations written to {} (index.json lists them)", args.out.display());
     Ok(())
 }

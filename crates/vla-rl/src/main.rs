@@ -2,28 +2,57 @@
 
 mod envs_cmd;
 
+use std::path::PathBuf;
+
 use anyhow::Result;
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
+use trainer::config::TrainConfig;
 
 #[derive(Parser)]
 #[command(
     name = "vla-rl",
     version,
-    about = "Online RL of vision-language-action robot policies (OpenVLA, HyperVLA) on MuJoCo tasks"
+    about = "Online RL of vision-language-action robot policies (OpenVLA, HyperVLA) on MuJoCo tasks",
+    long_about = "Without a subcommand: the main job (`train`) — expert demonstrations, SFT, evaluation, \
+                  PPO, evaluation — on the built-in defaults (configs/default.toml) or the given config."
 )]
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
-    /// Tasks of the main job: a suite, a set (tabletop_40, libero_40) or a comma-separated list.
-    #[arg(long, default_value = "tabletop_spatial")]
-    tasks: String,
+    #[command(flatten)]
+    train: TrainArgs,
+}
+
+#[derive(Args, Clone, Default)]
+struct TrainArgs {
+    /// A run configuration (TOML); default: the built-in configs/default.toml.
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
+    /// Tasks: a suite, a set (tabletop_40, libero_40) or a comma-separated list (= --set tasks=...).
+    #[arg(long, global = true)]
+    tasks: Option<String>,
+    /// Override a config field, e.g. --set ppo.iterations=5 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE", global = true)]
+    overrides: Vec<String>,
 }
 
 #[derive(Subcommand)]
 enum Command {
+    /// The main job: demos -> SFT -> eval -> PPO -> eval (the default).
+    Train,
+    /// Print the resolved configuration (defaults + file + overrides) as TOML.
+    Config,
     /// Environments: list, benchmark, record demonstrations.
     #[command(subcommand)]
     Envs(envs_cmd::EnvsCommand),
+}
+
+fn load_config(args: &TrainArgs) -> Result<TrainConfig> {
+    let mut overrides = args.overrides.clone();
+    if let Some(tasks) = &args.tasks {
+        overrides.push(format!("tasks={tasks:?}"));
+    }
+    TrainConfig::load(args.config.as_deref(), &overrides)
 }
 
 fn main() -> Result<()> {
@@ -32,19 +61,10 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Some(Command::Envs(command)) => envs_cmd::run(command),
-        None => {
-            eprintln!(
-                "the trainer is not built yet: running the environment benchmark on `{}` instead",
-                cli.tasks
-            );
-            envs_cmd::run(envs_cmd::EnvsCommand::Bench(envs_cmd::BenchArgs {
-                tasks: cli.tasks,
-                workers: 2,
-                envs: 8,
-                steps: 100,
-                image_size: 128,
-                seed: 0,
-            }))
+        Some(Command::Config) => {
+            print!("{}", toml::to_string_pretty(&load_config(&cli.train)?)?);
+            Ok(())
         }
+        Some(Command::Train) | None => trainer::pipeline::run(&load_config(&cli.train)?),
     }
 }

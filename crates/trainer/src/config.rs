@@ -1,0 +1,227 @@
+//! The one configuration schema of a run (`configs/*.toml`). Every field is documented here and in
+//! `configs/default.toml`; any field can be overridden from the command line with
+//! `--set section.field=value` (TOML syntax for the value).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde::{Deserialize, Serialize};
+
+use crate::curriculum::CurriculumConfig;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// One seed gives one run: environment init states, sampling, minibatch order, weights.
+    pub seed: u64,
+    /// A suite, a set (`tabletop_40`, `libero_40`) or a comma-separated list of task names.
+    pub tasks: String,
+    /// Outputs go to `<runs_dir>/<run_name>/`.
+    pub runs_dir: PathBuf,
+    pub run_name: String,
+    pub model: ModelConfig,
+    pub env: EnvConfig,
+    pub demos: DemosConfig,
+    pub sft: SftConfig,
+    pub ppo: PpoSection,
+    pub curriculum: CurriculumConfig,
+    pub eval: EvalConfig,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// A built-in config name (`tiny`, `tiny-224`, `openvla-7b`: random weights) or a HF
+    /// checkpoint folder (`config.json` + safetensors + `tokenizer.json`).
+    pub init: String,
+    /// Hidden width of the value head's MLP (0: a single linear layer).
+    pub value_mlp_dim: i64,
+    /// `cpu` or `cuda`.
+    pub device: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvConfig {
+    /// Environments stepped in parallel during RL and evaluation.
+    pub num_envs: usize,
+    /// Worker processes hosting them (≤ cores is best).
+    pub workers: usize,
+    /// Rendered image side; the model resizes to its own size if it differs.
+    pub image_size: u32,
+    /// Seconds a worker may take for one step before it is declared hung and restarted.
+    pub step_timeout_s: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DemosConfig {
+    /// A folder of recorded demonstrations to use instead of recording (empty: record).
+    pub dir: String,
+    pub episodes_per_task: usize,
+    /// Gaussian noise std on the expert's motion actions (diverse demos).
+    pub noise_std: f64,
+    /// Init states 0..train_init_states are for demos and RL; the rest are held out for evaluation.
+    pub train_init_states: u32,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SftConfig {
+    /// Optimiser steps of behaviour cloning (0: skip SFT, start RL from `model.init`).
+    pub steps: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub weight_decay: f64,
+}
+
+/// PPO hyperparameters (names as in the paper; defaults for the tiny CPU model).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PpoSection {
+    /// PPO iterations (0: no RL).
+    pub iterations: usize,
+    /// Environment steps per env per iteration (the rollout length T).
+    pub rollout_steps: usize,
+    /// Sampling temperature of the rollout policy (VLA-RL uses 1.5-1.6 on LIBERO).
+    pub temperature: f64,
+    pub gamma: f64,
+    /// GAE λ.
+    pub lambda: f64,
+    pub clip_low: f64,
+    pub clip_high: f64,
+    /// Value clipping around the rollout value (negative: off).
+    pub value_clip: f64,
+    pub value_coef: f64,
+    pub entropy_coef: f64,
+    pub actor_lr: f64,
+    pub critic_lr: f64,
+    pub epochs: usize,
+    pub minibatch_size: usize,
+    /// Minibatches whose gradients are summed before one optimiser step.
+    pub grad_accum: usize,
+    pub max_grad_norm: f64,
+    /// The first K iterations train only the critic.
+    pub critic_warmup_iterations: usize,
+    /// Stop an iteration's epochs early when approx KL exceeds this (≤ 0: never).
+    pub target_kl: f64,
+    pub normalize_advantages: bool,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    /// Episodes per task on held-out init states (train_init_states..50, cycled).
+    pub episodes_per_task: usize,
+    /// 0: greedy actions (as upstream predict_action); > 0: sampling temperature.
+    pub temperature: f64,
+}
+
+/// The built-in defaults: the tiny model on `tabletop_goal`, sized for a 2-core CPU.
+pub const DEFAULT_TOML: &str = include_str!("../../../configs/default.toml");
+
+impl TrainConfig {
+    /// `configs/default.toml`, or the given file, with `overrides` ("a.b=value") applied.
+    pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Self> {
+        let (text, origin) = match path {
+            Some(p) => (
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+                p.display().to_string(),
+            ),
+            None => (DEFAULT_TOML.to_string(), "configs/default.toml (built in)".to_string()),
+        };
+        let mut value: toml::Value = toml::from_str(&text).with_context(|| format!("parsing {origin}"))?;
+        for o in overrides {
+            apply_override(&mut value, o)?;
+        }
+        let config: TrainConfig =
+            value.try_into().with_context(|| format!("in {origin} (with overrides {overrides:?})"))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    pub fn run_dir(&self) -> PathBuf {
+        self.runs_dir.join(&self.run_name)
+    }
+
+    fn validate(&self) -> Result<()> {
+        let p = &self.ppo;
+        let checks = [
+            (self.env.num_envs == 0, "env.num_envs must be ≥ 1"),
+            (self.env.workers == 0, "env.workers must be ≥ 1"),
+            (
+                self.demos.train_init_states == 0 || self.demos.train_init_states >= 50,
+                "demos.train_init_states must be in 1..49",
+            ),
+            (p.minibatch_size == 0, "ppo.minibatch_size must be ≥ 1"),
+            (p.grad_accum == 0, "ppo.grad_accum must be ≥ 1"),
+            (
+                !(0.0..=1.0).contains(&p.gamma) || !(0.0..=1.0).contains(&p.lambda),
+                "ppo.gamma and ppo.lambda must be in [0, 1]",
+            ),
+            (self.sft.steps > 0 && self.sft.batch_size == 0, "sft.batch_size must be ≥ 1"),
+        ];
+        for (bad, message) in checks {
+            if bad {
+                bail!("invalid config: {message}");
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Sets `section.field = value` in a parsed TOML document; the field must exist.
+fn apply_override(doc: &mut toml::Value, assignment: &str) -> Result<()> {
+    let (key, raw) =
+        assignment.split_once('=').with_context(|| format!("--set {assignment:?}: expected key=value"))?;
+    let key = key.trim();
+    // Values that are not valid TOML (a bare word) are taken as strings.
+    let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .map(|mut t| t.remove("v").expect("parsed"))
+        .unwrap_or_else(|_| toml::Value::String(raw.trim().to_string()));
+    let mut node = doc;
+    let parts: Vec<&str> = key.split('.').collect();
+    for (i, part) in parts.iter().enumerate() {
+        let table = node
+            .as_table_mut()
+            .with_context(|| format!("--set {key}: {} is not a section", parts[..i].join(".")))?;
+        if !table.contains_key(*part) {
+            let known: Vec<&String> = table.keys().collect();
+            bail!("--set {key}: no field `{part}` (known here: {known:?})");
+        }
+        if i + 1 == parts.len() {
+            table.insert(part.to_string(), value);
+            return Ok(());
+        }
+        node = table.get_mut(*part).expect("checked");
+    }
+    unreachable!("split yields at least one part")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_built_in_defaults_parse_and_overrides_apply() {
+        let c = TrainConfig::load(None, &[]).unwrap();
+        assert_eq!(c.model.init, "tiny");
+        let c =
+            TrainConfig::load(None, &["ppo.iterations=3".into(), "tasks=tabletop_spatial".into()]).unwrap();
+        assert_eq!((c.ppo.iterations, c.tasks.as_str()), (3, "tabletop_spatial"));
+    }
+
+    #[test]
+    fn unknown_fields_and_bad_values_are_named() {
+        let err = TrainConfig::load(None, &["ppo.iteratons=3".into()]).unwrap_err().to_string();
+        assert!(err.contains("iteratons") && err.contains("iterations"), "{err}");
+        let err = format!("{:#}", TrainConfig::load(None, &["ppo.gamma=\"high\"".into()]).unwrap_err());
+        assert!(err.contains("gamma"), "{err}");
+        let dir = std::env::temp_dir().join(format!("vla-rl-cfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("bad.toml");
+        std::fs::write(&file, DEFAULT_TOML.replace("[eval]", "[eval]\nepisodes = 3")).unwrap();
+        let err = format!("{:#}", TrainConfig::load(Some(&file), &[]).unwrap_err());
+        assert!(err.contains("bad.toml") && err.contains("episodes"), "{err}");
+    }
+}

@@ -1,0 +1,200 @@
+//! The main job: demonstrations -> SFT -> evaluation -> PPO -> evaluation, in one run folder.
+//! Stages whose output is already in the run folder are not redone.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use openvla::config::DatasetStats;
+use rollout::{tasks, OutOfRange, VecEnv, VecEnvConfig};
+use tch::Device;
+
+use crate::config::TrainConfig;
+use crate::curriculum::{Curriculum, Pair};
+use crate::demos::DemoSet;
+use crate::eval::{evaluate, table, EvalReport};
+use crate::policy::Policy;
+use crate::rl::PpoTrainer;
+use crate::tensorboard::EventWriter;
+
+pub fn run(config: &TrainConfig) -> Result<()> {
+    let run_dir = config.run_dir();
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    std::fs::write(run_dir.join("config.toml"), toml::to_string_pretty(config)?)?;
+    let started = Instant::now();
+    let task_names = tasks::resolve(&config.tasks)?;
+    let device = match config.model.device.as_str() {
+        "cpu" => Device::Cpu,
+        "cuda" => Device::cuda_if_available(),
+        other => anyhow::bail!("model.device = {other:?}: expected cpu or cuda"),
+    };
+    tch::manual_seed(config.seed as i64);
+    let mut log = EventWriter::create(&run_dir.join("tb"))?;
+
+    // 1. Demonstrations.
+    let demo_dir =
+        if config.demos.dir.is_empty() { run_dir.join("demos") } else { config.demos.dir.clone().into() };
+    if !demo_dir.join("index.json").is_file() {
+        println!(
+            "[1/4] recording {} expert episodes per task into {}",
+            config.demos.episodes_per_task,
+            demo_dir.display()
+        );
+        tasks::record_demos(
+            &task_names,
+            config.demos.episodes_per_task,
+            &demo_dir,
+            config.env.image_size,
+            config.seed,
+            config.demos.noise_std,
+        )?;
+    } else {
+        println!("[1/4] demonstrations: {} (cached)", demo_dir.display());
+    }
+
+    // 2. SFT.
+    let sft_dir = run_dir.join("sft");
+    let mut policy = if config.sft.steps > 0 && sft_dir.join("config.json").is_file() {
+        println!("[2/4] SFT policy: {} (cached)", sft_dir.display());
+        Policy::create(
+            sft_dir.to_str().unwrap_or_default(),
+            &run_dir,
+            config.model.value_mlp_dim,
+            device,
+            config.seed,
+        )?
+    } else {
+        let mut policy =
+            Policy::create(&config.model.init, &run_dir, config.model.value_mlp_dim, device, config.seed)?;
+        if config.sft.steps > 0 {
+            let demos = DemoSet::load(&demo_dir)?;
+            println!("[2/4] SFT on {} steps of {} demonstrations", demos.len(), demos.episodes);
+            let loss = crate::sft::train(&mut policy, &demos, &config.sft, config.seed, &mut log)?;
+            println!("      final loss {loss:.3}");
+            save_policy(&policy, &sft_dir)?;
+        }
+        policy
+    };
+
+    // 3. Evaluation before RL, RL, evaluation after.
+    let mut env_config = VecEnvConfig::new(
+        (0..config.env.num_envs).map(|i| task_names[i % task_names.len()].clone()).collect(),
+        config.env.image_size,
+        config.env.workers,
+    );
+    env_config.step_timeout = Duration::from_secs_f64(config.env.step_timeout_s);
+    env_config.out_of_range = OutOfRange::Clip;
+    let mut env = VecEnv::new(env_config)?;
+    let held_out = config.demos.train_init_states..50;
+    println!(
+        "[3/4] evaluating the SFT policy: {} episodes per task on init states {held_out:?}",
+        config.eval.episodes_per_task
+    );
+    let before = evaluate(
+        &mut policy,
+        &mut env,
+        &task_names,
+        config.eval.episodes_per_task,
+        held_out.clone(),
+        config.eval.temperature,
+    )?;
+    write_eval(&run_dir.join("eval_before.json"), &before, &mut log, "eval_before", 0)?;
+    println!(
+        "      success {:.1}% [{:.1}, {:.1}]",
+        100.0 * before.overall.rate,
+        100.0 * before.overall.low,
+        100.0 * before.overall.high
+    );
+
+    let candidates: Vec<Pair> = task_names
+        .iter()
+        .flat_map(|t| (0..config.demos.train_init_states).map(move |k| (t.clone(), k)))
+        .collect();
+    let mut trainer = PpoTrainer::new(
+        &policy,
+        config.ppo.clone(),
+        Curriculum::new(config.curriculum),
+        candidates,
+        config.seed,
+    )?;
+    if config.ppo.iterations > 0 {
+        println!(
+            "[4/4] PPO: {} iterations of {} steps x {} envs",
+            config.ppo.iterations,
+            config.ppo.rollout_steps,
+            env.num_envs()
+        );
+        trainer.start(&mut env)?;
+        let rl_started = Instant::now();
+        for it in 0..config.ppo.iterations {
+            let s = trainer.iterate(&mut policy, &mut env, &mut log)?;
+            println!(
+                "      it {:>3}/{} | env-steps {:>6} | success {:>5.1}% ({:>3} episodes) | {:>6.1} env-steps/s | policy {:+.4} value {:.4} kl {:.4} | {:.0} s",
+                it + 1,
+                config.ppo.iterations,
+                trainer.env_steps,
+                100.0 * s.success_rate,
+                s.episodes,
+                s.env_steps_per_s,
+                s.policy_loss,
+                s.value_loss,
+                s.approx_kl,
+                rl_started.elapsed().as_secs_f64()
+            );
+        }
+    }
+    let after = evaluate(
+        &mut policy,
+        &mut env,
+        &task_names,
+        config.eval.episodes_per_task,
+        held_out,
+        config.eval.temperature,
+    )?;
+    write_eval(&run_dir.join("eval_after.json"), &after, &mut log, "eval_after", trainer.env_steps as i64)?;
+    let results = table(&before, &after);
+    std::fs::write(run_dir.join("results.md"), &results)?;
+    println!("\nSuccess on held-out init states (Wilson 95% intervals), SFT -> after RL:\n\n{results}");
+    println!("run folder: {}  ({:.0} s in all)", run_dir.display(), started.elapsed().as_secs_f64());
+    println!("TensorBoard: .venv/bin/python -m tensorboard.main --logdir {}", config.runs_dir.display());
+    Ok(())
+}
+
+/// The policy as a HF-layout checkpoint, with its action statistics as dataset_statistics.json.
+fn save_policy(policy: &Policy, dir: &Path) -> Result<()> {
+    let ckpt = &policy.checkpoint;
+    let tokenizer = std::fs::read_to_string(ckpt.dir.join("tokenizer.json")).ok();
+    // The demos' statistics replace the base model's: one un-normalisation key, as upstream's
+    // fine-tunes carry theirs.
+    let mut stats = std::collections::BTreeMap::new();
+    stats.insert(
+        "tabletop".to_string(),
+        DatasetStats { action: policy.action_stats.clone(), extra: Default::default() },
+    );
+    let mut config = ckpt.model.config.clone();
+    config.norm_stats = Some(stats.clone());
+    openvla::save(dir, &ckpt.vs, &config, tokenizer.as_deref(), Default::default())?;
+    std::fs::write(dir.join("dataset_statistics.json"), serde_json::to_string_pretty(&stats)?)?;
+    Ok(())
+}
+
+fn write_eval(path: &Path, report: &EvalReport, log: &mut EventWriter, tag: &str, step: i64) -> Result<()> {
+    std::fs::write(path, serde_json::to_string_pretty(report)?)?;
+    log.add_scalar(&format!("{tag}/success_rate"), report.overall.rate as f32, step)?;
+    // A strip of up to 16 frames of the first episode, side by side.
+    if let Some(first) = report.frames.first() {
+        let side = ((first.len() / 3) as f64).sqrt() as usize;
+        let frames: Vec<&Vec<u8>> =
+            report.frames.iter().step_by(report.frames.len().div_ceil(16).max(1)).collect();
+        let width = side * frames.len();
+        let mut strip = vec![0u8; side * width * 3];
+        for (k, f) in frames.iter().enumerate() {
+            for row in 0..side {
+                let dst = (row * width + k * side) * 3;
+                strip[dst..dst + side * 3].copy_from_slice(&f[row * side * 3..(row + 1) * side * 3]);
+            }
+        }
+        log.add_image(&format!("{tag}/frames"), &strip, side as u32, width as u32, step)?;
+    }
+    log.flush()
+}

@@ -1,0 +1,428 @@
+//! The PPO loop: roll out the policy in the vectorized environments, estimate advantages, update.
+//!
+//! One iteration, top to bottom:
+//! 1. rollout: `rollout_steps` batched steps of all envs with temperature sampling; the log-prob
+//!    of each sampled action (sum over its 7 tokens) is stored as the old policy's;
+//! 2. GAE(γ, λ) over env steps; truncated episodes bootstrap from V(final observation);
+//! 3. `epochs` passes over shuffled minibatches: teacher-forced scoring of the stored tokens,
+//!    the clipped surrogate + value loss − entropy bonus (`ppo.rs`), gradient clipping; the actor
+//!    is not stepped during the first `critic_warmup_iterations`; approx-KL early stop.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use anyhow::Result;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rollout::{ResetSpec, VecEnv};
+use tch::{nn, nn::OptimizerConfig, Kind, Tensor};
+
+use crate::config::PpoSection;
+use crate::curriculum::{Curriculum, Pair};
+use crate::gae::{gae, normalize, StepEnd};
+use crate::policy::Policy;
+use crate::ppo::{explained_variance, ppo_losses, Minibatch, PpoConfig};
+use crate::tensorboard::EventWriter;
+
+/// Everything a rollout stores per (step, env), row-major [T][N].
+struct Buffer {
+    images: Vec<u8>,
+    instructions: Vec<String>,
+    tokens: Vec<i64>,
+    logp: Vec<f32>,
+    values: Vec<f32>,
+    rewards: Vec<f32>,
+    ends: Vec<StepEnd>,
+}
+
+/// The trainer's RL state: optimisers, curriculum, RNG and the env's episode bookkeeping.
+pub struct PpoTrainer {
+    pub config: PpoSection,
+    actor_opt: nn::Optimizer,
+    critic_opt: nn::Optimizer,
+    pub curriculum: Curriculum,
+    candidates: Vec<Pair>,
+    rng: ChaCha8Rng,
+    current: Vec<Pair>,
+    upcoming: Vec<Pair>,
+    episode_return: Vec<f32>,
+    pub iteration: usize,
+    pub env_steps: u64,
+}
+
+pub struct IterationSummary {
+    pub episodes: usize,
+    pub success_rate: f64,
+    pub env_steps_per_s: f64,
+    pub policy_loss: f64,
+    pub value_loss: f64,
+    pub approx_kl: f64,
+}
+
+impl PpoTrainer {
+    pub fn new(
+        policy: &Policy,
+        config: PpoSection,
+        curriculum: Curriculum,
+        candidates: Vec<Pair>,
+        seed: u64,
+    ) -> Result<Self> {
+        let actor_opt =
+            nn::AdamW::default().wd(0.0).eps(1e-5).build(&policy.checkpoint.vs, config.actor_lr)?;
+        let critic_opt = nn::AdamW::default().wd(0.0).eps(1e-5).build(&policy.critic_vs, config.critic_lr)?;
+        Ok(Self {
+            config,
+            actor_opt,
+            critic_opt,
+            curriculum,
+            candidates,
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5050_5050),
+            current: Vec::new(),
+            upcoming: Vec::new(),
+            episode_return: Vec::new(),
+            iteration: 0,
+            env_steps: 0,
+        })
+    }
+
+    fn draw(&mut self) -> Pair {
+        self.curriculum.sample(&self.candidates, &mut self.rng).clone()
+    }
+
+    fn spec(&mut self, pair: &Pair) -> ResetSpec {
+        ResetSpec { task: pair.0.clone(), init_state: Some(pair.1), seed: 0 }
+    }
+
+    /// Starts every env on a curriculum draw (the first iteration, or after evaluation).
+    pub fn start(&mut self, env: &mut VecEnv) -> Result<()> {
+        let n = env.num_envs();
+        self.current = (0..n).map(|_| self.draw()).collect();
+        self.upcoming = (0..n).map(|_| self.draw()).collect();
+        self.episode_return = vec![0.0; n];
+        let specs: Vec<ResetSpec> = self.current.clone().iter().map(|p| self.spec(p)).collect();
+        env.reset(&specs)
+    }
+
+    pub fn iterate(
+        &mut self,
+        policy: &mut Policy,
+        env: &mut VecEnv,
+        log: &mut EventWriter,
+    ) -> Result<IterationSummary> {
+        let started = Instant::now();
+        let (buffer, episodes, last_values) = self.rollout(policy, env, log)?;
+        let rollout_secs = started.elapsed().as_secs_f64();
+        let cfg = self.config.clone();
+        let n = env.num_envs();
+        let mut adv = gae(
+            &buffer.rewards,
+            &buffer.values,
+            &buffer.ends,
+            &last_values,
+            cfg.gamma as f32,
+            cfg.lambda as f32,
+        );
+        let explained = explained_variance(&buffer.values, &adv.returns);
+        if cfg.normalize_advantages {
+            normalize(&mut adv.advantages);
+        }
+        let update =
+            self.update(policy, &buffer, &adv.advantages, &adv.returns, env.layout().image_size as i64)?;
+        self.iteration += 1;
+        let step = self.env_steps as i64;
+        let successes = episodes.iter().filter(|e| e.1).count();
+        let success_rate = successes as f64 / episodes.len().max(1) as f64;
+        let samples = buffer.rewards.len();
+        let mut scalars: BTreeMap<&str, f64> = BTreeMap::new();
+        scalars.insert("rollout/success_rate", success_rate);
+        scalars.insert("rollout/episodes", episodes.len() as f64);
+        if !episodes.is_empty() {
+            scalars.insert(
+                "rollout/episode_return",
+                episodes.iter().map(|e| e.2 as f64).sum::<f64>() / episodes.len() as f64,
+            );
+            scalars.insert(
+                "rollout/episode_length",
+                episodes.iter().map(|e| e.3 as f64).sum::<f64>() / episodes.len() as f64,
+            );
+        }
+        scalars.insert("perf/env_steps_per_s", samples as f64 / rollout_secs);
+        scalars.insert("perf/action_tokens_per_s", 7.0 * samples as f64 / rollout_secs);
+        scalars.insert("perf/update_samples_per_s", update.samples as f64 / update.seconds);
+        scalars.insert("loss/policy", update.policy_loss);
+        scalars.insert("loss/value", update.value_loss);
+        scalars.insert("loss/entropy", update.entropy);
+        scalars.insert("ppo/approx_kl", update.approx_kl);
+        scalars.insert("ppo/clip_fraction", update.clip_fraction);
+        scalars.insert("ppo/explained_variance", explained);
+        scalars.insert("ppo/grad_norm_actor", update.grad_norm);
+        scalars.insert("ppo/epochs_run", update.epochs as f64);
+        scalars.insert("ppo/skipped_updates", update.skipped as f64);
+        scalars.insert(
+            "lr/actor",
+            if self.iteration <= cfg.critic_warmup_iterations { 0.0 } else { cfg.actor_lr },
+        );
+        scalars.insert("lr/critic", cfg.critic_lr);
+        for (name, value) in &scalars {
+            log.add_scalar(name, *value as f32, step)?;
+        }
+        for (task, p) in self.curriculum.task_distribution(&self.candidates) {
+            log.add_scalar(&format!("curriculum/{task}"), p as f32, step)?;
+        }
+        for (task, p) in per_task_success(&episodes) {
+            log.add_scalar(&format!("rollout/success_rate/{task}"), p as f32, step)?;
+        }
+        log.flush()?;
+        let _ = n;
+        Ok(IterationSummary {
+            episodes: episodes.len(),
+            success_rate,
+            env_steps_per_s: samples as f64 / rollout_secs,
+            policy_loss: update.policy_loss,
+            value_loss: update.value_loss,
+            approx_kl: update.approx_kl,
+        })
+    }
+
+    /// Returns the buffer, finished episodes (task, success, return, length) and V(s_T).
+    #[allow(clippy::type_complexity)]
+    fn rollout(
+        &mut self,
+        policy: &mut Policy,
+        env: &mut VecEnv,
+        log: &mut EventWriter,
+    ) -> Result<(Buffer, Vec<(String, bool, f32, u32)>, Vec<f32>)> {
+        let n = env.num_envs();
+        let t_len = self.config.rollout_steps;
+        let image_len = env.layout().image_len();
+        let side = env.layout().image_size as i64;
+        let mut buffer = Buffer {
+            images: vec![0u8; t_len * n * image_len],
+            instructions: Vec::with_capacity(t_len * n),
+            tokens: Vec::with_capacity(t_len * n * 7),
+            logp: Vec::with_capacity(t_len * n),
+            values: Vec::with_capacity(t_len * n),
+            rewards: Vec::with_capacity(t_len * n),
+            ends: Vec::with_capacity(t_len * n),
+        };
+        let mut episodes = Vec::new();
+        let mut faults = 0u64;
+        for t in 0..t_len {
+            let images = &mut buffer.images[t * n * image_len..(t + 1) * n * image_len];
+            env.copy_images(images);
+            let batch = Tensor::from_slice(images).view([n as i64, side, side, 3]);
+            let instructions: Vec<String> = (0..n).map(|i| env.instruction(i).to_string()).collect();
+            let acted = policy.act(&batch, &instructions, self.config.temperature)?;
+            let actions = policy.decode_actions(&acted.out.tokens)?;
+            let next: Vec<ResetSpec> = self.upcoming.clone().iter().map(|p| self.spec(p)).collect();
+            let steps = env.step(&actions, &next)?;
+            self.env_steps += n as u64;
+            buffer.tokens.extend(Vec::<i64>::try_from(acted.out.tokens.flatten(0, -1))?);
+            buffer.logp.extend(Vec::<f32>::try_from(&acted.logp)?);
+            buffer.values.extend(Vec::<f32>::try_from(&acted.values)?);
+            // Bootstrap values of truncated episodes from their final observations, batched.
+            let truncated: Vec<usize> =
+                (0..n).filter(|&i| steps[i].truncated && steps[i].fault.is_none()).collect();
+            let mut bootstrap = BTreeMap::new();
+            if !truncated.is_empty() {
+                let finals: Vec<u8> =
+                    truncated.iter().flat_map(|&i| env.final_obs(i).image.to_vec()).collect();
+                let finals = Tensor::from_slice(&finals).view([truncated.len() as i64, side, side, 3]);
+                let instr: Vec<&str> = truncated.iter().map(|&i| instructions[i].as_str()).collect();
+                let v = Vec::<f32>::try_from(policy.values(&finals, &instr)?)?;
+                bootstrap.extend(truncated.iter().copied().zip(v));
+            }
+            for (i, s) in steps.iter().enumerate() {
+                buffer.rewards.push(s.reward);
+                self.episode_return[i] += s.reward;
+                buffer.ends.push(if s.terminated {
+                    StepEnd::Terminated
+                } else if s.truncated {
+                    // A fault leaves no valid final observation: bootstrap from V(s_t).
+                    let v = bootstrap.get(&i).copied().unwrap_or(buffer.values[t * n + i]);
+                    StepEnd::Truncated { bootstrap_value: v }
+                } else {
+                    StepEnd::Continue
+                });
+                if s.reset {
+                    let (task, init_state) = self.current[i].clone();
+                    if s.fault.is_some() {
+                        faults += 1;
+                    } else {
+                        self.curriculum.record(&task, init_state, s.success);
+                        episodes.push((task, s.success, self.episode_return[i], s.episode_step));
+                    }
+                    self.episode_return[i] = 0.0;
+                    let drawn = self.draw();
+                    self.current[i] = std::mem::replace(&mut self.upcoming[i], drawn);
+                }
+            }
+            buffer.instructions.extend(instructions);
+        }
+        if faults > 0 {
+            log.add_scalar("rollout/lost_episodes", faults as f32, self.env_steps as i64)?;
+        }
+        let mut images = vec![0u8; n * image_len];
+        env.copy_images(&mut images);
+        let batch = Tensor::from_slice(&images).view([n as i64, side, side, 3]);
+        let instructions: Vec<String> = (0..n).map(|i| env.instruction(i).to_string()).collect();
+        let last_values = Vec::<f32>::try_from(policy.values(&batch, &instructions)?)?;
+        Ok((buffer, episodes, last_values))
+    }
+
+    fn update(
+        &mut self,
+        policy: &mut Policy,
+        buffer: &Buffer,
+        advantages: &[f32],
+        returns: &[f32],
+        side: i64,
+    ) -> Result<UpdateStats> {
+        let cfg = self.config.clone();
+        let started = Instant::now();
+        let samples = buffer.rewards.len();
+        let image_len = (side * side * 3) as usize;
+        let ppo = PpoConfig {
+            clip_low: cfg.clip_low,
+            clip_high: cfg.clip_high,
+            value_clip: (cfg.value_clip > 0.0).then_some(cfg.value_clip),
+            value_coef: cfg.value_coef,
+            entropy_coef: cfg.entropy_coef,
+        };
+        let warmup = self.iteration < cfg.critic_warmup_iterations;
+        let mut stats = UpdateStats::default();
+        let mut order: Vec<usize> = (0..samples).collect();
+        'epochs: for _ in 0..cfg.epochs {
+            stats.epochs += 1;
+            order.shuffle(&mut self.rng);
+            let mut epoch_kl = Vec::new();
+            for (m, chunk) in order.chunks(cfg.minibatch_size).enumerate() {
+                let idx = chunk;
+                let images: Vec<u8> = idx
+                    .iter()
+                    .flat_map(|&i| buffer.images[i * image_len..(i + 1) * image_len].iter().copied())
+                    .collect();
+                let images = Tensor::from_slice(&images).view([idx.len() as i64, side, side, 3]);
+                let instructions: Vec<&str> = idx.iter().map(|&i| buffer.instructions[i].as_str()).collect();
+                let tokens: Vec<i64> =
+                    idx.iter().flat_map(|&i| buffer.tokens[i * 7..(i + 1) * 7].iter().copied()).collect();
+                let tokens = Tensor::from_slice(&tokens).view([-1, 7]);
+                let device = policy.device();
+                let pick = |v: &[f32]| {
+                    Tensor::from_slice(&idx.iter().map(|&i| v[i]).collect::<Vec<f32>>()).to_device(device)
+                };
+                let acted = policy.score(&images, &instructions, &tokens, cfg.temperature)?;
+                let entropy = acted.out.entropy.sum_dim_intlist(1, false, Kind::Float);
+                let (old_logp, adv, old_v, ret) =
+                    (pick(&buffer.logp), pick(advantages), pick(&buffer.values), pick(returns));
+                let batch = Minibatch {
+                    logp: &acted.logp,
+                    old_logp: &old_logp,
+                    advantages: &adv,
+                    values: &acted.values,
+                    old_values: &old_v,
+                    returns: &ret,
+                    entropy: &entropy,
+                };
+                let losses = ppo_losses(&batch, &ppo);
+                let total =
+                    if warmup { cfg.value_coef * &losses.value_loss } else { losses.total.shallow_clone() };
+                if !total.double_value(&[]).is_finite() {
+                    eprintln!("[ppo] non-finite loss in minibatch {m}: update skipped");
+                    stats.skipped += 1;
+                    self.actor_opt.zero_grad();
+                    self.critic_opt.zero_grad();
+                    continue;
+                }
+                (total / cfg.grad_accum as f64).backward();
+                stats.add(&losses);
+                epoch_kl.push(losses.approx_kl);
+                if (m + 1) % cfg.grad_accum == 0 || (m + 1) * cfg.minibatch_size >= samples {
+                    stats.grad_norm = grad_norm(&policy.checkpoint.vs);
+                    if !warmup {
+                        self.actor_opt.clip_grad_norm(cfg.max_grad_norm);
+                        self.actor_opt.step();
+                    }
+                    self.critic_opt.clip_grad_norm(cfg.max_grad_norm);
+                    self.critic_opt.step();
+                    self.actor_opt.zero_grad();
+                    self.critic_opt.zero_grad();
+                }
+            }
+            let kl = epoch_kl.iter().sum::<f64>() / epoch_kl.len().max(1) as f64;
+            if cfg.target_kl > 0.0 && kl > cfg.target_kl && !warmup {
+                break 'epochs;
+            }
+        }
+        stats.finish(samples * stats.epochs, started.elapsed().as_secs_f64());
+        Ok(stats)
+    }
+}
+
+#[derive(Default)]
+struct UpdateStats {
+    policy_loss: f64,
+    value_loss: f64,
+    entropy: f64,
+    approx_kl: f64,
+    clip_fraction: f64,
+    grad_norm: f64,
+    minibatches: usize,
+    epochs: usize,
+    skipped: usize,
+    samples: usize,
+    seconds: f64,
+}
+
+impl UpdateStats {
+    fn add(&mut self, l: &crate::ppo::PpoLosses) {
+        self.policy_loss += l.policy_loss.double_value(&[]);
+        self.value_loss += l.value_loss.double_value(&[]);
+        self.entropy += l.entropy.double_value(&[]);
+        self.approx_kl += l.approx_kl;
+        self.clip_fraction += l.clip_fraction;
+        self.minibatches += 1;
+    }
+    fn finish(&mut self, samples: usize, seconds: f64) {
+        let m = self.minibatches.max(1) as f64;
+        for x in [
+            &mut self.policy_loss,
+            &mut self.value_loss,
+            &mut self.entropy,
+            &mut self.approx_kl,
+            &mut self.clip_fraction,
+        ] {
+            *x /= m;
+        }
+        self.samples = samples;
+        self.seconds = seconds.max(1e-9);
+    }
+}
+
+/// L2 norm of all gradients of a VarStore's trainable variables.
+fn grad_norm(vs: &nn::VarStore) -> f64 {
+    let total: f64 = vs
+        .trainable_variables()
+        .iter()
+        .map(|v| {
+            let g = v.grad();
+            if g.defined() {
+                g.square().sum(Kind::Double).double_value(&[])
+            } else {
+                0.0
+            }
+        })
+        .sum();
+    total.sqrt()
+}
+
+fn per_task_success(episodes: &[(String, bool, f32, u32)]) -> BTreeMap<String, f64> {
+    let mut counts: BTreeMap<String, (f64, f64)> = BTreeMap::new();
+    for (task, success, _, _) in episodes {
+        let c = counts.entry(task.clone()).or_default();
+        c.0 += f64::from(u8::from(*success));
+        c.1 += 1.0;
+    }
+    counts.into_iter().map(|(t, (s, n))| (t, s / n)).collect()
+}
