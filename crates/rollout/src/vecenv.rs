@@ -6,7 +6,7 @@
 //! with the reason in [`EnvStep::fault`], and the run goes on.
 
 use std::io::{BufReader, BufWriter};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -408,6 +408,9 @@ fn recv(replies: &Receiver<Result<Response>>, deadline: Instant) -> Result<Respo
 fn spawn_worker(config: &VecEnvConfig, slots: std::ops::Range<usize>) -> Result<WorkerProc> {
     let exe = match &config.worker_exe {
         Some(exe) => exe.clone(),
+        // /proc/self/exe is this very program even after its file was replaced or deleted (a
+        // rebuild during a long run), so restarted workers always speak the same protocol.
+        None if Path::new("/proc/self/exe").exists() => PathBuf::from("/proc/self/exe"),
         None => std::env::current_exe().context("locating this executable to run workers")?,
     };
     let mut child = Command::new(&exe)

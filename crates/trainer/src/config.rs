@@ -59,9 +59,14 @@ pub struct DemosConfig {
     /// A folder of recorded demonstrations to use instead of recording (empty: record).
     pub dir: String,
     pub episodes_per_task: usize,
-    /// Gaussian noise std on the expert's motion actions (diverse demos).
+    /// Gaussian noise std on the executed motion actions (diverse states; the labels stay the
+    /// expert's noise-free actions).
     pub noise_std: f64,
-    /// Init states 0..train_init_states are for demos and RL; the rest are held out for evaluation.
+    /// "random": every demo from its own random init state (seed * 1e6 + e), for layouts the
+    /// fixed states do not cover; "fixed": episode e from fixed init state e % 50.
+    pub init_states: String,
+    /// Fixed init states 0..train_init_states are the ones demos and RL use (evaluation draws
+    /// random init states instead, so none of these is ever evaluated on).
     pub train_init_states: u32,
 }
 
@@ -105,14 +110,22 @@ pub struct PpoSection {
     pub critic_warmup_iterations: usize,
     /// Stop an iteration's epochs early when approx KL exceeds this (≤ 0: never).
     pub target_kl: f64,
+    /// Divide advantages by their std (after removing the mean) over each rollout.
     pub normalize_advantages: bool,
+    /// Write a checkpoint every this many iterations (and after the last one).
+    pub checkpoint_every: usize,
+    /// Checkpoints kept in runs/<run>/checkpoints (the oldest are removed).
+    pub keep_checkpoints: usize,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EvalConfig {
-    /// Episodes per task on held-out init states (train_init_states..50, cycled).
+    /// Episodes per task, each from its own random init state (held out: training uses the
+    /// fixed init states only).
     pub episodes_per_task: usize,
+    /// Episode e of every task starts from the random init state of seed `seed + e`.
+    pub seed: u64,
     /// 0: greedy actions (as upstream predict_action); > 0: sampling temperature.
     pub temperature: f64,
 }
@@ -150,9 +163,10 @@ impl TrainConfig {
             (self.env.num_envs == 0, "env.num_envs must be ≥ 1"),
             (self.env.workers == 0, "env.workers must be ≥ 1"),
             (
-                self.demos.train_init_states == 0 || self.demos.train_init_states >= 50,
-                "demos.train_init_states must be in 1..49",
+                !["fixed", "random"].contains(&self.demos.init_states.as_str()),
+                "demos.init_states must be \"fixed\" or \"random\"",
             ),
+            (!(1..=50).contains(&self.demos.train_init_states), "demos.train_init_states must be in 1..=50"),
             (p.minibatch_size == 0, "ppo.minibatch_size must be ≥ 1"),
             (p.grad_accum == 0, "ppo.grad_accum must be ≥ 1"),
             (

@@ -35,20 +35,22 @@ fn result(successes: u64, episodes: u64) -> TaskResult {
     TaskResult { episodes, successes, rate: successes as f64 / episodes.max(1) as f64, low, high }
 }
 
-/// Runs `episodes_per_task` episodes of every task from init states `held_out` (cycled).
+/// Runs `episodes_per_task` episodes of every task, episode e from the random init state of seed
+/// `seed + e`. Training only ever sees the fixed init states, so these are held out, and unlike a
+/// handful of fixed held-out states (which a greedy policy in a deterministic simulator would
+/// replay identically) every episode is an independent draw, as the Wilson interval assumes.
 pub fn evaluate(
     policy: &mut Policy,
     env: &mut VecEnv,
     tasks: &[String],
     episodes_per_task: usize,
-    held_out: std::ops::Range<u32>,
+    seed: u64,
     temperature: f64,
 ) -> Result<EvalReport> {
     let mut queue: VecDeque<ResetSpec> = VecDeque::new();
     for task in tasks {
         for e in 0..episodes_per_task {
-            let init_state = held_out.start + (e as u32 % (held_out.end - held_out.start));
-            queue.push_back(ResetSpec { task: task.clone(), init_state: Some(init_state), seed: 0 });
+            queue.push_back(ResetSpec { task: task.clone(), init_state: None, seed: seed + e as u64 });
         }
     }
     let total = queue.len();

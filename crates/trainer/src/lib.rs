@@ -1,10 +1,12 @@
 //! The trainer's building blocks that do not depend on a model: advantage estimation, the task
 //! curriculum and evaluation statistics. The PPO update itself lives with the actor it trains.
+pub mod checkpoint;
 pub mod config;
 pub mod curriculum;
 pub mod demos;
 pub mod eval;
 pub mod gae;
+pub mod optim;
 pub mod pipeline;
 pub mod policy;
 pub mod ppo;

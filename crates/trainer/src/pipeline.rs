@@ -4,20 +4,23 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use openvla::config::DatasetStats;
 use rollout::{tasks, OutOfRange, VecEnv, VecEnvConfig};
 use tch::Device;
 
+use crate::checkpoint;
 use crate::config::TrainConfig;
 use crate::curriculum::{Curriculum, Pair};
 use crate::demos::DemoSet;
 use crate::eval::{evaluate, table, EvalReport};
 use crate::policy::Policy;
-use crate::rl::PpoTrainer;
+use crate::rl::{IterationSummary, PpoTrainer};
 use crate::tensorboard::EventWriter;
 
-pub fn run(config: &TrainConfig) -> Result<()> {
+/// `resume`: continue the RL stage from the run folder's newest checkpoint (if any). Without
+/// it, a run folder that already holds RL checkpoints is an error rather than overwritten.
+pub fn run(config: &TrainConfig, resume: bool) -> Result<()> {
     let run_dir = config.run_dir();
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     std::fs::write(run_dir.join("config.toml"), toml::to_string_pretty(config)?)?;
@@ -47,6 +50,7 @@ pub fn run(config: &TrainConfig) -> Result<()> {
             config.env.image_size,
             config.seed,
             config.demos.noise_std,
+            &config.demos.init_states,
         )?;
     } else {
         println!("[1/4] demonstrations: {} (cached)", demo_dir.display());
@@ -85,17 +89,16 @@ pub fn run(config: &TrainConfig) -> Result<()> {
     env_config.step_timeout = Duration::from_secs_f64(config.env.step_timeout_s);
     env_config.out_of_range = OutOfRange::Clip;
     let mut env = VecEnv::new(env_config)?;
-    let held_out = config.demos.train_init_states..50;
     println!(
-        "[3/4] evaluating the SFT policy: {} episodes per task on init states {held_out:?}",
-        config.eval.episodes_per_task
+        "[3/4] evaluating the SFT policy: {} episodes per task from random init states (seeds {}..)",
+        config.eval.episodes_per_task, config.eval.seed
     );
     let before = evaluate(
         &mut policy,
         &mut env,
         &task_names,
         config.eval.episodes_per_task,
-        held_out.clone(),
+        config.eval.seed,
         config.eval.temperature,
     )?;
     write_eval(&run_dir.join("eval_before.json"), &before, &mut log, "eval_before", 0)?;
@@ -117,17 +120,46 @@ pub fn run(config: &TrainConfig) -> Result<()> {
         candidates,
         config.seed,
     )?;
-    if config.ppo.iterations > 0 {
+    let checkpoints = run_dir.join("checkpoints");
+    let metrics_path = run_dir.join("metrics.jsonl");
+    match (checkpoint::latest(&checkpoints), resume) {
+        (Some(dir), true) => {
+            let loaded = checkpoint::load(&dir, &mut policy.checkpoint.vs, &mut policy.critic_vs)?;
+            trainer.restore(loaded)?;
+            keep_metrics_up_to(&metrics_path, trainer.iteration)?;
+            println!("      resuming from {} (iteration {})", dir.display(), trainer.iteration);
+        }
+        (Some(dir), false) => bail!(
+            "{} already holds RL checkpoints (newest {}): pass --resume to continue that run, or \
+             choose another run_name",
+            run_dir.display(),
+            dir.display()
+        ),
+        (None, _) => {
+            let _ = std::fs::remove_file(&metrics_path);
+        }
+    }
+    if trainer.iteration < config.ppo.iterations {
         println!(
             "[4/4] PPO: {} iterations of {} steps x {} envs",
             config.ppo.iterations,
             config.ppo.rollout_steps,
             env.num_envs()
         );
-        trainer.start(&mut env)?;
         let rl_started = Instant::now();
-        for it in 0..config.ppo.iterations {
+        while trainer.iteration < config.ppo.iterations {
+            let it = trainer.iteration;
             let s = trainer.iterate(&mut policy, &mut env, &mut log)?;
+            append_metrics(&metrics_path, &s, trainer.iteration, trainer.env_steps)?;
+            if trainer.iteration % config.ppo.checkpoint_every.max(1) == 0
+                || trainer.iteration == config.ppo.iterations
+            {
+                checkpoint::save(
+                    &checkpoints,
+                    trainer.checkpoint_parts(&policy),
+                    config.ppo.keep_checkpoints,
+                )?;
+            }
             println!(
                 "      it {:>3}/{} | env-steps {:>6} | success {:>5.1}% ({:>3} episodes) | {:>6.1} env-steps/s | policy {:+.4} value {:.4} kl {:.4} | {:.0} s",
                 it + 1,
@@ -148,7 +180,7 @@ pub fn run(config: &TrainConfig) -> Result<()> {
         &mut env,
         &task_names,
         config.eval.episodes_per_task,
-        held_out,
+        config.eval.seed,
         config.eval.temperature,
     )?;
     write_eval(&run_dir.join("eval_after.json"), &after, &mut log, "eval_after", trainer.env_steps as i64)?;
@@ -197,4 +229,37 @@ fn write_eval(path: &Path, report: &EvalReport, log: &mut EventWriter, tag: &str
         log.add_image(&format!("{tag}/frames"), &strip, side as u32, width as u32, step)?;
     }
     log.flush()
+}
+
+/// One JSON line per iteration: the run's deterministic numbers (no timings), so two runs of one
+/// seed, or a resumed run and an uninterrupted one, can be compared line by line.
+fn append_metrics(path: &Path, s: &IterationSummary, iteration: usize, env_steps: u64) -> Result<()> {
+    use std::io::Write;
+    let line = serde_json::json!({
+        "iteration": iteration,
+        "env_steps": env_steps,
+        "episodes": s.episodes,
+        "success_rate": s.success_rate,
+        "policy_loss": s.policy_loss,
+        "value_loss": s.value_loss,
+        "approx_kl": s.approx_kl,
+    });
+    let mut f = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
+    writeln!(f, "{line}").with_context(|| format!("appending to {}", path.display()))
+}
+
+/// Drops the lines of iterations after `iteration` (written after the checkpoint resumed from).
+fn keep_metrics_up_to(path: &Path, iteration: usize) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["iteration"].as_u64())
+                .is_some_and(|i| i as usize <= iteration)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    std::fs::write(path, kept).with_context(|| format!("rewriting {}", path.display()))
 }

@@ -61,6 +61,11 @@ impl Policy {
                 dir.display()
             ),
         };
+        // The input embedding table (32064 x hidden) stays as loaded, as with LoRA fine-tuning:
+        // a step touches a few dozen of its rows, yet AdamW would sweep all of them, about half
+        // of the tiny model's optimiser time.
+        let mut embeddings = checkpoint.model.language_model.embed_tokens.shallow_clone();
+        let _ = embeddings.requires_grad_(false);
         tch::manual_seed(seed as i64);
         let critic_vs = nn::VarStore::new(device);
         let hidden = checkpoint.model.config.text_config.hidden_size;

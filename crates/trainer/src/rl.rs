@@ -1,6 +1,10 @@
 //! The PPO loop: roll out the policy in the vectorized environments, estimate advantages, update.
 //!
 //! One iteration, top to bottom:
+//! 0. every env starts a fresh episode drawn by the curriculum, and the iteration's random
+//!    generators are seeded from (seed, iteration): an iteration depends only on the weights,
+//!    optimiser and curriculum state at its start, which is what a checkpoint holds, so a
+//!    resumed run repeats the uninterrupted one exactly;
 //! 1. rollout: `rollout_steps` batched steps of all envs with temperature sampling; the log-prob
 //!    of each sampled action (sum over its 7 tokens) is stored as the old policy's;
 //! 2. GAE(γ, λ) over env steps; truncated episodes bootstrap from V(final observation);
@@ -16,11 +20,12 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rollout::{ResetSpec, VecEnv};
-use tch::{nn, nn::OptimizerConfig, Kind, Tensor};
+use tch::{Kind, Tensor};
 
 use crate::config::PpoSection;
 use crate::curriculum::{Curriculum, Pair};
 use crate::gae::{gae, normalize, StepEnd};
+use crate::optim::AdamW;
 use crate::policy::Policy;
 use crate::ppo::{explained_variance, ppo_losses, Minibatch, PpoConfig};
 use crate::tensorboard::EventWriter;
@@ -39,14 +44,15 @@ struct Buffer {
 /// The trainer's RL state: optimisers, curriculum, RNG and the env's episode bookkeeping.
 pub struct PpoTrainer {
     pub config: PpoSection,
-    actor_opt: nn::Optimizer,
-    critic_opt: nn::Optimizer,
+    actor_opt: AdamW,
+    critic_opt: AdamW,
     pub curriculum: Curriculum,
     candidates: Vec<Pair>,
     rng: ChaCha8Rng,
     current: Vec<Pair>,
     upcoming: Vec<Pair>,
     episode_return: Vec<f32>,
+    seed: u64,
     pub iteration: usize,
     pub env_steps: u64,
 }
@@ -68,22 +74,58 @@ impl PpoTrainer {
         candidates: Vec<Pair>,
         seed: u64,
     ) -> Result<Self> {
-        let actor_opt =
-            nn::AdamW::default().wd(0.0).eps(1e-5).build(&policy.checkpoint.vs, config.actor_lr)?;
-        let critic_opt = nn::AdamW::default().wd(0.0).eps(1e-5).build(&policy.critic_vs, config.critic_lr)?;
+        let actor_opt = AdamW::new(&policy.checkpoint.vs, config.actor_lr, 0.0).eps(1e-5);
+        let critic_opt = AdamW::new(&policy.critic_vs, config.critic_lr, 0.0).eps(1e-5);
         Ok(Self {
             config,
             actor_opt,
             critic_opt,
             curriculum,
             candidates,
-            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5050_5050),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            seed,
             current: Vec::new(),
             upcoming: Vec::new(),
             episode_return: Vec::new(),
             iteration: 0,
             env_steps: 0,
         })
+    }
+
+    /// What a checkpoint saves of this trainer (with the policy's weights).
+    pub fn checkpoint_parts<'a>(&self, policy: &'a Policy) -> crate::checkpoint::Parts<'a> {
+        crate::checkpoint::Parts {
+            actor: &policy.checkpoint.vs,
+            critic: &policy.critic_vs,
+            actor_optimizer: self.actor_opt.state_tensors(),
+            critic_optimizer: self.critic_opt.state_tensors(),
+            state: crate::checkpoint::TrainerState {
+                format: crate::checkpoint::STATE_FORMAT.to_string(),
+                iteration: self.iteration,
+                env_steps: self.env_steps,
+                seed: self.seed,
+                actor_optimizer_steps: self.actor_opt.steps,
+                critic_optimizer_steps: self.critic_opt.steps,
+                curriculum: self.curriculum.clone(),
+            },
+        }
+    }
+
+    /// Continues from a checkpoint (whose weights `checkpoint::load` already copied in).
+    pub fn restore(&mut self, loaded: crate::checkpoint::Loaded) -> Result<()> {
+        let state = loaded.state;
+        anyhow::ensure!(
+            state.seed == self.seed,
+            "the checkpoint was written by a run with seed {}, this run has seed {}",
+            state.seed,
+            self.seed
+        );
+        self.actor_opt.load_state(loaded.actor_optimizer, state.actor_optimizer_steps)?;
+        self.critic_opt.load_state(loaded.critic_optimizer, state.critic_optimizer_steps)?;
+        self.curriculum = state.curriculum;
+        self.iteration = state.iteration;
+        self.env_steps = state.env_steps;
+        Ok(())
     }
 
     fn draw(&mut self) -> Pair {
@@ -94,8 +136,8 @@ impl PpoTrainer {
         ResetSpec { task: pair.0.clone(), init_state: Some(pair.1), seed: 0 }
     }
 
-    /// Starts every env on a curriculum draw (the first iteration, or after evaluation).
-    pub fn start(&mut self, env: &mut VecEnv) -> Result<()> {
+    /// Starts every env on a curriculum draw.
+    fn start(&mut self, env: &mut VecEnv) -> Result<()> {
         let n = env.num_envs();
         self.current = (0..n).map(|_| self.draw()).collect();
         self.upcoming = (0..n).map(|_| self.draw()).collect();
@@ -111,6 +153,11 @@ impl PpoTrainer {
         log: &mut EventWriter,
     ) -> Result<IterationSummary> {
         let started = Instant::now();
+        let iteration_seed =
+            self.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(self.iteration as u64);
+        self.rng = ChaCha8Rng::seed_from_u64(iteration_seed);
+        tch::manual_seed(iteration_seed as i64);
+        self.start(env)?;
         let (buffer, episodes, last_values) = self.rollout(policy, env, log)?;
         let rollout_secs = started.elapsed().as_secs_f64();
         let cfg = self.config.clone();
@@ -339,9 +386,8 @@ impl PpoTrainer {
                 stats.add(&losses);
                 epoch_kl.push(losses.approx_kl);
                 if (m + 1) % cfg.grad_accum == 0 || (m + 1) * cfg.minibatch_size >= samples {
-                    stats.grad_norm = grad_norm(&policy.checkpoint.vs);
                     if !warmup {
-                        self.actor_opt.clip_grad_norm(cfg.max_grad_norm);
+                        stats.grad_norm = self.actor_opt.clip_grad_norm(cfg.max_grad_norm);
                         self.actor_opt.step();
                     }
                     self.critic_opt.clip_grad_norm(cfg.max_grad_norm);
@@ -398,23 +444,6 @@ impl UpdateStats {
         self.samples = samples;
         self.seconds = seconds.max(1e-9);
     }
-}
-
-/// L2 norm of all gradients of a VarStore's trainable variables.
-fn grad_norm(vs: &nn::VarStore) -> f64 {
-    let total: f64 = vs
-        .trainable_variables()
-        .iter()
-        .map(|v| {
-            let g = v.grad();
-            if g.defined() {
-                g.square().sum(Kind::Double).double_value(&[])
-            } else {
-                0.0
-            }
-        })
-        .sum();
-    total.sqrt()
 }
 
 fn per_task_success(episodes: &[(String, bool, f32, u32)]) -> BTreeMap<String, f64> {

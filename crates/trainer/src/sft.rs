@@ -6,10 +6,11 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::index::sample;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use tch::{nn, nn::OptimizerConfig, Kind, Tensor};
+use tch::{Kind, Tensor};
 
 use crate::config::SftConfig;
 use crate::demos::DemoSet;
+use crate::optim::AdamW;
 use crate::policy::Policy;
 use crate::tensorboard::EventWriter;
 
@@ -23,7 +24,7 @@ pub fn train(
 ) -> Result<f64> {
     policy.action_stats = demos.action_stats();
     let tokens = demos.action_tokens(&policy.action_stats, &policy.action_tokenizer)?;
-    let mut opt = nn::AdamW::default().wd(config.weight_decay).build(&policy.checkpoint.vs, config.lr)?;
+    let mut opt = AdamW::new(&policy.checkpoint.vs, config.lr, config.weight_decay);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let bar = progress(config.steps as u64, "SFT");
     let mut recent = std::collections::VecDeque::new();

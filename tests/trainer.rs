@@ -1,0 +1,121 @@
+//! The main job through the real program on a tiny budget: a run killed with SIGKILL in the
+//! middle of RL and resumed gives exactly the uninterrupted run's numbers; bad input gives one
+//! clear error each.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const EXE: &str = env!("CARGO_BIN_EXE_vla-rl");
+
+/// A run of a few seconds per stage: one task, 2 envs, 3 PPO iterations, a checkpoint each.
+fn tiny_args(runs: &Path, run_name: &str) -> Vec<String> {
+    let sets = [
+        "tasks=\"tabletop_goal/lift_blue_can\"".to_string(),
+        format!("runs_dir={:?}", runs.to_str().unwrap()),
+        format!("run_name={run_name:?}"),
+        "env.num_envs=2".into(),
+        "env.workers=1".into(),
+        "env.image_size=64".into(),
+        "demos.episodes_per_task=2".into(),
+        "sft.steps=4".into(),
+        "sft.batch_size=4".into(),
+        "ppo.iterations=3".into(),
+        "ppo.rollout_steps=12".into(),
+        "ppo.minibatch_size=8".into(),
+        "ppo.critic_warmup_iterations=1".into(),
+        "ppo.checkpoint_every=1".into(),
+        "ppo.keep_checkpoints=2".into(),
+        "eval.episodes_per_task=2".into(),
+    ];
+    sets.iter().flat_map(|s| ["--set".to_string(), s.clone()]).collect()
+}
+
+fn vla_rl(args: &[String]) -> Output {
+    Command::new(EXE).args(args).env("MUJOCO_GL", "egl").output().expect("running vla-rl")
+}
+
+fn text(out: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
+}
+
+fn read(path: PathBuf) -> String {
+    std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()))
+}
+
+#[test]
+fn a_run_killed_mid_rl_resumes_to_the_same_numbers() {
+    let runs = tempfile::tempdir().unwrap();
+
+    let whole = vla_rl(&tiny_args(runs.path(), "whole"));
+    assert!(whole.status.success(), "uninterrupted run failed:\n{}", text(&whole));
+    let whole_dir = runs.path().join("whole");
+    let whole_metrics = read(whole_dir.join("metrics.jsonl"));
+    assert_eq!(whole_metrics.lines().count(), 3, "{whole_metrics}");
+    // keep_checkpoints = 2: the oldest of the three is gone.
+    let kept: Vec<String> = std::fs::read_dir(whole_dir.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    let mut kept = kept;
+    kept.sort();
+    assert_eq!(kept, ["iter-000002", "iter-000003"]);
+
+    // The same run, killed as soon as its first checkpoint exists (inside iteration 2).
+    let killed_dir = runs.path().join("killed");
+    let mut child = Command::new(EXE)
+        .args(tiny_args(runs.path(), "killed"))
+        .env("MUJOCO_GL", "egl")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let first = killed_dir.join("checkpoints/iter-000001/state.json");
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !first.is_file() {
+        assert!(child.try_wait().unwrap().is_none(), "the run ended before its first checkpoint");
+        assert!(Instant::now() < deadline, "no checkpoint after 300 s");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
+    child.wait().unwrap();
+    assert!(!killed_dir.join("eval_after.json").exists(), "killed too late to test anything");
+
+    // Without --resume the folder is not overwritten.
+    let refused = vla_rl(&tiny_args(runs.path(), "killed"));
+    assert!(!refused.status.success());
+    assert!(text(&refused).contains("--resume"), "{}", text(&refused));
+
+    let mut args = tiny_args(runs.path(), "killed");
+    args.push("--resume".into());
+    let resumed = vla_rl(&args);
+    assert!(resumed.status.success(), "resumed run failed:\n{}", text(&resumed));
+    assert!(text(&resumed).contains("resuming from"), "{}", text(&resumed));
+    assert_eq!(read(killed_dir.join("metrics.jsonl")), whole_metrics);
+    assert_eq!(read(killed_dir.join("eval_after.json")), read(whole_dir.join("eval_after.json")));
+}
+
+#[test]
+fn bad_input_gives_one_clear_error_each() {
+    let runs = tempfile::tempdir().unwrap();
+    let mut unknown_task = tiny_args(runs.path(), "bad");
+    unknown_task.extend(["--tasks".into(), "tabletop_goal/fly_to_the_moon".into()]);
+    let out = vla_rl(&unknown_task);
+    assert!(!out.status.success());
+    assert!(text(&out).contains("fly_to_the_moon") && text(&out).contains("tabletop_goal"), "{}", text(&out));
+
+    let mut wrong_field = tiny_args(runs.path(), "bad");
+    wrong_field.extend(["--set".into(), "ppo.clip_lo=0.1".into()]);
+    let out = vla_rl(&wrong_field);
+    assert!(!out.status.success());
+    assert!(text(&out).contains("clip_lo"), "{}", text(&out));
+
+    let not_a_checkpoint = tempfile::tempdir().unwrap();
+    std::fs::write(not_a_checkpoint.path().join("notes.txt"), "hello").unwrap();
+    let mut bad_init = tiny_args(runs.path(), "bad");
+    bad_init.extend(["--set".into(), format!("model.init={:?}", not_a_checkpoint.path().to_str().unwrap())]);
+    let out = vla_rl(&bad_init);
+    assert!(!out.status.success());
+    let msg = text(&out);
+    assert!(msg.contains(not_a_checkpoint.path().to_str().unwrap()), "{msg}");
+}
