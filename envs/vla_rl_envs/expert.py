@@ -187,6 +187,10 @@ class ScriptedExpert:
         a[:3] = np.clip((target - ee) / POS_SCALE, -1, 1)
         a[5] = np.clip(_wrap(yaw_t - yaw) / ROT_SCALE, -1, 1)
         a[3:5] = np.clip(-env._rpy[:2] / ROT_SCALE, -1, 1)
+        a[6] = grip
+        # The noise-free intent, kept as the demonstration label (DART: act noisily to visit
+        # off-path states, label each with what the expert would do there).
+        self.clean_action = a.astype(np.float32)
         if self.noise_std > 0:
             a[:6] += self.rng.normal(0, self.noise_std, 6)
         a[:6] = np.clip(a[:6], -1, 1)

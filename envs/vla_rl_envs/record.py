@@ -28,13 +28,14 @@ def _expand(tasks):
 def record_episode(env: TabletopEnv, expert, init_state=None, seed=None):
     obs = env.reset(init_state=init_state, seed=seed)
     expert.reset(env)
-    images, actions, proprio, rewards = [], [], [], []
+    images, actions, executed, proprio, rewards = [], [], [], [], []
     info = {"success": False}
     while True:
         a = expert.act(env)
         images.append(obs["image"])
         proprio.append(obs["proprio"])
-        actions.append(a)
+        actions.append(expert.clean_action)
+        executed.append(a)
         obs, r, term, trunc, info = env.step(a)
         rewards.append(r)
         if term or trunc:
@@ -42,6 +43,7 @@ def record_episode(env: TabletopEnv, expert, init_state=None, seed=None):
     return {
         "images": np.ascontiguousarray(np.stack(images).astype(np.uint8)),
         "actions": np.stack(actions).astype(np.float32),
+        "executed_actions": np.stack(executed).astype(np.float32),
         "proprio": np.stack(proprio).astype(np.float32),
         "gripper_events": np.asarray(env.gripper_events, dtype=np.int64),
         "rewards": np.asarray(rewards, dtype=np.float32),

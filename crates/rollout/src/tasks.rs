@@ -85,7 +85,8 @@ fn libero_unavailable() -> Result<String> {
 }
 
 /// Records scripted-expert demonstrations of `tasks` into `out` (format `vla_rl_envs.demos.v1`,
-/// envs/README.md), with a progress bar; episode e of a task starts from fixed init state e % 50.
+/// envs/README.md), with a progress bar. `init_states`: "fixed" (episode e from fixed init state
+/// e % 50) or "random" (from the random init state of seed `seed * 1000000 + e`).
 pub fn record_demos(
     tasks: &[String],
     episodes_per_task: usize,
@@ -93,6 +94,7 @@ pub fn record_demos(
     image_size: u32,
     seed: u64,
     noise_std: f64,
+    init_states: &str,
 ) -> Result<()> {
     python::init()?;
     Python::attach(|py| -> Result<()> {
@@ -101,6 +103,7 @@ pub fn record_demos(
         kwargs.set_item("image_size", image_size)?;
         kwargs.set_item("seed", seed)?;
         kwargs.set_item("noise_std", noise_std)?;
+        kwargs.set_item("init_states", init_states)?;
         kwargs.set_item("progress", true)?;
         record
             .call_method(

@@ -45,9 +45,12 @@ pub struct RecordArgs {
     pub image_size: u32,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Std of Gaussian noise added to the expert's actions.
+    /// Std of Gaussian noise added to the executed actions (labels stay the expert's clean ones).
     #[arg(long, default_value_t = 0.0)]
     pub noise_std: f64,
+    /// Init states: `fixed` (episode e from fixed state e % 50) or `random` (seed * 1e6 + e).
+    #[arg(long, default_value = "fixed", value_parser = ["fixed", "random"])]
+    pub init_states: String,
 }
 
 pub fn run(command: EnvsCommand) -> Result<()> {
@@ -138,7 +141,15 @@ fn bench(args: BenchArgs) -> Result<()> {
 
 fn record(args: RecordArgs) -> Result<()> {
     let names = tasks::resolve(&args.tasks)?;
-    tasks::record_demos(&names, args.episodes, &args.out, args.image_size, args.seed, args.noise_std)?;
+    tasks::record_demos(
+        &names,
+        args.episodes,
+        &args.out,
+        args.image_size,
+        args.seed,
+        args.noise_std,
+        &args.init_states,
+    )?;
     println!("demonstrations written to {} (index.json lists them)", args.out.display());
     Ok(())
 }
