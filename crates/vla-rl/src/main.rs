@@ -1,6 +1,7 @@
 //! `vla-rl`: online RL of vision-language-action policies.
 
 mod envs_cmd;
+mod model_cmd;
 
 use std::path::PathBuf;
 
@@ -34,6 +35,9 @@ struct TrainArgs {
     /// Override a config field, e.g. --set ppo.iterations=5 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE", global = true)]
     overrides: Vec<String>,
+    /// Continue the run folder's RL stage from its newest checkpoint (if it has one).
+    #[arg(long, global = true)]
+    resume: bool,
 }
 
 #[derive(Subcommand)]
@@ -45,6 +49,13 @@ enum Command {
     /// Environments: list, benchmark, record demonstrations.
     #[command(subcommand)]
     Envs(envs_cmd::EnvsCommand),
+    /// Write a randomly initialised OpenVLA checkpoint (any built-in config or a config.json).
+    InitModel(model_cmd::InitModelArgs),
+    /// Predict one action from an image and an instruction (greedy, as upstream predict_action).
+    Predict(model_cmd::PredictArgs),
+    /// Benchmarks.
+    #[command(subcommand)]
+    Bench(model_cmd::BenchCommand),
 }
 
 fn load_config(args: &TrainArgs) -> Result<TrainConfig> {
@@ -61,10 +72,13 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Some(Command::Envs(command)) => envs_cmd::run(command),
+        Some(Command::InitModel(args)) => model_cmd::init_model(args),
+        Some(Command::Predict(args)) => model_cmd::predict(args),
+        Some(Command::Bench(command)) => model_cmd::bench(command),
         Some(Command::Config) => {
             print!("{}", toml::to_string_pretty(&load_config(&cli.train)?)?);
             Ok(())
         }
-        Some(Command::Train) | None => trainer::pipeline::run(&load_config(&cli.train)?),
+        Some(Command::Train) | None => trainer::pipeline::run(&load_config(&cli.train)?, cli.train.resume),
     }
 }
