@@ -11,12 +11,15 @@ ALL = V.suites()["tabletop_40"]
 
 def test_suites_and_task_info():
     s = V.suites()
-    assert set(s) == {"tabletop_spatial", "tabletop_object", "tabletop_goal", "tabletop_long", "tabletop_40"}
+    tabletop = {"tabletop_spatial", "tabletop_object", "tabletop_goal", "tabletop_long", "tabletop_40"}
+    # LIBERO's suites join the registry once `make libero` has set it up.
+    libero = {"libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90", "libero_40"}
+    assert set(s) == (tabletop | libero if V.libero.available()[0] else tabletop)
     for name in ("tabletop_spatial", "tabletop_object", "tabletop_goal", "tabletop_long"):
         assert len(s[name]) == 10
         assert all(t.startswith(name + "/") for t in s[name])
     assert len(ALL) == 40 and len(set(ALL)) == 40
-    assert sorted(ALL) == sorted(sum((s[k] for k in s if k != "tabletop_40"), []))
+    assert sorted(ALL) == sorted(sum((s[k] for k in tabletop if k != "tabletop_40"), []))
     instr = set()
     for t in ALL:
         info = V.task_info(t)

@@ -47,7 +47,25 @@ def test_record_format_roundtrip(tmp_path):
         # velocity is derivable from proprio
         assert np.abs(np.diff(t["proprio"][:, :3], axis=0)).max() > 0.005
         with safe_open(path, "np") as f:
-            assert set(f.keys()) == {"images", "actions", "proprio", "gripper_events", "rewards"}
+            assert set(f.keys()) == {"images", "actions", "executed_actions", "proprio", "gripper_events",
+                                     "rewards"}
+        assert t["executed_actions"].shape == (T, 7)
+
+
+def test_noisy_demos_keep_the_experts_clean_labels(tmp_path):
+    # DART-style: the episode follows the noisy actions, the labels are the expert's own.
+    out = str(tmp_path / "noisy")
+    idx = record(["tabletop_goal/lift_blue_can"], 1, out, image_size=32, seed=3, noise_std=0.2, progress=False)
+    t, _ = load_episode(os.path.join(out, idx[0]["path"]))
+    noise = t["executed_actions"][:, :6] - t["actions"][:, :6]
+    assert np.abs(noise).max() > 0.1, "no execution noise recorded"
+    assert np.array_equal(t["executed_actions"][:, 6], t["actions"][:, 6])  # the gripper is never noised
+    # Replaying the executed actions from the same init state reproduces the recorded frames.
+    env = V.make("tabletop_goal/lift_blue_can", image_size=32)
+    env.reset(init_state=0)
+    for k, a in enumerate(t["executed_actions"][:-1]):
+        obs, *_ = env.step(a)
+        assert obs["image"].tobytes() == t["images"][k + 1].tobytes(), f"step {k}"
 
 
 def test_record_cli(tmp_path):
