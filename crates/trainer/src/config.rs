@@ -112,6 +112,10 @@ pub struct PpoSection {
     pub target_kl: f64,
     /// Divide advantages by their std (after removing the mean) over each rollout.
     pub normalize_advantages: bool,
+    /// 0: RL episodes start from the fixed init states 0..demos.train_init_states. N > 0: from
+    /// N random layouts instead, those of seeds `seed * 1e6 + k` (k < N), the same seeds the
+    /// random-layout demos use, so RL sees the demos' layouts and more, never the evaluation's.
+    pub random_init_states: u32,
     /// Write a checkpoint every this many iterations (and after the last one).
     pub checkpoint_every: usize,
     /// Checkpoints kept in runs/<run>/checkpoints (the oldest are removed).

@@ -111,7 +111,13 @@ pub fn run(config: &TrainConfig, resume: bool) -> Result<()> {
 
     let candidates: Vec<Pair> = task_names
         .iter()
-        .flat_map(|t| (0..config.demos.train_init_states).map(move |k| (t.clone(), k)))
+        .flat_map(|t| {
+            let n = match config.ppo.random_init_states {
+                0 => config.demos.train_init_states,
+                n => n,
+            };
+            (0..n).map(move |k| (t.clone(), k))
+        })
         .collect();
     let mut trainer = PpoTrainer::new(
         &policy,

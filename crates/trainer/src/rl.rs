@@ -132,8 +132,14 @@ impl PpoTrainer {
         self.curriculum.sample(&self.candidates, &mut self.rng).clone()
     }
 
+    /// A pair's index is a fixed init state, or with `random_init_states` a random layout's seed.
     fn spec(&mut self, pair: &Pair) -> ResetSpec {
-        ResetSpec { task: pair.0.clone(), init_state: Some(pair.1), seed: 0 }
+        if self.config.random_init_states > 0 {
+            let seed = self.seed * 1_000_000 + u64::from(pair.1);
+            ResetSpec { task: pair.0.clone(), init_state: None, seed }
+        } else {
+            ResetSpec { task: pair.0.clone(), init_state: Some(pair.1), seed: 0 }
+        }
     }
 
     /// Starts every env on a curriculum draw.
