@@ -1,6 +1,6 @@
 """The real-LIBERO adapter against libero's own OffScreenRenderEnv (same bddl, init state, actions).
 
-Skipped (reason: "run `make libero`") only when LIBERO is not set up. ~2-3 minutes on 2 cores.
+Skipped (reason: "run `make libero`") only when LIBERO is not set up. ~95 s on 2 cores.
     MUJOCO_GL=egl .venv/bin/python -m pytest envs/tests/test_libero.py -q
 """
 
