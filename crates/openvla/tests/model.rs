@@ -477,3 +477,40 @@ fn lora_training_setup_and_value_head() {
     let bad = openvla::LoraConfig { target_modules: vec!["qkv".into()], ..Default::default() };
     assert!(ck.model.add_lora(&VarStore::new(Device::Cpu), &bad).is_err());
 }
+
+/// The RL pattern: sample on merged weights, unmerge, update the adapters, re-merge. After each
+/// update the merged sampler must equal the adapter path on the same (changed) adapters.
+#[test]
+fn merged_sampler_follows_adapter_updates() {
+    use tch::nn::OptimizerConfig;
+    let _g = serial();
+    let (_d, mut ck) = tiny_ckpt();
+    let tok = ck.tokenizer.as_ref().unwrap();
+    let batch = tok.encode_batch(&INSTR[..2], Device::Cpu).unwrap();
+    let pv = preprocess_images(&images(2, 64, 4), 64, true).unwrap();
+    let greedy = SampleOptions { temperature: 0.0, ..Default::default() };
+    ck.vs.freeze();
+    let lvs = VarStore::new(Device::Cpu);
+    ck.model.add_lora(&lvs, &openvla::LoraConfig { r: 4, ..Default::default() }).unwrap();
+    let mut opt = tch::nn::Sgd::default().build(&lvs, 0.5).unwrap();
+    let fixed = ck.model.sample(&pv, &batch, &greedy).unwrap().tokens;
+    let mut previous: Option<Tensor> = None;
+    for _ in 0..2 {
+        // An update of the adapters (adapter path active, unmerged).
+        let scored = ck.model.score(&pv, &batch, &fixed, &greedy).unwrap();
+        opt.zero_grad();
+        (-scored.log_probs.sum(Kind::Float)).backward();
+        opt.step();
+        let adapter = tch::no_grad(|| ck.model.score(&pv, &batch, &fixed, &greedy).unwrap().log_probs);
+        ck.model.merge_lora();
+        let merged = ck.model.score(&pv, &batch, &fixed, &greedy).unwrap().log_probs;
+        let sampled = ck.model.sample(&pv, &batch, &greedy).unwrap();
+        ck.model.unmerge_lora();
+        assert!(max_abs_diff(&merged, &adapter) < 1e-4, "merged != adapter path after an update");
+        if let Some(p) = &previous {
+            assert!(max_abs_diff(&merged, p) > 1e-4, "the update did not reach the merged weights");
+        }
+        assert_eq!(sampled.tokens.size(), vec![2, 7]);
+        previous = Some(merged);
+    }
+}
