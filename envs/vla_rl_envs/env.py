@@ -55,6 +55,17 @@ def _close_all():  # free the EGL contexts before mujoco's own atexit hook termi
         e.close()
 
 
+def check_action(action) -> np.ndarray:
+    """A 7-D action as float64, or ValueError naming the shape or the non-finite values."""
+    a = np.asarray(action, dtype=np.float64).reshape(-1)
+    if a.shape != (7,):
+        raise ValueError(f"action must have 7 values [dx,dy,dz,droll,dpitch,dyaw,gripper], got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        bad = [f"action[{i}]={v}" for i, v in enumerate(a) if not np.isfinite(v)]
+        raise ValueError(f"non-finite action value(s): {', '.join(bad)} (action={a.tolist()})")
+    return a
+
+
 class TabletopEnv:
     """See envs/README.md for observation, action and success conventions."""
 
@@ -148,13 +159,7 @@ class TabletopEnv:
         return self._obs()
 
     def step(self, action):
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != (7,):
-            raise ValueError(f"action must have 7 values [dx,dy,dz,droll,dpitch,dyaw,gripper], got shape {a.shape}")
-        if not np.all(np.isfinite(a)):
-            bad = [f"action[{i}]={v}" for i, v in enumerate(a) if not np.isfinite(v)]
-            raise ValueError(f"non-finite action value(s): {', '.join(bad)} (action={a.tolist()})")
-        a = np.clip(a, -1.0, 1.0)
+        a = np.clip(check_action(action), -1.0, 1.0)
         m, d = self.model, self.data
         start = self._mocap_pos.copy()
         target = np.clip(start + a[:3] * POS_SCALE, WORKSPACE_LO, WORKSPACE_HI)

@@ -16,6 +16,15 @@ def gym_id(name: str) -> str:
     return f"vla_rl_envs/{t.suite}-{t.short}-v0"
 
 
+def observation_space(image_size: int, wrist_camera: bool) -> spaces.Dict:
+    """The observation space every env of the package shares (built-in and LIBERO)."""
+    img = spaces.Box(0, 255, (image_size, image_size, 3), dtype=np.uint8)
+    d = {"image": img, "proprio": spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), dtype=np.float32)}
+    if wrist_camera:
+        d["wrist_image"] = spaces.Box(0, 255, (image_size, image_size, 3), dtype=np.uint8)
+    return spaces.Dict(d)
+
+
 class TabletopGymEnv(gym.Env):
     """reset(seed=s, options={"init_state": k}) -> fixed init state k (0..49); without options
     the init state is random from `seed`. Info carries "success", "step", "instruction"."""
@@ -25,11 +34,7 @@ class TabletopGymEnv(gym.Env):
     def __init__(self, task: str, image_size: int = 128, wrist_camera: bool = False, render_mode=None):
         self.env = TabletopEnv(get_task(task), image_size=image_size, wrist_camera=wrist_camera)
         self.render_mode = render_mode
-        img = spaces.Box(0, 255, (image_size, image_size, 3), dtype=np.uint8)
-        d = {"image": img, "proprio": spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), dtype=np.float32)}
-        if wrist_camera:
-            d["wrist_image"] = spaces.Box(0, 255, (image_size, image_size, 3), dtype=np.uint8)
-        self.observation_space = spaces.Dict(d)
+        self.observation_space = observation_space(image_size, wrist_camera)
         self.action_space = spaces.Box(-1.0, 1.0, (7,), dtype=np.float32)
         self.instruction = self.env.instruction
         self._rand = 0

@@ -306,12 +306,8 @@ class LiberoEnv:
         return self._obs(raw)
 
     def step(self, action):
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != (7,):
-            raise ValueError(f"action must have 7 values [dx,dy,dz,droll,dpitch,dyaw,gripper], got shape {a.shape}")
-        if not np.all(np.isfinite(a)):
-            bad = [f"action[{i}]={v}" for i, v in enumerate(a) if not np.isfinite(v)]
-            raise ValueError(f"non-finite action value(s): {', '.join(bad)} (action={a.tolist()})")
+        from .env import check_action
+        a = check_action(action)
         if self._raw is None:
             raise RuntimeError("call reset() before step()")
         raw, _r, done, _i = self._env.step(a)
@@ -385,11 +381,8 @@ class LiberoGymEnv(gym.Env):
                         "hard_reset": bool(hard_reset)}
         self.task, self.env = task, None
         self.render_mode = render_mode
-        img = spaces.Box(0, 255, (image_size, image_size, 3), dtype=np.uint8)
-        d = {"image": img, "proprio": spaces.Box(-np.inf, np.inf, (PROPRIO_DIM,), dtype=np.float32)}
-        if wrist_camera:
-            d["wrist_image"] = spaces.Box(0, 255, (image_size, image_size, 3), dtype=np.uint8)
-        self.observation_space = spaces.Dict(d)
+        from .gym_env import observation_space
+        self.observation_space = observation_space(image_size, wrist_camera)
         self.action_space = spaces.Box(-1.0, 1.0, (7,), dtype=np.float32)
         self.instruction = info["instruction"]
         self.max_steps = info["max_steps"]

@@ -79,11 +79,6 @@ impl AdamW {
         })
     }
 
-    /// True when every gradient is finite (a non-finite one must not reach the weights).
-    pub fn grads_finite(&self) -> bool {
-        tch::no_grad(|| self.with_grads().all(|(_, _, g)| g.isfinite().all().int64_value(&[]) != 0))
-    }
-
     pub fn step(&mut self) {
         self.steps += 1;
         let t = self.steps as f64;

@@ -93,15 +93,8 @@ pub fn run(config: &TrainConfig, resume: bool) -> Result<()> {
         "[3/4] evaluating the SFT policy: {} episodes per task from random init states (seeds {}..)",
         config.eval.episodes_per_task, config.eval.seed
     );
-    let before = evaluate(
-        &mut policy,
-        &mut env,
-        &task_names,
-        config.eval.episodes_per_task,
-        config.eval.seed,
-        config.eval.temperature,
-    )?;
-    write_eval(&run_dir.join("eval_before.json"), &before, &mut log, "eval_before", 0)?;
+    let before =
+        evaluate_and_log(config, &mut policy, &mut env, &task_names, &run_dir, &mut log, "eval_before", 0)?;
     println!(
         "      success {:.1}% [{:.1}, {:.1}]",
         100.0 * before.overall.rate,
@@ -181,15 +174,9 @@ pub fn run(config: &TrainConfig, resume: bool) -> Result<()> {
             );
         }
     }
-    let after = evaluate(
-        &mut policy,
-        &mut env,
-        &task_names,
-        config.eval.episodes_per_task,
-        config.eval.seed,
-        config.eval.temperature,
-    )?;
-    write_eval(&run_dir.join("eval_after.json"), &after, &mut log, "eval_after", trainer.env_steps as i64)?;
+    let step = trainer.env_steps as i64;
+    let after =
+        evaluate_and_log(config, &mut policy, &mut env, &task_names, &run_dir, &mut log, "eval_after", step)?;
     let results = table(&before, &after);
     std::fs::write(run_dir.join("results.md"), &results)?;
     println!("\nSuccess on held-out init states (Wilson 95% intervals), SFT -> after RL:\n\n{results}");
@@ -214,6 +201,25 @@ fn save_policy(policy: &Policy, dir: &Path) -> Result<()> {
     openvla::save(dir, &ckpt.vs, &config, tokenizer.as_deref(), Default::default())?;
     std::fs::write(dir.join("dataset_statistics.json"), serde_json::to_string_pretty(&stats)?)?;
     Ok(())
+}
+
+/// The held-out evaluation (the same episodes before and after RL), written to `<tag>.json`
+/// and TensorBoard.
+#[allow(clippy::too_many_arguments)]
+fn evaluate_and_log(
+    config: &TrainConfig,
+    policy: &mut Policy,
+    env: &mut VecEnv,
+    tasks: &[String],
+    run_dir: &Path,
+    log: &mut EventWriter,
+    tag: &str,
+    step: i64,
+) -> Result<EvalReport> {
+    let e = &config.eval;
+    let report = evaluate(policy, env, tasks, e.episodes_per_task, e.seed, e.temperature)?;
+    write_eval(&run_dir.join(format!("{tag}.json")), &report, log, tag, step)?;
+    Ok(report)
 }
 
 fn write_eval(path: &Path, report: &EvalReport, log: &mut EventWriter, tag: &str, step: i64) -> Result<()> {

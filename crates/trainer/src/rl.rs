@@ -167,7 +167,6 @@ impl PpoTrainer {
         let (buffer, episodes, last_values) = self.rollout(policy, env, log)?;
         let rollout_secs = started.elapsed().as_secs_f64();
         let cfg = self.config.clone();
-        let n = env.num_envs();
         let mut adv = gae(
             &buffer.rewards,
             &buffer.values,
@@ -227,7 +226,6 @@ impl PpoTrainer {
             log.add_scalar(&format!("rollout/success_rate/{task}"), p as f32, step)?;
         }
         log.flush()?;
-        let _ = n;
         Ok(IterationSummary {
             episodes: episodes.len(),
             success_rate,
