@@ -32,11 +32,15 @@ def main():
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--seed", type=int, default=0)
+    # AsyncVectorEnv builds one env in the parent to read the spaces; forked children then
+    # inherit its EGL/MuJoCo rendering state and hang (the vector-env hangs users report), so
+    # the baseline uses "spawn", as one must with EGL.
+    p.add_argument("--context", default="spawn", choices=["spawn", "forkserver", "fork"])
     a = p.parse_args()
     names = vla_rl_envs.suites()[a.tasks] if a.tasks in vla_rl_envs.suites() else a.tasks.split(",")
     tasks = [names[i % len(names)] for i in range(a.envs)]
     t = time.perf_counter()
-    env = gym.vector.AsyncVectorEnv([make_thunk(task, a.image_size) for task in tasks])
+    env = gym.vector.AsyncVectorEnv([make_thunk(task, a.image_size) for task in tasks], context=a.context)
     env.reset(seed=a.seed)
     print(f"{a.envs} envs in {a.envs} processes ready in {time.perf_counter() - t:.1f} s", flush=True)
     rng = np.random.default_rng(a.seed)

@@ -81,6 +81,9 @@ pub struct LoraAdapter {
     pub scaling: f64,
     pub dropout: f64,
     pub merged: bool,
+    /// The base weight as it was before `merge_lora`, restored exactly by `unmerge_lora`
+    /// ((W + d) - d is not W in floating point, and RL merges every iteration).
+    unmerged_weight: Option<Tensor>,
     train: Arc<AtomicBool>,
 }
 
@@ -155,6 +158,7 @@ impl OpenVla {
                 scaling: config.scaling(),
                 dropout: config.dropout,
                 merged: false,
+                unmerged_weight: None,
                 train: train.clone(),
             });
             modules.push(name);
@@ -168,11 +172,14 @@ impl OpenVla {
     }
 
     /// Folds every adapter into its base weight (W += B A s); forward then skips the adapter.
+    /// The unmerged weight is kept (one copy of the adapted weights) so that `unmerge_lora`
+    /// restores it bit for bit.
     pub fn merge_lora(&mut self) {
         tch::no_grad(|| {
             for (_, lin) in self.language_model.linears_mut() {
                 if let Some(l) = lin.lora.as_mut().filter(|l| !l.merged) {
                     let d = l.delta_weight().to_kind(lin.weight.kind());
+                    l.unmerged_weight = Some(lin.weight.copy());
                     let _ = lin.weight.g_add_(&d);
                     l.merged = true;
                 }
@@ -180,13 +187,20 @@ impl OpenVla {
         });
     }
 
-    /// Undoes `merge_lora` (W -= B A s).
+    /// Undoes `merge_lora`: the base weight exactly as before the merge.
     pub fn unmerge_lora(&mut self) {
         tch::no_grad(|| {
             for (_, lin) in self.language_model.linears_mut() {
                 if let Some(l) = lin.lora.as_mut().filter(|l| l.merged) {
-                    let d = l.delta_weight().to_kind(lin.weight.kind());
-                    let _ = lin.weight.g_sub_(&d);
+                    match l.unmerged_weight.take() {
+                        Some(w) => {
+                            lin.weight.copy_(&w);
+                        }
+                        None => {
+                            let d = l.delta_weight().to_kind(lin.weight.kind());
+                            let _ = lin.weight.g_sub_(&d);
+                        }
+                    }
                     l.merged = false;
                 }
             }

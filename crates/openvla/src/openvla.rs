@@ -100,6 +100,20 @@ impl OpenVla {
         input_ids: &Tensor,
         attention_mask: &Tensor,
     ) -> Result<MultimodalInputs> {
+        let pb = pixel_values.size().first().copied().unwrap_or(-1);
+        let b = input_ids.size().first().copied().unwrap_or(-1);
+        ensure!(pb == b, "pixel_values batch {pb} != prompt batch {b}");
+        self.multimodal_inputs_from_patches(&self.patch_embeddings(pixel_values)?, input_ids, attention_mask)
+    }
+
+    /// As `multimodal_inputs`, from projected patch embeddings [B, P, hidden] computed before
+    /// (`patch_embeddings`): with frozen vision, RL keeps them from the rollout for the update.
+    pub fn multimodal_inputs_from_patches(
+        &self,
+        patches: &Tensor,
+        input_ids: &Tensor,
+        attention_mask: &Tensor,
+    ) -> Result<MultimodalInputs> {
         let dev = self.device();
         let (b, t) = input_ids.size2().context("input_ids must be [B, T]")?;
         ensure!(
@@ -107,12 +121,15 @@ impl OpenVla {
             "attention_mask {:?} does not match input_ids [{b}, {t}]",
             attention_mask.size()
         );
-        let pb = pixel_values.size().first().copied().unwrap_or(-1);
-        ensure!(pb == b, "pixel_values batch {pb} != prompt batch {b}");
+        let hidden = self.config.text_config.hidden_size;
+        let (pb, p, ph) = patches.size3().context("patch embeddings must be [B, P, hidden]")?;
+        ensure!(
+            pb == b && ph == hidden,
+            "patch embeddings [{pb}, {p}, {ph}] do not match the prompt batch {b} and hidden size {hidden}"
+        );
         let ids = input_ids.to_device(dev);
         let mask = attention_mask.to_device(dev).to_kind(Kind::Bool);
-        let patches = self.patch_embeddings(pixel_values)?;
-        let p = patches.size()[1];
+        let patches = patches.to_device(dev).to_kind(self.kind());
         let emb = self.language_model.embed(&ids);
         let first: Vec<i64> =
             Vec::try_from(mask.to_kind(Kind::Int64).argmax(1, false).to_device(Device::Cpu))?;
@@ -172,8 +189,20 @@ impl OpenVla {
         prompts: &PromptBatch,
         opts: &SampleOptions,
     ) -> Result<ActionOutput> {
+        let patches = tch::no_grad(|| self.patch_embeddings(pixel_values))?;
+        self.sample_from_patches(&patches, prompts, opts)
+    }
+
+    /// `sample` from projected patch embeddings (`patch_embeddings`).
+    pub fn sample_from_patches(
+        &self,
+        patches: &Tensor,
+        prompts: &PromptBatch,
+        opts: &SampleOptions,
+    ) -> Result<ActionOutput> {
         tch::no_grad(|| {
-            let mm = self.multimodal_inputs(pixel_values, &prompts.input_ids, &prompts.attention_mask)?;
+            let mm =
+                self.multimodal_inputs_from_patches(patches, &prompts.input_ids, &prompts.attention_mask)?;
             let mut cache = KvCache::new(self.language_model.num_layers());
             let h = self.language_model.forward_embeds(&mm.embeds, &mm.positions, &mm.mask, Some(&mut cache));
             let last = last_real_index(&mm.mask);
@@ -216,6 +245,17 @@ impl OpenVla {
         tokens: &Tensor,
         opts: &SampleOptions,
     ) -> Result<ActionOutput> {
+        self.score_from_patches(&self.patch_embeddings(pixel_values)?, prompts, tokens, opts)
+    }
+
+    /// `score` from projected patch embeddings: no vision forward (or backward) at all.
+    pub fn score_from_patches(
+        &self,
+        patches: &Tensor,
+        prompts: &PromptBatch,
+        tokens: &Tensor,
+        opts: &SampleOptions,
+    ) -> Result<ActionOutput> {
         let dev = self.device();
         let (b, a) = tokens.size2().context("action tokens must be [B, action_dim]")?;
         ensure!(a == opts.action_dim, "action tokens have {a} columns, action_dim is {}", opts.action_dim);
@@ -234,7 +274,7 @@ impl OpenVla {
         } else {
             tokens.shallow_clone()
         };
-        let mm = self.multimodal_inputs(pixel_values, &prompts.input_ids, &prompts.attention_mask)?;
+        let mm = self.multimodal_inputs_from_patches(patches, &prompts.input_ids, &prompts.attention_mask)?;
         let l = mm.embeds.size()[1];
         let last = last_real_index(&mm.mask);
         let prev = tokens.narrow(1, 0, a - 1);

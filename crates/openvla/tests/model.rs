@@ -495,7 +495,12 @@ fn merged_sampler_follows_adapter_updates() {
     let mut opt = tch::nn::Sgd::default().build(&lvs, 0.5).unwrap();
     let fixed = ck.model.sample(&pv, &batch, &greedy).unwrap().tokens;
     let mut previous: Option<Tensor> = None;
+    let base = |ck: &openvla::Checkpoint| {
+        let vars = ck.vs.variables();
+        vars["language_model.model.layers.0.self_attn.q_proj.weight"].copy()
+    };
     for _ in 0..2 {
+        let before = base(&ck);
         // An update of the adapters (adapter path active, unmerged).
         let scored = ck.model.score(&pv, &batch, &fixed, &greedy).unwrap();
         opt.zero_grad();
@@ -506,6 +511,9 @@ fn merged_sampler_follows_adapter_updates() {
         let merged = ck.model.score(&pv, &batch, &fixed, &greedy).unwrap().log_probs;
         let sampled = ck.model.sample(&pv, &batch, &greedy).unwrap();
         ck.model.unmerge_lora();
+        // Bit for bit: RL merges and unmerges every iteration, and a resumed run (base weights
+        // fresh from disk) must repeat an uninterrupted one exactly.
+        assert!(base(&ck).equal(&before), "unmerge must restore the base weight exactly");
         assert!(max_abs_diff(&merged, &adapter) < 1e-4, "merged != adapter path after an update");
         if let Some(p) = &previous {
             assert!(max_abs_diff(&merged, p) > 1e-4, "the update did not reach the merged weights");

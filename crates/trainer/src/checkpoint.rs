@@ -192,7 +192,13 @@ fn copy_into(path: &Path, vs: &mut nn::VarStore) -> Result<()> {
     }
     problems.extend(saved.keys().filter(|n| !vars.contains_key(*n)).map(|n| format!("unexpected {n}")));
     if !problems.is_empty() {
-        bail!("{} does not match the model:\n  {}", path.display(), problems.join("\n  "));
+        let vision = |p: &String| p.contains("vision_backbone.") || p.contains("projector.");
+        let hint = if problems.iter().all(vision) {
+            "\n(only vision/projector weights differ: was it written with another ppo.train_vision?)"
+        } else {
+            ""
+        };
+        bail!("{} does not match the model:\n  {}{hint}", path.display(), problems.join("\n  "));
     }
     tch::no_grad(|| {
         for (name, mut var) in vars {

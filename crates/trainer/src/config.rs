@@ -116,6 +116,16 @@ pub struct PpoSection {
     /// N random layouts instead, those of seeds `seed * 1e6 + k` (k < N), the same seeds the
     /// random-layout demos use, so RL sees the demos' layouts and more, never the evaluation's.
     pub random_init_states: u32,
+    /// Train the vision towers and the projector too. Off (the default, as LoRA on the LLM
+    /// only): they stay as SFT left them, and the update starts from the patch embeddings the
+    /// rollout computed, with no vision forward or backward.
+    pub train_vision: bool,
+    /// LoRA rank of the actor in RL (0: the LLM's weights themselves are trained). With LoRA,
+    /// adapters on every LLM linear and the LM head train, the base stays as SFT left it, and
+    /// rollouts sample on the LoRA-merged weights.
+    pub lora_rank: i64,
+    /// LoRA scaling numerator: the update is B A * lora_alpha / lora_rank.
+    pub lora_alpha: f64,
     /// Write a checkpoint every this many iterations (and after the last one).
     pub checkpoint_every: usize,
     /// Checkpoints kept in runs/<run>/checkpoints (the oldest are removed).
@@ -138,16 +148,21 @@ pub struct EvalConfig {
 pub const DEFAULT_TOML: &str = include_str!("../../../configs/default.toml");
 
 impl TrainConfig {
-    /// `configs/default.toml`, or the given file, with `overrides` ("a.b=value") applied.
+    /// `configs/default.toml`, with the given file's fields over it (a config file need only
+    /// name what it changes), then `overrides` ("a.b=value").
     pub fn load(path: Option<&Path>, overrides: &[String]) -> Result<Self> {
-        let (text, origin) = match path {
-            Some(p) => (
-                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
-                p.display().to_string(),
-            ),
-            None => (DEFAULT_TOML.to_string(), "configs/default.toml (built in)".to_string()),
+        let mut value: toml::Value =
+            toml::from_str(DEFAULT_TOML).context("parsing the built-in configs/default.toml")?;
+        let origin = match path {
+            Some(p) => {
+                let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+                let file: toml::Value =
+                    toml::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
+                merge(&mut value, file);
+                p.display().to_string()
+            }
+            None => "configs/default.toml (built in)".to_string(),
         };
-        let mut value: toml::Value = toml::from_str(&text).with_context(|| format!("parsing {origin}"))?;
         for o in overrides {
             apply_override(&mut value, o)?;
         }
@@ -178,6 +193,11 @@ impl TrainConfig {
                 "ppo.gamma and ppo.lambda must be in [0, 1]",
             ),
             (self.sft.steps > 0 && self.sft.batch_size == 0, "sft.batch_size must be ≥ 1"),
+            (p.lora_rank < 0, "ppo.lora_rank must be ≥ 0 (0: no LoRA)"),
+            (
+                p.lora_rank > 0 && p.train_vision,
+                "ppo.train_vision = true needs ppo.lora_rank = 0 (LoRA adapts the LLM only)",
+            ),
         ];
         for (bad, message) in checks {
             if bad {
@@ -185,6 +205,23 @@ impl TrainConfig {
             }
         }
         Ok(())
+    }
+}
+
+/// Overlays `over` on `base`, table by table (unknown fields stay and are rejected later).
+fn merge(base: &mut toml::Value, over: toml::Value) {
+    match (base, over) {
+        (toml::Value::Table(b), toml::Value::Table(o)) => {
+            for (k, v) in o {
+                match b.get_mut(&k) {
+                    Some(slot) => merge(slot, v),
+                    None => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (slot, v) => *slot = v,
     }
 }
 
@@ -227,6 +264,22 @@ mod tests {
         let c =
             TrainConfig::load(None, &["ppo.iterations=3".into(), "tasks=tabletop_spatial".into()]).unwrap();
         assert_eq!((c.ppo.iterations, c.tasks.as_str()), (3, "tabletop_spatial"));
+    }
+
+    #[test]
+    fn a_config_file_only_names_what_it_changes() {
+        let dir = std::env::temp_dir().join(format!("vla-rl-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("partial.toml");
+        std::fs::write(&path, "run_name = \"x\"\n[ppo]\niterations = 7\n").unwrap();
+        let c = TrainConfig::load(Some(&path), &["ppo.epochs=3".into()]).unwrap();
+        let d = TrainConfig::load(None, &[]).unwrap();
+        assert_eq!((c.run_name.as_str(), c.ppo.iterations, c.ppo.epochs), ("x", 7, 3));
+        assert_eq!((c.ppo.actor_lr, &c.tasks), (d.ppo.actor_lr, &d.tasks));
+        std::fs::write(&path, "[ppo]\niteratons = 7\n").unwrap();
+        let err = format!("{:#}", TrainConfig::load(Some(&path), &[]).unwrap_err());
+        assert!(err.contains("iteratons") && err.contains("partial.toml"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

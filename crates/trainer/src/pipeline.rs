@@ -26,11 +26,7 @@ pub fn run(config: &TrainConfig, resume: bool) -> Result<()> {
     std::fs::write(run_dir.join("config.toml"), toml::to_string_pretty(config)?)?;
     let started = Instant::now();
     let task_names = tasks::resolve(&config.tasks)?;
-    let device = match config.model.device.as_str() {
-        "cpu" => Device::Cpu,
-        "cuda" => Device::cuda_if_available(),
-        other => anyhow::bail!("model.device = {other:?}: expected cpu or cuda"),
-    };
+    let device = device_of(config)?;
     tch::manual_seed(config.seed as i64);
     let mut log = EventWriter::create(&run_dir.join("tb"))?;
 
@@ -81,14 +77,7 @@ pub fn run(config: &TrainConfig, resume: bool) -> Result<()> {
     };
 
     // 3. Evaluation before RL, RL, evaluation after.
-    let mut env_config = VecEnvConfig::new(
-        (0..config.env.num_envs).map(|i| task_names[i % task_names.len()].clone()).collect(),
-        config.env.image_size,
-        config.env.workers,
-    );
-    env_config.step_timeout = Duration::from_secs_f64(config.env.step_timeout_s);
-    env_config.out_of_range = OutOfRange::Clip;
-    let mut env = VecEnv::new(env_config)?;
+    let mut env = make_env(config, &task_names)?;
     println!(
         "[3/4] evaluating the SFT policy: {} episodes per task from random init states (seeds {}..)",
         config.eval.episodes_per_task, config.eval.seed
@@ -112,6 +101,7 @@ pub fn run(config: &TrainConfig, resume: bool) -> Result<()> {
             (0..n).map(move |k| (t.clone(), k))
         })
         .collect();
+    policy.prepare_for_rl(&config.ppo, config.seed)?;
     let mut trainer = PpoTrainer::new(
         &policy,
         config.ppo.clone(),
@@ -123,7 +113,7 @@ pub fn run(config: &TrainConfig, resume: bool) -> Result<()> {
     let metrics_path = run_dir.join("metrics.jsonl");
     match (checkpoint::latest(&checkpoints), resume) {
         (Some(dir), true) => {
-            let loaded = checkpoint::load(&dir, &mut policy.checkpoint.vs, &mut policy.critic_vs)?;
+            let loaded = policy.load_rl_checkpoint(&dir)?;
             trainer.restore(loaded)?;
             keep_metrics_up_to(&metrics_path, trainer.iteration)?;
             println!("      resuming from {} (iteration {})", dir.display(), trainer.iteration);
@@ -182,6 +172,104 @@ pub fn run(config: &TrainConfig, resume: bool) -> Result<()> {
     println!("\nSuccess on held-out init states (Wilson 95% intervals), SFT -> after RL:\n\n{results}");
     println!("run folder: {}  ({:.0} s in all)", run_dir.display(), started.elapsed().as_secs_f64());
     println!("TensorBoard: .venv/bin/python -m tensorboard.main --logdir {}", config.runs_dir.display());
+    Ok(())
+}
+
+fn make_env(config: &TrainConfig, task_names: &[String]) -> Result<VecEnv> {
+    let mut env_config = VecEnvConfig::new(
+        (0..config.env.num_envs).map(|i| task_names[i % task_names.len()].clone()).collect(),
+        config.env.image_size,
+        config.env.workers,
+    );
+    env_config.step_timeout = Duration::from_secs_f64(config.env.step_timeout_s);
+    env_config.out_of_range = OutOfRange::Clip;
+    VecEnv::new(env_config)
+}
+
+fn device_of(config: &TrainConfig) -> Result<Device> {
+    Ok(match config.model.device.as_str() {
+        "cpu" => Device::Cpu,
+        "cuda" => Device::cuda_if_available(),
+        other => anyhow::bail!("model.device = {other:?}: expected cpu or cuda"),
+    })
+}
+
+/// `vla-rl eval`: the held-out evaluation of one policy of the run folder, at the config's
+/// `eval` settings. `which`: `latest` (the newest RL checkpoint, else the SFT policy), `sft`, an
+/// RL checkpoint folder (`.../checkpoints/iter-NNNNNN`) or a HF checkpoint folder. Writes
+/// `eval-<label>-t<temperature>.json` into the run folder and prints the success table.
+pub fn evaluate_command(config: &TrainConfig, which: &str) -> Result<()> {
+    let run_dir = config.run_dir();
+    let task_names = tasks::resolve(&config.tasks)?;
+    let device = device_of(config)?;
+    let sft_dir = run_dir.join("sft");
+    let base = if sft_dir.join("config.json").is_file() {
+        sft_dir.to_string_lossy().into_owned()
+    } else {
+        config.model.init.clone()
+    };
+    let create = |init: &str| {
+        std::fs::create_dir_all(&run_dir)?;
+        Policy::create(init, &run_dir, config.model.value_mlp_dim, device, config.seed)
+    };
+    let rl_checkpoint = |policy: &mut Policy, dir: &Path| -> Result<()> {
+        policy.prepare_for_rl(&config.ppo, config.seed)?;
+        policy.load_rl_checkpoint(dir).map(|_| ())
+    };
+    let (mut policy, label) = match which {
+        "sft" => {
+            anyhow::ensure!(
+                sft_dir.join("config.json").is_file(),
+                "{}: no SFT policy in this run folder (run the main job first)",
+                sft_dir.display()
+            );
+            (create(&base)?, "sft".to_string())
+        }
+        "latest" => match checkpoint::latest(&run_dir.join("checkpoints")) {
+            Some(dir) => {
+                let mut policy = create(&base)?;
+                rl_checkpoint(&mut policy, &dir)?;
+                (policy, dir.file_name().unwrap_or_default().to_string_lossy().into_owned())
+            }
+            None => (create(&base)?, "sft".to_string()),
+        },
+        path => {
+            let dir = Path::new(path);
+            let label = dir.file_name().unwrap_or_default().to_string_lossy().into_owned();
+            if dir.join("state.json").is_file() {
+                let mut policy = create(&base)?;
+                rl_checkpoint(&mut policy, dir)?;
+                (policy, label)
+            } else if dir.join("config.json").is_file() {
+                (create(path)?, label)
+            } else {
+                bail!(
+                    "{path}: neither an RL checkpoint (state.json) nor a HF checkpoint folder \
+                     (config.json); expected latest, sft or a folder"
+                )
+            }
+        }
+    };
+    let mut env = make_env(config, &task_names)?;
+    let e = &config.eval;
+    println!(
+        "evaluating {label}: {} episodes per task, temperature {}, random init states (seeds {}..)",
+        e.episodes_per_task, e.temperature, e.seed
+    );
+    let report = evaluate(&mut policy, &mut env, &task_names, e.episodes_per_task, e.seed, e.temperature)?;
+    let path = run_dir.join(format!("eval-{label}-t{}.json", e.temperature));
+    std::fs::write(&path, serde_json::to_string_pretty(&report)?)?;
+    for (task, r) in report.tasks.iter().chain([(&"all".to_string(), &report.overall)]) {
+        println!(
+            "{task}: {:.1}% [{:.1}, {:.1}] ({}/{})",
+            100.0 * r.rate,
+            100.0 * r.low,
+            100.0 * r.high,
+            r.successes,
+            r.episodes
+        );
+    }
+    println!("written: {}", path.display());
     Ok(())
 }
 

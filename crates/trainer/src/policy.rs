@@ -20,6 +20,8 @@ pub struct Policy {
     pub action_stats: ActionStats,
     pub action_tokenizer: ActionTokenizer,
     prompt_ids: HashMap<String, Vec<i64>>,
+    /// RL's LoRA adapters (their own VarStore: the actor's trained variables), if any.
+    lora: Option<(nn::VarStore, openvla::Lora)>,
 }
 
 /// What one batched forward pass of the actor gives.
@@ -29,6 +31,9 @@ pub struct Acted {
     pub logp: Tensor,
     /// V(s), [B].
     pub values: Tensor,
+    /// The projected patch embeddings the action came from, [B, P, hidden] (no gradients when
+    /// the vision towers are frozen: then the PPO update starts from them).
+    pub patches: Tensor,
 }
 
 impl Policy {
@@ -77,7 +82,88 @@ impl Policy {
             action_stats,
             action_tokenizer: ActionTokenizer::openvla(),
             prompt_ids: HashMap::new(),
+            lora: None,
         })
+    }
+
+    /// Sets the policy up for RL as `ppo` says: frozen vision (unless `train_vision`), LoRA
+    /// adapters (if `lora_rank` > 0) with everything else frozen. Call before creating the
+    /// optimiser and before loading an RL checkpoint, which holds exactly the trained variables.
+    pub fn prepare_for_rl(&mut self, ppo: &crate::config::PpoSection, seed: u64) -> Result<()> {
+        if !ppo.train_vision {
+            self.freeze_vision();
+        }
+        if ppo.lora_rank > 0 && self.lora.is_none() {
+            self.checkpoint.vs.freeze();
+            let mut targets: Vec<String> = openvla::lora::LLM_LINEARS.iter().map(|s| s.to_string()).collect();
+            // The action logits come from the LM head's last 256 rows: RL must be able to move them.
+            targets.push("lm_head".into());
+            let config = openvla::LoraConfig {
+                r: ppo.lora_rank,
+                alpha: ppo.lora_alpha,
+                target_modules: targets,
+                ..openvla::LoraConfig::default()
+            };
+            let vs = nn::VarStore::new(self.device());
+            // Seeded here, so the adapters' init does not depend on what ran before (a cached
+            // SFT stage draws nothing).
+            tch::manual_seed(seed.wrapping_add(0x10AA) as i64);
+            let lora = self.checkpoint.model.add_lora(&vs, &config)?;
+            self.lora = Some((vs, lora));
+        }
+        Ok(())
+    }
+
+    /// The actor's trained variables: the LoRA adapters, or the model's own.
+    pub fn actor_vs(&self) -> &nn::VarStore {
+        self.lora.as_ref().map_or(&self.checkpoint.vs, |(vs, _)| vs)
+    }
+
+    /// Loads an RL checkpoint's actor and critic (after `prepare_for_rl` with the run's config).
+    pub fn load_rl_checkpoint(&mut self, dir: &Path) -> Result<crate::checkpoint::Loaded> {
+        self.set_merged(false);
+        let actor = match self.lora.as_mut() {
+            Some((vs, _)) => vs,
+            None => &mut self.checkpoint.vs,
+        };
+        crate::checkpoint::load(dir, actor, &mut self.critic_vs)
+            .with_context(|| format!("loading the RL checkpoint {}", dir.display()))
+    }
+
+    /// Sampling runs on merged weights (one matmul per linear, as deployment would); scoring
+    /// with gradients runs through the adapters. Unmerging restores the base bit for bit.
+    fn set_merged(&mut self, merged: bool) {
+        if self.lora.is_some() {
+            if merged {
+                self.checkpoint.model.merge_lora();
+            } else {
+                self.checkpoint.model.unmerge_lora();
+            }
+        }
+    }
+
+    /// Freezes the vision towers and the projector (`requires_grad = false`): RL then trains
+    /// the LLM and the critic only, the optimisers and checkpoints leave these out, and the
+    /// PPO update reuses the rollout's patch embeddings instead of recomputing them.
+    pub fn freeze_vision(&mut self) {
+        for (name, mut t) in self.checkpoint.vs.variables() {
+            if name.starts_with("vision_backbone.") || name.starts_with("projector.") {
+                let _ = t.requires_grad_(false);
+            }
+        }
+    }
+
+    /// True when no vision or projector weight is trained: patch embeddings can be cached.
+    pub fn vision_frozen(&self) -> bool {
+        !self.checkpoint.vs.variables().iter().any(|(name, t)| {
+            (name.starts_with("vision_backbone.") || name.starts_with("projector.")) && t.requires_grad()
+        })
+    }
+
+    /// uint8 [B, H, W, 3] -> projected patch embeddings [B, P, hidden], without gradients.
+    pub fn patch_embeddings(&self, images: &Tensor) -> Result<Tensor> {
+        let pixels = self.pixel_values(images)?;
+        tch::no_grad(|| self.checkpoint.model.patch_embeddings(&pixels))
     }
 
     pub fn device(&self) -> Device {
@@ -118,11 +204,13 @@ impl Policy {
         instructions: &[S],
         temperature: f64,
     ) -> Result<Acted> {
-        let pixels = self.pixel_values(images)?;
+        self.set_merged(true);
+        let patches = self.patch_embeddings(images)?;
         let prompts = self.prompts(instructions)?;
-        let out = self.checkpoint.model.sample(&pixels, &prompts, &Self::options(temperature))?;
+        let out =
+            self.checkpoint.model.sample_from_patches(&patches, &prompts, &Self::options(temperature))?;
         let values = tch::no_grad(|| self.value_head.forward(&out.hidden));
-        Ok(Acted { logp: out.log_probs.sum_dim_intlist(1, false, Kind::Float), values, out })
+        Ok(Acted { logp: out.log_probs.sum_dim_intlist(1, false, Kind::Float), values, out, patches })
     }
 
     /// Teacher-forced log-probabilities of `tokens` with gradients; the value head reads the
@@ -134,11 +222,32 @@ impl Policy {
         tokens: &Tensor,
         temperature: f64,
     ) -> Result<Acted> {
+        self.set_merged(false);
         let pixels = self.pixel_values(images)?;
+        let patches = self.checkpoint.model.patch_embeddings(&pixels)?;
+        self.score_patches(&patches, instructions, tokens, temperature)
+    }
+
+    /// `score` from patch embeddings kept from the rollout (frozen vision): the update then runs
+    /// no vision forward or backward.
+    pub fn score_patches<S: AsRef<str>>(
+        &mut self,
+        patches: &Tensor,
+        instructions: &[S],
+        tokens: &Tensor,
+        temperature: f64,
+    ) -> Result<Acted> {
+        self.set_merged(false);
         let prompts = self.prompts(instructions)?;
-        let out = self.checkpoint.model.score(&pixels, &prompts, tokens, &Self::options(temperature))?;
+        let out = self.checkpoint.model.score_from_patches(
+            patches,
+            &prompts,
+            tokens,
+            &Self::options(temperature),
+        )?;
         let values = self.value_head.forward(&out.hidden.detach());
-        Ok(Acted { logp: out.log_probs.sum_dim_intlist(1, false, Kind::Float), values, out })
+        let logp = out.log_probs.sum_dim_intlist(1, false, Kind::Float);
+        Ok(Acted { logp, values, out, patches: patches.shallow_clone() })
     }
 
     /// V(s) alone (e.g. of final observations, to bootstrap truncated episodes).
@@ -159,5 +268,83 @@ impl Policy {
                 Ok(std::array::from_fn(|i| (a[i] as f32).clamp(-1.0, 1.0)))
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny_policy(tag: &str) -> (Policy, PathBuf) {
+        let dir = std::env::temp_dir().join(format!("vla-rl-policy-{tag}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        (Policy::create("tiny", &dir, 32, Device::Cpu, 3).unwrap(), dir)
+    }
+
+    fn images(b: i64) -> Tensor {
+        tch::manual_seed(11);
+        Tensor::randint(256, [b, 64, 64, 3], (Kind::Uint8, Device::Cpu))
+    }
+
+    /// The frozen-vision update scores the rollout's cached patch embeddings: it must give the
+    /// same log-probs as scoring from the images, and no gradient may reach the vision towers.
+    #[test]
+    fn cached_patch_embeddings_score_like_images_and_frozen_vision_gets_no_gradient() {
+        let (mut policy, dir) = tiny_policy("cache");
+        assert!(!policy.vision_frozen());
+        policy.freeze_vision();
+        assert!(policy.vision_frozen());
+        let (obs, instr) = (images(3), ["pick up the blue can and lift it"; 3]);
+        let acted = policy.act(&obs, &instr, 1.0).unwrap();
+        let from_images = policy.score(&obs, &instr, &acted.out.tokens, 1.0).unwrap();
+        let from_patches = policy.score_patches(&acted.patches, &instr, &acted.out.tokens, 1.0).unwrap();
+        let diff = (&from_images.logp - &from_patches.logp).abs().max().double_value(&[]);
+        assert!(diff < 1e-5, "log-probs differ by {diff}");
+        let sampled = (&acted.logp - &from_patches.logp).abs().max().double_value(&[]);
+        assert!(sampled < 1e-4, "sampler and scorer disagree by {sampled}");
+        from_patches.logp.sum(Kind::Float).backward();
+        let vars = policy.checkpoint.vs.variables();
+        let vision_grads = vars
+            .iter()
+            .filter(|(n, _)| n.starts_with("vision_backbone.") || n.starts_with("projector."))
+            .filter(|(_, t)| t.grad().defined())
+            .count();
+        assert_eq!(vision_grads, 0);
+        let llm_grads =
+            vars.iter().filter(|(n, t)| n.starts_with("language_model.") && t.grad().defined()).count();
+        assert!(llm_grads > 0, "the LLM must still train");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    /// RL with LoRA: only adapters train, sampling runs on merged weights and agrees with the
+    /// adapter path, and the base weights come back bit for bit after each merge.
+    #[test]
+    fn lora_actor_samples_merged_scores_through_adapters_and_keeps_the_base() {
+        let (mut policy, dir) = tiny_policy("lora");
+        let mut ppo = crate::config::TrainConfig::load(None, &[]).unwrap().ppo;
+        ppo.lora_rank = 4;
+        policy.prepare_for_rl(&ppo, 0).unwrap();
+        assert!(policy.vision_frozen());
+        let trained = policy.checkpoint.vs.variables().values().filter(|t| t.requires_grad()).count();
+        assert_eq!(trained, 0, "the base must be frozen");
+        let names: Vec<String> = policy.actor_vs().variables().into_keys().collect();
+        assert!(!names.is_empty() && names.iter().all(|n| n.contains(".lora_")), "{names:?}");
+        assert!(names.iter().any(|n| n.contains("lm_head.lora_B")), "the LM head is adapted");
+        // Move the adapters off their zero init so merged and unmerged weights differ.
+        tch::no_grad(|| {
+            for (_, mut v) in policy.actor_vs().variables() {
+                let _ = v.g_add_(&(v.randn_like() * 0.05));
+            }
+        });
+        let q = "language_model.model.layers.0.self_attn.q_proj.weight";
+        let base = policy.checkpoint.vs.variables()[q].copy();
+        let (obs, instr) = (images(2), ["pick up the blue can and lift it"; 2]);
+        let acted = policy.act(&obs, &instr, 1.0).unwrap();
+        assert!(!policy.checkpoint.vs.variables()[q].equal(&base), "sampling runs merged");
+        let scored = policy.score_patches(&acted.patches, &instr, &acted.out.tokens, 1.0).unwrap();
+        assert!(policy.checkpoint.vs.variables()[q].equal(&base), "unmerge restores the base exactly");
+        let diff = (&acted.logp - &scored.logp).abs().max().double_value(&[]);
+        assert!(diff < 1e-4, "merged sampler and adapter scorer differ by {diff}");
+        std::fs::remove_dir_all(dir).unwrap();
     }
 }

@@ -32,7 +32,10 @@ use crate::tensorboard::EventWriter;
 
 /// Everything a rollout stores per (step, env), row-major [T][N].
 struct Buffer {
-    images: Vec<u8>,
+    /// What the update's scoring pass starts from, one [N, ...] tensor per step: the projected
+    /// patch embeddings when the vision towers are frozen (no vision pass in the update), else
+    /// the uint8 images.
+    observations: Vec<Tensor>,
     instructions: Vec<String>,
     tokens: Vec<i64>,
     logp: Vec<f32>,
@@ -74,7 +77,7 @@ impl PpoTrainer {
         candidates: Vec<Pair>,
         seed: u64,
     ) -> Result<Self> {
-        let actor_opt = AdamW::new(&policy.checkpoint.vs, config.actor_lr, 0.0).eps(1e-5);
+        let actor_opt = AdamW::new(policy.actor_vs(), config.actor_lr, 0.0).eps(1e-5);
         let critic_opt = AdamW::new(&policy.critic_vs, config.critic_lr, 0.0).eps(1e-5);
         Ok(Self {
             config,
@@ -95,7 +98,7 @@ impl PpoTrainer {
     /// What a checkpoint saves of this trainer (with the policy's weights).
     pub fn checkpoint_parts<'a>(&self, policy: &'a Policy) -> crate::checkpoint::Parts<'a> {
         crate::checkpoint::Parts {
-            actor: &policy.checkpoint.vs,
+            actor: policy.actor_vs(),
             critic: &policy.critic_vs,
             actor_optimizer: self.actor_opt.state_tensors(),
             critic_optimizer: self.critic_opt.state_tensors(),
@@ -179,8 +182,7 @@ impl PpoTrainer {
         if cfg.normalize_advantages {
             normalize(&mut adv.advantages);
         }
-        let update =
-            self.update(policy, &buffer, &adv.advantages, &adv.returns, env.layout().image_size as i64)?;
+        let update = self.update(policy, &buffer, &adv.advantages, &adv.returns)?;
         self.iteration += 1;
         let step = self.env_steps as i64;
         let successes = episodes.iter().filter(|e| e.1).count();
@@ -248,8 +250,10 @@ impl PpoTrainer {
         let t_len = self.config.rollout_steps;
         let image_len = env.layout().image_len();
         let side = env.layout().image_size as i64;
+        let cache_patches = policy.vision_frozen();
+        let mut images = vec![0u8; n * image_len];
         let mut buffer = Buffer {
-            images: vec![0u8; t_len * n * image_len],
+            observations: Vec::with_capacity(t_len),
             instructions: Vec::with_capacity(t_len * n),
             tokens: Vec::with_capacity(t_len * n * 7),
             logp: Vec::with_capacity(t_len * n),
@@ -260,11 +264,11 @@ impl PpoTrainer {
         let mut episodes = Vec::new();
         let mut faults = 0u64;
         for t in 0..t_len {
-            let images = &mut buffer.images[t * n * image_len..(t + 1) * n * image_len];
-            env.copy_images(images);
-            let batch = Tensor::from_slice(images).view([n as i64, side, side, 3]);
+            env.copy_images(&mut images);
+            let batch = Tensor::from_slice(&images).view([n as i64, side, side, 3]);
             let instructions: Vec<String> = (0..n).map(|i| env.instruction(i).to_string()).collect();
             let acted = policy.act(&batch, &instructions, self.config.temperature)?;
+            buffer.observations.push(if cache_patches { acted.patches.shallow_clone() } else { batch });
             let actions = policy.decode_actions(&acted.out.tokens)?;
             let next: Vec<ResetSpec> = self.upcoming.clone().iter().map(|p| self.spec(p)).collect();
             let steps = env.step(&actions, &next)?;
@@ -314,7 +318,6 @@ impl PpoTrainer {
         if faults > 0 {
             log.add_scalar("rollout/lost_episodes", faults as f32, self.env_steps as i64)?;
         }
-        let mut images = vec![0u8; n * image_len];
         env.copy_images(&mut images);
         let batch = Tensor::from_slice(&images).view([n as i64, side, side, 3]);
         let instructions: Vec<String> = (0..n).map(|i| env.instruction(i).to_string()).collect();
@@ -328,12 +331,13 @@ impl PpoTrainer {
         buffer: &Buffer,
         advantages: &[f32],
         returns: &[f32],
-        side: i64,
     ) -> Result<UpdateStats> {
         let cfg = self.config.clone();
         let started = Instant::now();
         let samples = buffer.rewards.len();
-        let image_len = (side * side * 3) as usize;
+        let device = policy.device();
+        let observations = Tensor::cat(&buffer.observations, 0).to_device(device);
+        let cached_patches = observations.kind() != Kind::Uint8;
         let ppo = PpoConfig {
             clip_low: cfg.clip_low,
             clip_high: cfg.clip_high,
@@ -350,20 +354,21 @@ impl PpoTrainer {
             let mut epoch_kl = Vec::new();
             for (m, chunk) in order.chunks(cfg.minibatch_size).enumerate() {
                 let idx = chunk;
-                let images: Vec<u8> = idx
-                    .iter()
-                    .flat_map(|&i| buffer.images[i * image_len..(i + 1) * image_len].iter().copied())
-                    .collect();
-                let images = Tensor::from_slice(&images).view([idx.len() as i64, side, side, 3]);
+                let rows = Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<i64>>())
+                    .to_device(device);
+                let obs = observations.index_select(0, &rows);
                 let instructions: Vec<&str> = idx.iter().map(|&i| buffer.instructions[i].as_str()).collect();
                 let tokens: Vec<i64> =
                     idx.iter().flat_map(|&i| buffer.tokens[i * 7..(i + 1) * 7].iter().copied()).collect();
                 let tokens = Tensor::from_slice(&tokens).view([-1, 7]);
-                let device = policy.device();
                 let pick = |v: &[f32]| {
                     Tensor::from_slice(&idx.iter().map(|&i| v[i]).collect::<Vec<f32>>()).to_device(device)
                 };
-                let acted = policy.score(&images, &instructions, &tokens, cfg.temperature)?;
+                let acted = if cached_patches {
+                    policy.score_patches(&obs, &instructions, &tokens, cfg.temperature)?
+                } else {
+                    policy.score(&obs, &instructions, &tokens, cfg.temperature)?
+                };
                 let entropy = acted.out.entropy.sum_dim_intlist(1, false, Kind::Float);
                 let (old_logp, adv, old_v, ret) =
                     (pick(&buffer.logp), pick(advantages), pick(&buffer.values), pick(returns));

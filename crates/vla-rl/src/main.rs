@@ -44,6 +44,12 @@ struct TrainArgs {
 enum Command {
     /// The main job: demos -> SFT -> eval -> PPO -> eval (the default).
     Train,
+    /// Evaluate one policy of the run folder on held-out init states (the config's `eval`).
+    Eval {
+        /// latest (newest RL checkpoint, else SFT), sft, an RL checkpoint or a HF checkpoint folder.
+        #[arg(long, default_value = "latest")]
+        policy: String,
+    },
     /// Print the resolved configuration (defaults + file + overrides) as TOML.
     Config,
     /// Environments: list, benchmark, record demonstrations.
@@ -75,6 +81,9 @@ fn main() -> Result<()> {
         Some(Command::InitModel(args)) => model_cmd::init_model(args),
         Some(Command::Predict(args)) => model_cmd::predict(args),
         Some(Command::Bench(command)) => model_cmd::bench(command),
+        Some(Command::Eval { policy }) => {
+            trainer::pipeline::evaluate_command(&load_config(&cli.train)?, &policy)
+        }
         Some(Command::Config) => {
             print!("{}", toml::to_string_pretty(&load_config(&cli.train)?)?);
             Ok(())
