@@ -21,7 +21,9 @@ fn tiny_args(runs: &Path, run_name: &str) -> Vec<String> {
         "sft.steps=4".into(),
         "sft.batch_size=4".into(),
         "ppo.iterations=3".into(),
-        "ppo.rollout_steps=12".into(),
+        // Group advantages (the default) with groups of 2; 37 steps cover a whole lift episode.
+        "ppo.group_size=2".into(),
+        "ppo.rollout_steps=37".into(),
         "ppo.minibatch_size=8".into(),
         "ppo.critic_warmup_iterations=1".into(),
         "ppo.checkpoint_every=1".into(),

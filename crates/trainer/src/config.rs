@@ -110,8 +110,14 @@ pub struct PpoSection {
     pub critic_warmup_iterations: usize,
     /// Stop an iteration's epochs early when approx KL exceeds this (≤ 0: never).
     pub target_kl: f64,
-    /// Divide advantages by their std (after removing the mean) over each rollout.
+    /// Divide advantages by their std (after removing the mean) over each rollout (`gae` only).
     pub normalize_advantages: bool,
+    /// `gae`: GAE(γ, λ) with the critic as baseline. `group`: every `group_size` envs run the
+    /// same layout each iteration and each first episode's return is compared with its group's
+    /// (GRPO-style, `gae::group_advantages`); the critic still trains, as a diagnostic.
+    pub advantage: String,
+    /// Envs per layout with `advantage = "group"` (must divide `env.num_envs`).
+    pub group_size: usize,
     /// 0: RL episodes start from the fixed init states 0..demos.train_init_states. N > 0: from
     /// N random layouts instead, those of seeds `seed * 1e6 + k` (k < N), the same seeds the
     /// random-layout demos use, so RL sees the demos' layouts and more, never the evaluation's.
@@ -194,6 +200,12 @@ impl TrainConfig {
             ),
             (self.sft.steps > 0 && self.sft.batch_size == 0, "sft.batch_size must be ≥ 1"),
             (p.lora_rank < 0, "ppo.lora_rank must be ≥ 0 (0: no LoRA)"),
+            (!["gae", "group"].contains(&p.advantage.as_str()), "ppo.advantage must be \"gae\" or \"group\""),
+            (
+                p.advantage == "group"
+                    && (p.group_size < 2 || !self.env.num_envs.is_multiple_of(p.group_size)),
+                "ppo.advantage = \"group\" needs ppo.group_size ≥ 2 dividing env.num_envs",
+            ),
             (
                 p.lora_rank > 0 && p.train_vision,
                 "ppo.train_vision = true needs ppo.lora_rank = 0 (LoRA adapts the LLM only)",

@@ -59,6 +59,57 @@ pub fn gae(
     Advantages { advantages, returns }
 }
 
+/// Group-relative advantages (GRPO-style, as SimpleVLA-RL): environments `[g·G, (g+1)·G)` ran
+/// the same layout, so each one's first episode is compared with its group's, A = (R − mean) /
+/// std over the group's finished first episodes, given to every step of that episode. A group
+/// whose episodes all agree (all fail or all succeed) carries no signal and gets 0. Steps after
+/// an env's first episode (auto-reset into an episode the rollout cuts off) and first episodes
+/// that did not end within the rollout are not valid samples (`valid[i] = false`).
+pub fn group_advantages(
+    rewards: &[f32],
+    ends: &[StepEnd],
+    n: usize,
+    group_size: usize,
+) -> (Vec<f32>, Vec<bool>) {
+    assert!(n > 0 && rewards.len().is_multiple_of(n), "rewards are not [T][{n}]");
+    assert!(
+        group_size > 0 && n.is_multiple_of(group_size),
+        "{n} envs do not split into groups of {group_size}"
+    );
+    assert_eq!(ends.len(), rewards.len(), "ends and rewards differ in length");
+    let steps = rewards.len() / n;
+    // Per env: the first episode's return and length, if it ended within the rollout.
+    let first: Vec<Option<(f32, usize)>> = (0..n)
+        .map(|e| {
+            let mut ret = 0.0;
+            for t in 0..steps {
+                ret += rewards[t * n + e];
+                if ends[t * n + e] != StepEnd::Continue {
+                    return Some((ret, t + 1));
+                }
+            }
+            None
+        })
+        .collect();
+    let mut advantages = vec![0.0f32; rewards.len()];
+    let mut valid = vec![false; rewards.len()];
+    for group in (0..n).collect::<Vec<_>>().chunks(group_size) {
+        let finished: Vec<f64> = group.iter().filter_map(|&e| first[e].map(|(r, _)| r as f64)).collect();
+        let k = finished.len() as f64;
+        let mean = finished.iter().sum::<f64>() / k.max(1.0);
+        let std = (finished.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / k.max(1.0)).sqrt();
+        for &e in group {
+            let Some((ret, len)) = first[e] else { continue };
+            let a = if std > 1e-6 { ((ret as f64 - mean) / std) as f32 } else { 0.0 };
+            for t in 0..len {
+                advantages[t * n + e] = a;
+                valid[t * n + e] = true;
+            }
+        }
+    }
+    (advantages, valid)
+}
+
 /// Normalises advantages to zero mean and unit std (an option of the PPO update).
 pub fn normalize(advantages: &mut [f32]) {
     let n = advantages.len() as f64;
@@ -161,6 +212,30 @@ mod tests {
             let picked: Vec<f32> = (0..3).map(|t| both.advantages[t * 2 + col]).collect();
             assert_eq!(picked, one.advantages);
         }
+    }
+
+    #[test]
+    fn group_advantages_compare_first_episodes_within_each_group() {
+        use StepEnd::*;
+        // 4 envs in 2 groups, 3 steps. Env 0 succeeds at step 2, env 1 fails (truncated) at
+        // step 3, env 2 fails at step 1 then starts another episode, env 3 never finishes.
+        let n = 4;
+        let rewards = [0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0];
+        let t = Truncated { bootstrap_value: 0.5 };
+        let ends = [
+            Continue, Continue, t, Continue, Terminated, Continue, Continue, Continue, Continue, t,
+            Terminated, Continue,
+        ];
+        let (a, valid) = group_advantages(&rewards, &ends, n, 2);
+        // Group 0: returns 1 and 0, mean 0.5, std 0.5: +1 for every step of env 0's episode, -1 for env 1's.
+        assert_eq!((a[0], a[4]), (1.0, 1.0));
+        assert!(!valid[8], "env 0's second episode is not a sample");
+        assert_eq!((a[1], a[5], a[9]), (-1.0, -1.0, -1.0));
+        assert!(valid[1] && valid[5] && valid[9]);
+        // Group 1: only env 2 finished (alone: no comparison, advantage 0); env 3 is not a sample.
+        assert_eq!(a[2], 0.0);
+        assert!(valid[2] && !valid[6] && !valid[10]);
+        assert!(!valid[3] && !valid[7] && !valid[11]);
     }
 
     #[test]

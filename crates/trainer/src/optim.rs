@@ -162,10 +162,14 @@ mod tests {
 
     #[test]
     fn state_round_trip_continues_identically() {
+        // Fixed weights, not the global RNG: other tests draw from it concurrently.
         let make = || {
-            tch::manual_seed(0);
             let vs = nn::VarStore::new(Device::Cpu);
-            let lin = nn::linear(vs.root() / "lin", 3, 2, Default::default());
+            let mut lin = nn::linear(vs.root() / "lin", 3, 2, Default::default());
+            tch::no_grad(|| {
+                lin.ws.copy_(&Tensor::from_slice(&[0.3f32, -0.2, 0.1, 0.4, 0.25, -0.35]).view([2, 3]));
+                lin.bs.as_mut().unwrap().copy_(&Tensor::from_slice(&[0.05f32, -0.1]));
+            });
             (vs, lin)
         };
         let x = Tensor::from_slice(&[0.5f32, -1.0, 2.0]).view([1, 3]);

@@ -18,9 +18,23 @@ use crate::policy::Policy;
 use crate::rl::{IterationSummary, PpoTrainer};
 use crate::tensorboard::EventWriter;
 
+/// How far `run` goes: each stage is also a subcommand (`vla-rl demos`, `vla-rl sft`); stages
+/// whose output is in the run folder are reused, so running them one by one or all at once is
+/// the same run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Until {
+    Demos,
+    Sft,
+    All,
+}
+
 /// `resume`: continue the RL stage from the run folder's newest checkpoint (if any). Without
 /// it, a run folder that already holds RL checkpoints is an error rather than overwritten.
 pub fn run(config: &TrainConfig, resume: bool) -> Result<()> {
+    run_until(config, resume, Until::All)
+}
+
+pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()> {
     let run_dir = config.run_dir();
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     std::fs::write(run_dir.join("config.toml"), toml::to_string_pretty(config)?)?;
@@ -52,6 +66,10 @@ pub fn run(config: &TrainConfig, resume: bool) -> Result<()> {
         println!("[1/4] demonstrations: {} (cached)", demo_dir.display());
     }
 
+    if until == Until::Demos {
+        return Ok(());
+    }
+
     // 2. SFT.
     let sft_dir = run_dir.join("sft");
     let mut policy = if config.sft.steps > 0 && sft_dir.join("config.json").is_file() {
@@ -75,6 +93,11 @@ pub fn run(config: &TrainConfig, resume: bool) -> Result<()> {
         }
         policy
     };
+
+    if until == Until::Sft {
+        println!("SFT policy: {}", sft_dir.display());
+        return Ok(());
+    }
 
     // 3. Evaluation before RL, RL, evaluation after.
     let mut env = make_env(config, &task_names)?;

@@ -24,7 +24,7 @@ use tch::{Kind, Tensor};
 
 use crate::config::PpoSection;
 use crate::curriculum::{Curriculum, Pair};
-use crate::gae::{gae, normalize, StepEnd};
+use crate::gae::{gae, group_advantages, normalize, StepEnd};
 use crate::optim::AdamW;
 use crate::policy::Policy;
 use crate::ppo::{explained_variance, ppo_losses, Minibatch, PpoConfig};
@@ -145,10 +145,12 @@ impl PpoTrainer {
         }
     }
 
-    /// Starts every env on a curriculum draw.
+    /// Starts every env on a curriculum draw (with group advantages, one draw per group).
     fn start(&mut self, env: &mut VecEnv) -> Result<()> {
         let n = env.num_envs();
-        self.current = (0..n).map(|_| self.draw()).collect();
+        let group = if self.config.advantage == "group" { self.config.group_size.max(1) } else { 1 };
+        let draws: Vec<Pair> = (0..n.div_ceil(group)).map(|_| self.draw()).collect();
+        self.current = (0..n).map(|i| draws[i / group].clone()).collect();
         self.upcoming = (0..n).map(|_| self.draw()).collect();
         self.episode_return = vec![0.0; n];
         let specs: Vec<ResetSpec> = self.current.clone().iter().map(|p| self.spec(p)).collect();
@@ -179,10 +181,19 @@ impl PpoTrainer {
             cfg.lambda as f32,
         );
         let explained = explained_variance(&buffer.values, &adv.returns);
-        if cfg.normalize_advantages {
-            normalize(&mut adv.advantages);
-        }
-        let update = self.update(policy, &buffer, &adv.advantages, &adv.returns)?;
+        // The samples the update uses: all of them, or with group advantages the steps of
+        // each env's first episode.
+        let sample_ids: Vec<usize> = if cfg.advantage == "group" {
+            let (a, valid) = group_advantages(&buffer.rewards, &buffer.ends, env.num_envs(), cfg.group_size);
+            adv.advantages = a;
+            (0..valid.len()).filter(|&i| valid[i]).collect()
+        } else {
+            if cfg.normalize_advantages {
+                normalize(&mut adv.advantages);
+            }
+            (0..buffer.rewards.len()).collect()
+        };
+        let update = self.update(policy, &buffer, &sample_ids, &adv.advantages, &adv.returns)?;
         self.iteration += 1;
         let step = self.env_steps as i64;
         let successes = episodes.iter().filter(|e| e.1).count();
@@ -212,6 +223,7 @@ impl PpoTrainer {
         scalars.insert("ppo/explained_variance", explained);
         scalars.insert("ppo/grad_norm_actor", update.grad_norm);
         scalars.insert("ppo/epochs_run", update.epochs as f64);
+        scalars.insert("ppo/samples_used", sample_ids.len() as f64);
         scalars.insert("ppo/skipped_updates", update.skipped as f64);
         scalars.insert(
             "lr/actor",
@@ -329,12 +341,13 @@ impl PpoTrainer {
         &mut self,
         policy: &mut Policy,
         buffer: &Buffer,
+        sample_ids: &[usize],
         advantages: &[f32],
         returns: &[f32],
     ) -> Result<UpdateStats> {
         let cfg = self.config.clone();
         let started = Instant::now();
-        let samples = buffer.rewards.len();
+        let samples = sample_ids.len();
         let device = policy.device();
         let observations = Tensor::cat(&buffer.observations, 0).to_device(device);
         let cached_patches = observations.kind() != Kind::Uint8;
@@ -347,7 +360,7 @@ impl PpoTrainer {
         };
         let warmup = self.iteration < cfg.critic_warmup_iterations;
         let mut stats = UpdateStats::default();
-        let mut order: Vec<usize> = (0..samples).collect();
+        let mut order: Vec<usize> = sample_ids.to_vec();
         'epochs: for _ in 0..cfg.epochs {
             stats.epochs += 1;
             order.shuffle(&mut self.rng);

@@ -44,6 +44,10 @@ struct TrainArgs {
 enum Command {
     /// The main job: demos -> SFT -> eval -> PPO -> eval (the default).
     Train,
+    /// Stage 1 alone: record the expert demonstrations into the run folder (cached).
+    Demos,
+    /// Stages 1-2: demonstrations, then SFT into <run>/sft (each cached).
+    Sft,
     /// Evaluate one policy of the run folder on held-out init states (the config's `eval`).
     Eval {
         /// latest (newest RL checkpoint, else SFT), sft, an RL checkpoint or a HF checkpoint folder.
@@ -89,5 +93,11 @@ fn main() -> Result<()> {
             Ok(())
         }
         Some(Command::Train) | None => trainer::pipeline::run(&load_config(&cli.train)?, cli.train.resume),
+        Some(Command::Demos) => {
+            trainer::pipeline::run_until(&load_config(&cli.train)?, false, trainer::pipeline::Until::Demos)
+        }
+        Some(Command::Sft) => {
+            trainer::pipeline::run_until(&load_config(&cli.train)?, false, trainer::pipeline::Until::Sft)
+        }
     }
 }
