@@ -7,8 +7,11 @@
 //!    resumed run repeats the uninterrupted one exactly;
 //! 1. rollout: `rollout_steps` batched steps of all envs with temperature sampling; the log-prob
 //!    of each sampled action (sum over its 7 tokens) is stored as the old policy's;
-//! 2. GAE(γ, λ) over env steps; truncated episodes bootstrap from V(final observation);
-//! 3. `epochs` passes over shuffled minibatches: teacher-forced scoring of the stored tokens,
+//! 2. advantages: group-relative (`ppo.advantage = "group"`, the default: every `group_size`
+//!    envs ran one layout, each first episode is compared with its group's) or GAE(γ, λ) over
+//!    env steps, truncated episodes bootstrapping from V(final observation);
+//! 3. `epochs` passes over shuffled minibatches: teacher-forced scoring of the stored tokens
+//!    (from the cached patch embeddings when vision is frozen),
 //!    the clipped surrogate + value loss − entropy bonus (`ppo.rs`), gradient clipping; the actor
 //!    is not stepped during the first `critic_warmup_iterations`; approx-KL early stop.
 
