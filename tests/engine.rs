@@ -76,7 +76,9 @@ fn a_worker_killed_mid_stepping_is_restarted_and_its_episodes_reported_lost() {
     });
     let action = [[0.1f32, 0.0, -0.1, 0.0, 0.0, 0.0, 1.0]; 4];
     let mut faulted = Vec::new();
-    for _ in 0..60 {
+    // Step until the kill lands (a step count would race the killer on a fast, idle machine).
+    let deadline = std::time::Instant::now() + Duration::from_secs(30);
+    while std::time::Instant::now() < deadline {
         let out = env.step(&action, &specs).unwrap();
         for (i, s) in out.iter().enumerate() {
             if let Some(reason) = &s.fault {
