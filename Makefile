@@ -33,9 +33,10 @@ lint: setup
 	cargo fmt --all -- --check
 	cargo clippy --release --workspace --all-targets -- -D warnings
 
-## The benchmarks whose figures are in docs/BENCHMARKS.md (prints them; run on an idle machine).
+## The benchmarks whose figures are in docs/BENCHMARKS.md and docs/TRAINER.md (prints them; run on an idle machine).
 bench: build
 	target/release/vla-rl bench decode --configs tiny,small --batches 1,16,64
+	target/release/vla-rl bench update --configs tiny --batches 64 --reps 5
 	target/release/vla-rl envs bench --tasks tabletop_40 --workers 1 --envs 4 --steps 200
 	target/release/vla-rl envs bench --tasks tabletop_40 --workers 2 --envs 4 --steps 200
 

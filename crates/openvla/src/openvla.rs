@@ -81,6 +81,12 @@ impl OpenVla {
         self.language_model.embed_tokens.kind()
     }
 
+    /// True for the variables of the vision towers and the projector (checkpoint names): what
+    /// "frozen vision" freezes, and what patch-embedding caches depend on.
+    pub fn is_vision_variable(name: &str) -> bool {
+        name.starts_with("vision_backbone.") || name.starts_with("projector.")
+    }
+
     /// First action token id and count: ids [pad_token_id - n_bins, pad_token_id).
     pub fn action_token_range(&self) -> (i64, i64) {
         (self.config.tokenizer_vocab_size() - self.config.n_action_bins, self.config.n_action_bins)

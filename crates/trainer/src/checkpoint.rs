@@ -192,7 +192,11 @@ fn copy_into(path: &Path, vs: &mut nn::VarStore) -> Result<()> {
     }
     problems.extend(saved.keys().filter(|n| !vars.contains_key(*n)).map(|n| format!("unexpected {n}")));
     if !problems.is_empty() {
-        let vision = |p: &String| p.contains("vision_backbone.") || p.contains("projector.");
+        // Problems read "missing NAME", "unexpected NAME" or "NAME: shape ...".
+        let vision = |p: &String| {
+            let name = p.trim_start_matches("missing ").trim_start_matches("unexpected ");
+            openvla::OpenVla::is_vision_variable(name)
+        };
         let hint = if problems.iter().all(vision) {
             "\n(only vision/projector weights differ: was it written with another ppo.train_vision?)"
         } else {

@@ -7,8 +7,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use openvla::config::ActionStats;
 use openvla::{
-    ActionOutput, ActionTokenizer, Checkpoint, LoadOptions, OpenVlaConfig, PromptBatch, SampleOptions,
-    ValueHead,
+    ActionOutput, ActionTokenizer, Checkpoint, LoadOptions, OpenVla, OpenVlaConfig, PromptBatch,
+    SampleOptions, ValueHead,
 };
 use tch::{nn, Device, Kind, Tensor};
 
@@ -147,7 +147,7 @@ impl Policy {
     /// PPO update reuses the rollout's patch embeddings instead of recomputing them.
     pub fn freeze_vision(&mut self) {
         for (name, mut t) in self.checkpoint.vs.variables() {
-            if name.starts_with("vision_backbone.") || name.starts_with("projector.") {
+            if OpenVla::is_vision_variable(&name) {
                 let _ = t.requires_grad_(false);
             }
         }
@@ -155,9 +155,12 @@ impl Policy {
 
     /// True when no vision or projector weight is trained: patch embeddings can be cached.
     pub fn vision_frozen(&self) -> bool {
-        !self.checkpoint.vs.variables().iter().any(|(name, t)| {
-            (name.starts_with("vision_backbone.") || name.starts_with("projector.")) && t.requires_grad()
-        })
+        !self
+            .checkpoint
+            .vs
+            .variables()
+            .iter()
+            .any(|(name, t)| OpenVla::is_vision_variable(name) && t.requires_grad())
     }
 
     /// uint8 [B, H, W, 3] -> projected patch embeddings [B, P, hidden], without gradients.
@@ -306,7 +309,7 @@ mod tests {
         let vars = policy.checkpoint.vs.variables();
         let vision_grads = vars
             .iter()
-            .filter(|(n, _)| n.starts_with("vision_backbone.") || n.starts_with("projector."))
+            .filter(|(n, _)| OpenVla::is_vision_variable(n))
             .filter(|(_, t)| t.grad().defined())
             .count();
         assert_eq!(vision_grads, 0);

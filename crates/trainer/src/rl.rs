@@ -139,7 +139,7 @@ impl PpoTrainer {
     }
 
     /// A pair's index is a fixed init state, or with `random_init_states` a random layout's seed.
-    fn spec(&mut self, pair: &Pair) -> ResetSpec {
+    fn spec(&self, pair: &Pair) -> ResetSpec {
         if self.config.random_init_states > 0 {
             let seed = self.seed * 1_000_000 + u64::from(pair.1);
             ResetSpec { task: pair.0.clone(), init_state: None, seed }
@@ -156,7 +156,7 @@ impl PpoTrainer {
         self.current = (0..n).map(|i| draws[i / group].clone()).collect();
         self.upcoming = (0..n).map(|_| self.draw()).collect();
         self.episode_return = vec![0.0; n];
-        let specs: Vec<ResetSpec> = self.current.clone().iter().map(|p| self.spec(p)).collect();
+        let specs: Vec<ResetSpec> = self.current.iter().map(|p| self.spec(p)).collect();
         env.reset(&specs)
     }
 
@@ -285,7 +285,7 @@ impl PpoTrainer {
             let acted = policy.act(&batch, &instructions, self.config.temperature)?;
             buffer.observations.push(if cache_patches { acted.patches.shallow_clone() } else { batch });
             let actions = policy.decode_actions(&acted.out.tokens)?;
-            let next: Vec<ResetSpec> = self.upcoming.clone().iter().map(|p| self.spec(p)).collect();
+            let next: Vec<ResetSpec> = self.upcoming.iter().map(|p| self.spec(p)).collect();
             let steps = env.step(&actions, &next)?;
             self.env_steps += n as u64;
             buffer.tokens.extend(Vec::<i64>::try_from(acted.out.tokens.flatten(0, -1))?);

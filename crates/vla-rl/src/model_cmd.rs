@@ -73,37 +73,18 @@ pub enum BenchCommand {
     Decode(DecodeBenchArgs),
     /// The PPO update's scoring pass (teacher-forced log-probs + backward) per minibatch: from
     /// images with trainable vision, and from cached patch embeddings with frozen vision.
-    Update(UpdateBenchArgs),
+    Update(BenchCaseArgs),
 }
 
+/// What to measure, for every model benchmark.
 #[derive(Args)]
-pub struct UpdateBenchArgs {
-    /// Model configs: built-in names or config.json paths.
-    #[arg(long, default_value = "tiny", value_delimiter = ',')]
-    pub configs: Vec<String>,
-    /// Minibatch sizes.
-    #[arg(long, default_value = "64", value_delimiter = ',')]
-    pub batches: Vec<i64>,
-    #[arg(long)]
-    pub threads: Option<i32>,
-    /// Timed runs per case (after one warm-up); the median is reported.
-    #[arg(long, default_value_t = 5)]
-    pub reps: usize,
-    #[arg(long, default_value_t = 0)]
-    pub seed: i64,
-    /// Also write the markdown report here.
-    #[arg(long, value_name = "FILE.md")]
-    pub out: Option<PathBuf>,
-}
-
-#[derive(Args)]
-pub struct DecodeBenchArgs {
+pub struct BenchCaseArgs {
     /// Model configs: built-in names (tiny, small, tiny-224, ...) or config.json paths.
     #[arg(long, default_value = "tiny,small", value_delimiter = ',')]
     pub configs: Vec<String>,
     #[arg(long, default_value = "1,16,64", value_delimiter = ',')]
     pub batches: Vec<i64>,
-    /// Intra-op threads for both sides (default: libtorch's default).
+    /// Intra-op threads (default: libtorch's default).
     #[arg(long)]
     pub threads: Option<i32>,
     /// Timed runs per case (after one warm-up); the median is reported.
@@ -114,6 +95,12 @@ pub struct DecodeBenchArgs {
     /// Also write the markdown report here.
     #[arg(long, value_name = "FILE.md")]
     pub out: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub struct DecodeBenchArgs {
+    #[command(flatten)]
+    pub case: BenchCaseArgs,
     /// Python with torch/transformers/timm (default: $VLA_RL_VENV/bin/python, else the workspace .venv).
     #[arg(long)]
     pub python: Option<PathBuf>,
@@ -489,7 +476,7 @@ pub fn bench(command: BenchCommand) -> Result<()> {
 /// Samples/s of the update's scoring pass both ways. The full path runs both vision towers and
 /// the projector forward and backward; the cached path starts from the patch embeddings the
 /// rollout kept (as the trainer does with `ppo.train_vision = false`), so only the LLM runs.
-fn bench_update(args: UpdateBenchArgs) -> Result<()> {
+fn bench_update(args: BenchCaseArgs) -> Result<()> {
     if let Some(n) = args.threads {
         tch::set_num_threads(n);
     }
@@ -507,7 +494,6 @@ fn bench_update(args: UpdateBenchArgs) -> Result<()> {
         let (size, fused) = (m.dims.image_size, m.config.use_fused_vision_backbone);
         let (start, bins) = m.action_token_range();
         let opts = SampleOptions::default();
-        let vision = |n: &str| n.starts_with("vision_backbone.") || n.starts_with("projector.");
         for &b in &args.batches {
             tch::manual_seed(args.seed + b);
             let images = Tensor::randint(256, [b, size, size, 3], (Kind::Uint8, Device::Cpu));
@@ -531,7 +517,7 @@ fn bench_update(args: UpdateBenchArgs) -> Result<()> {
             eprintln!("bench update: {name} B={b}, from images");
             let full = time_median(args.reps, || step(m.score(&pixels, &prompts, &tokens, &opts)?))?;
             for (n, mut v) in ck.vs.variables() {
-                if vision(&n) {
+                if openvla::OpenVla::is_vision_variable(&n) {
                     let _ = v.requires_grad_(false);
                 }
             }
@@ -562,7 +548,7 @@ fn bench_update(args: UpdateBenchArgs) -> Result<()> {
 }
 
 fn bench_decode(args: DecodeBenchArgs) -> Result<()> {
-    if let Some(n) = args.threads {
+    if let Some(n) = args.case.threads {
         tch::set_num_threads(n);
     }
     let threads = tch::get_num_threads();
@@ -570,11 +556,11 @@ fn bench_decode(args: DecodeBenchArgs) -> Result<()> {
     let script = workspace_path("benches/baseline/decode_hf.py");
     let mut cases = Vec::new();
     let mut versions = None;
-    for name in &args.configs {
+    for name in &args.case.configs {
         let (_, config) = resolve_config(Path::new(name))?;
         let tmp = tempfile::tempdir().context("creating a temporary folder")?;
         let dir = tmp.path().join("checkpoint");
-        openvla::checkpoint::init_random_with_seed(&config, &dir, args.seed)?;
+        openvla::checkpoint::init_random_with_seed(&config, &dir, args.case.seed)?;
         let ck = openvla::load(&dir, LoadOptions::default())?;
         let tok = ck.tokenizer.as_ref().context("bench checkpoint has no tokenizer")?;
         let m = &ck.model;
@@ -582,9 +568,9 @@ fn bench_decode(args: DecodeBenchArgs) -> Result<()> {
         let vocab = m.config.text_config.vocab_size;
         let params = config.num_parameters()?;
         let mut inputs = Vec::new();
-        for &b in &args.batches {
+        for &b in &args.case.batches {
             eprintln!("bench decode: {name} B={b} (Rust)");
-            tch::manual_seed(args.seed + b);
+            tch::manual_seed(args.case.seed + b);
             let images = Tensor::randint(256, [b, size, size, 3], (Kind::Uint8, Device::Cpu));
             let pixels = openvla::preprocess_images(&images, size, fused)?;
             let instr: Vec<&str> = (0..b as usize).map(|i| INSTRUCTIONS[i % INSTRUCTIONS.len()]).collect();
@@ -593,11 +579,11 @@ fn bench_decode(args: DecodeBenchArgs) -> Result<()> {
             let full = SampleOptions { temperature: 0.0, restrict_to_actions: false, action_dim: 7 };
             let actor = SampleOptions { temperature: 0.0, ..Default::default() };
             let mut tokens = Tensor::new();
-            let rust_s = time_median(args.reps, || {
+            let rust_s = time_median(args.case.reps, || {
                 tokens = m.sample(&pixels, &prompts, &full)?.tokens;
                 Ok(())
             })?;
-            let actor_s = time_median(args.reps, || m.sample(&pixels, &prompts, &actor).map(|_| ()))?;
+            let actor_s = time_median(args.case.reps, || m.sample(&pixels, &prompts, &actor).map(|_| ()))?;
             let file = tmp.path().join(format!("inputs-b{b}.safetensors"));
             let named = [
                 ("pixel_values", pixels.contiguous()),
@@ -628,7 +614,7 @@ fn bench_decode(args: DecodeBenchArgs) -> Result<()> {
             .arg(&script)
             .arg(&dir)
             .arg("--reps")
-            .arg(args.reps.to_string())
+            .arg(args.case.reps.to_string())
             .arg("--threads")
             .arg(threads.to_string())
             .arg("--inputs")
@@ -649,8 +635,8 @@ fn bench_decode(args: DecodeBenchArgs) -> Result<()> {
             v["threads"]
         ));
         let results = v["results"].as_array().context("baseline JSON: no `results` array")?;
-        let first = cases.len() - args.batches.len();
-        ensure!(results.len() == args.batches.len(), "baseline returned {} results", results.len());
+        let first = cases.len() - args.case.batches.len();
+        ensure!(results.len() == args.case.batches.len(), "baseline returned {} results", results.len());
         for (case, r) in cases[first..].iter_mut().zip(results) {
             let secs = r["median_s"].as_f64().context("baseline JSON: no `median_s`")?;
             let toks: Vec<i64> = r["tokens"]
@@ -662,9 +648,9 @@ fn bench_decode(args: DecodeBenchArgs) -> Result<()> {
             case.hf = Some((secs, toks));
         }
     }
-    let report = decode_report(&cases, threads, versions.as_deref(), args.reps);
+    let report = decode_report(&cases, threads, versions.as_deref(), args.case.reps);
     print!("{report}");
-    if let Some(path) = &args.out {
+    if let Some(path) = &args.case.out {
         std::fs::write(path, &report).with_context(|| format!("writing {}", path.display()))?;
     }
     let bad: usize = cases.iter().map(mismatches).sum();
