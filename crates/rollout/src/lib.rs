@@ -2,6 +2,7 @@
 //!
 //! The engine knows nothing of models: it moves actions in and observations out. See
 //! docs/ENGINE.md for the process layout, the shared-memory format and fault handling.
+pub mod demos;
 pub mod protocol;
 pub mod python;
 pub mod shm;

@@ -4,25 +4,11 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use anyhow::{bail, ensure, Context, Result};
+use anyhow::{bail, ensure, Result};
 use openvla::config::ActionStats;
 use openvla::ActionTokenizer;
-use safetensors::SafeTensors;
-use serde::Deserialize;
+use rollout::demos::{DemoEpisode, DemoIndex};
 use tch::{Kind, Tensor};
-
-#[derive(Deserialize)]
-struct Index {
-    format: String,
-    episodes: Vec<IndexEntry>,
-}
-
-#[derive(Deserialize)]
-struct IndexEntry {
-    path: String,
-    task: String,
-    success: bool,
-}
 
 /// All steps of the successful episodes of a demo folder.
 pub struct DemoSet {
@@ -37,46 +23,25 @@ pub struct DemoSet {
 }
 
 impl DemoSet {
+    /// Reads the folder with `rollout::demos` (which checks shapes, dtypes and finiteness).
     pub fn load(dir: &Path) -> Result<Self> {
-        let index_path = dir.join("index.json");
-        let index: Index = serde_json::from_str(
-            &std::fs::read_to_string(&index_path)
-                .with_context(|| format!("reading {}", index_path.display()))?,
-        )
-        .with_context(|| format!("parsing {}", index_path.display()))?;
-        ensure!(
-            index.format == "vla_rl_envs.demos.v1",
-            "{}: unknown format {:?}",
-            index_path.display(),
-            index.format
-        );
+        let index = DemoIndex::load(dir)?;
         let (mut images, mut actions, mut instruction_ids) = (Vec::new(), Vec::new(), Vec::new());
         let mut instructions: Vec<String> = Vec::new();
-        let mut episodes = 0;
+        let mut first_shape: Option<(String, [usize; 4])> = None;
         for entry in index.episodes.iter().filter(|e| e.success) {
-            let path = dir.join(&entry.path);
-            let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
-            let (_, metadata) = SafeTensors::read_metadata(&bytes)
-                .with_context(|| format!("{}: not a safetensors file", path.display()))?;
-            let file =
-                SafeTensors::deserialize(&bytes).with_context(|| format!("{}: corrupt", path.display()))?;
-            let instruction = metadata
-                .metadata()
-                .as_ref()
-                .and_then(|m| m.get("instruction").cloned())
-                .with_context(|| format!("{}: no instruction in the metadata", path.display()))?;
-            let image = tensor(&file, "images", Kind::Uint8, &path)?;
-            let action = tensor(&file, "actions", Kind::Float, &path)?;
-            let steps = image.size()[0];
-            ensure!(
-                action.size() == [steps, 7],
-                "{}: actions {:?} for {steps} images",
-                path.display(),
-                action.size()
-            );
-            if action.isfinite().logical_not().any().int64_value(&[]) != 0 {
-                bail!("{} (task {}): actions contain NaN or Inf", path.display(), entry.task);
+            let episode = DemoEpisode::load(dir, entry)?;
+            let [steps, h, w, c] = episode.image_shape;
+            // One batch tensor needs one image size; say which file breaks it.
+            match &first_shape {
+                None => first_shape = Some((episode.path.display().to_string(), episode.image_shape)),
+                Some((first, [_, h0, w0, _])) => ensure!(
+                    (h, w) == (*h0, *w0),
+                    "{}: images are {h}x{w}, but {first} has {h0}x{w0}",
+                    episode.path.display()
+                ),
             }
+            let instruction = episode.metadata.instruction;
             let id = match instructions.iter().position(|i| *i == instruction) {
                 Some(id) => id,
                 None => {
@@ -84,11 +49,17 @@ impl DemoSet {
                     instructions.len() - 1
                 }
             };
-            instruction_ids.extend(std::iter::repeat_n(id, steps as usize));
-            images.push(image);
-            actions.push(action);
-            episodes += 1;
+            instruction_ids.extend(std::iter::repeat_n(id, steps));
+            images.push(Tensor::from_slice(&episode.images).view([
+                steps as i64,
+                h as i64,
+                w as i64,
+                c as i64,
+            ]));
+            let flat: Vec<f32> = episode.actions.iter().flatten().copied().collect();
+            actions.push(Tensor::from_slice(&flat).view([steps as i64, 7]));
         }
+        let episodes = images.len();
         if episodes == 0 {
             bail!("{}: no successful episodes", dir.display());
         }
@@ -155,25 +126,42 @@ pub fn normalize(action: &[f64], stats: &ActionStats) -> Vec<f64> {
         .collect()
 }
 
-fn tensor(file: &SafeTensors<'_>, name: &str, kind: Kind, path: &Path) -> Result<Tensor> {
-    let view = file.tensor(name).with_context(|| format!("{}: no tensor `{name}`", path.display()))?;
-    let expected = match kind {
-        Kind::Uint8 => safetensors::Dtype::U8,
-        _ => safetensors::Dtype::F32,
-    };
-    ensure!(
-        view.dtype() == expected,
-        "{}: `{name}` is {:?}, expected {expected:?}",
-        path.display(),
-        view.dtype()
-    );
-    let shape: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
-    Ok(Tensor::from_data_size(view.data(), &shape, kind))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rollout::demos::fixture::{write, Episode};
+
+    #[test]
+    fn loads_the_successful_episodes_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut a = Episode::still("s/a", 3, true);
+        a.actions[1][0] = 0.5;
+        let b = Episode::still("s/b", 4, false);
+        let c = Episode::still("s/c", 2, true);
+        write(dir.path(), &[a, b, c]).unwrap();
+        let set = DemoSet::load(dir.path()).unwrap();
+        assert_eq!((set.episodes, set.len()), (2, 5));
+        assert_eq!(set.images.size(), [5, 4, 4, 3]);
+        assert_eq!(set.actions.size(), [5, 7]);
+        assert_eq!(set.actions.double_value(&[1, 0]), 0.5);
+        assert_eq!(set.images.int64_value(&[1, 0, 0, 0]), 7, "step 1 of the first episode");
+        assert_eq!(set.instruction_ids, [0, 0, 0, 1, 1]);
+        assert_eq!(set.instructions, ["do s/a", "do s/c"]);
+    }
+
+    #[test]
+    fn mixed_image_sizes_and_no_successes_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut big = Episode::still("s/b", 2, true);
+        big.image_hw = 8;
+        write(dir.path(), &[Episode::still("s/a", 2, true), big]).unwrap();
+        let err = format!("{:#}", DemoSet::load(dir.path()).err().unwrap());
+        assert!(err.contains("s/b/0001.safetensors: images are 8x8") && err.contains("4x4"), "{err}");
+        let dir = tempfile::tempdir().unwrap();
+        write(dir.path(), &[Episode::still("s/a", 2, false)]).unwrap();
+        let err = format!("{:#}", DemoSet::load(dir.path()).err().unwrap());
+        assert!(err.contains("no successful episodes"), "{err}");
+    }
 
     #[test]
     fn normalize_inverts_unnormalize_inside_the_range() {
