@@ -20,6 +20,18 @@ if ((${#missing[@]})); then
   DEBIAN_FRONTEND=noninteractive $sudo_cmd apt-get install -y -qq "${missing[@]}" >/dev/null
 fi
 
+# 1b. A TrueType font for the PNG figures of crates/plot (text via pure-Rust ab_glyph, which reads
+#     a .ttf at run time; crates/plot/src/lib.rs lists the paths it tries).
+if [ ! -f /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf ] && [ -z "${VLA_RL_PLOT_FONT:-}" ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    log "installing fonts-dejavu-core (Debian) for the plots' text"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq fonts-dejavu-core >/dev/null
+  else
+    log "no DejaVuSans.ttf: figures need a font; run \`sudo apt-get install fonts-dejavu-core\` or set VLA_RL_PLOT_FONT=/path/to/font.ttf"
+  fi
+fi
+
 # 2. The cached environment: one per (python version, requirements.txt).
 pyver="$("$python" -c 'import sys; print("%d.%d" % sys.version_info[:2])')"
 key="$( (echo "$pyver"; cat "$root/requirements.txt") | sha256sum | cut -c1-16)"
