@@ -26,6 +26,9 @@ pub struct TrainConfig {
     pub ppo: PpoSection,
     pub curriculum: CurriculumConfig,
     pub eval: EvalConfig,
+    /// The process reward model (issue 6): `[rprm.labels]` are its pseudo-labels
+    /// (reward_model/README.md).
+    pub rprm: reward_model::RprmConfig,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -216,7 +219,7 @@ impl TrainConfig {
                 bail!("invalid config: {message}");
             }
         }
-        Ok(())
+        self.rprm.labels.validate()
     }
 }
 
@@ -276,6 +279,19 @@ mod tests {
         let c =
             TrainConfig::load(None, &["ppo.iterations=3".into(), "tasks=tabletop_spatial".into()]).unwrap();
         assert_eq!((c.ppo.iterations, c.tasks.as_str()), (3, "tabletop_spatial"));
+    }
+
+    #[test]
+    fn the_rprm_section_matches_its_rust_defaults() {
+        let c = TrainConfig::load(None, &[]).unwrap();
+        assert_eq!(c.rprm, reward_model::RprmConfig::default());
+        let c = TrainConfig::load(None, &["rprm.labels.failure_scale=0.25".into()]).unwrap();
+        assert_eq!(c.rprm.labels.failure_scale, 0.25);
+        let err =
+            format!("{:#}", TrainConfig::load(None, &["rprm.labels.speed_window=2".into()]).unwrap_err());
+        assert!(err.contains("speed_window must be odd"), "{err}");
+        let err = TrainConfig::load(None, &["rprm.labels.speed_windw=3".into()]).unwrap_err().to_string();
+        assert!(err.contains("speed_windw") && err.contains("speed_window"), "{err}");
     }
 
     #[test]
