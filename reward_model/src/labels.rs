@@ -77,7 +77,7 @@ impl Default for LabelConfig {
     fn default() -> Self {
         Self {
             speed_window: 1,
-            keyframe_speed_fraction: 0.6,
+            keyframe_speed_fraction: 0.8,
             min_keyframe_gap: 3,
             edge_steps: 2,
             event_weight: 1.0,

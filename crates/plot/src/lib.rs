@@ -48,7 +48,8 @@ pub const FONT_PATHS: &[&str] = &[
 /// Environment variable naming a TTF to use instead of [`FONT_PATHS`].
 pub const FONT_ENV: &str = "VLA_RL_PLOT_FONT";
 
-/// Distinct colours (series i of a panel gets colour i mod 10), readable on white.
+/// Distinct colours (series i of a panel gets colour i mod 10 unless it names one), readable on
+/// white.
 const PALETTE: [RGBColor; 10] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
@@ -81,11 +82,14 @@ pub struct Series {
     /// (x, lo, hi): a shaded band in the series' colour (e.g. a Wilson interval).
     pub band: Option<Vec<(f64, f64, f64)>>,
     pub style: Style,
+    /// Palette index (mod 10); `None`: the series' position in its panel. Fix it to keep one
+    /// quantity in one colour across panels that do not all have the same series.
+    pub colour: Option<usize>,
 }
 
 impl Series {
     pub fn new(label: impl Into<String>, points: Vec<(f64, f64)>, style: Style) -> Self {
-        Self { label: label.into(), points, band: None, style }
+        Self { label: label.into(), points, band: None, style, colour: None }
     }
 
     pub fn line(label: impl Into<String>, points: Vec<(f64, f64)>) -> Self {
@@ -104,6 +108,16 @@ impl Series {
     pub fn band(mut self, band: Vec<(f64, f64, f64)>) -> Self {
         self.band = Some(band);
         self
+    }
+
+    /// Draws the series in palette colour `index` (mod 10).
+    pub fn colour(mut self, index: usize) -> Self {
+        self.colour = Some(index);
+        self
+    }
+
+    fn rgb(&self, position: usize) -> RGBColor {
+        PALETTE[self.colour.unwrap_or(position) % PALETTE.len()]
     }
 }
 
@@ -269,7 +283,7 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, panel: &Panel) -> Re
     // Bands first, so every line stays visible on top of them.
     for (i, s) in panel.series.iter().enumerate() {
         if let Some(band) = &s.band {
-            let colour = PALETTE[i % PALETTE.len()];
+            let colour = s.rgb(i);
             let outline: Vec<(f64, f64)> = band
                 .iter()
                 .map(|&(x, _, hi)| (x, hi))
@@ -281,7 +295,7 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, panel: &Panel) -> Re
         }
     }
     for (i, s) in panel.series.iter().enumerate() {
-        let colour = PALETTE[i % PALETTE.len()];
+        let colour = s.rgb(i);
         let stroke = colour.stroke_width(2);
         match s.style {
             Style::Line => {
@@ -335,7 +349,7 @@ fn draw_legend(area: &DrawingArea<BitMapBackend<'_>, Shift>, panel: &Panel) -> R
             x = 10;
             y += LEGEND_LINE as i32;
         }
-        let colour = PALETTE[i % PALETTE.len()];
+        let colour = s.rgb(i);
         match s.style {
             Style::Markers => area.draw(&Circle::new((x + 11, y), 4, colour.filled())),
             Style::Line | Style::Steps => {
@@ -413,6 +427,7 @@ mod tests {
                 ]))
                 .series(Series::steps("gripper", vec![(0.0, 0.0), (8.0, 1.0), (20.0, 1.0)]))
                 .series(Series::markers("events", vec![(8.0, 0.5)]))
+                .series(Series::line("fixed colour", vec![(0.0, 0.9), (20.0, 0.9)]).colour(15))
                 .y_range(0.0, 1.0),
             Panel::new("third", "x", "y").series(Series::markers("constant", vec![(1.0, 2.0), (1.0, 2.0)])),
         ];
@@ -421,10 +436,12 @@ mod tests {
         assert_eq!((w, h), (2 * PANEL_SIZE.0, TITLE_HEIGHT + 2 * PANEL_SIZE.1));
         let white = count_colour(&rgb, WHITE);
         assert!(white < (w * h) as usize * 97 / 100, "mostly blank: {white} of {} white", w * h);
-        // The first three series colours all appear (lines, steps, markers).
-        for c in &PALETTE[..3] {
-            assert!(count_colour(&rgb, *c) > 20, "colour {c:?} missing");
+        // The first three series colours appear (lines, steps, markers), and the fixed one
+        // (15 mod 10) instead of its position's (3).
+        for c in [PALETTE[0], PALETTE[1], PALETTE[2], PALETTE[5]] {
+            assert!(count_colour(&rgb, c) > 20, "colour {c:?} missing");
         }
+        assert_eq!(count_colour(&rgb, PALETTE[3]), 0);
         // Text was rendered: dark anti-aliased pixels exist beyond the black axes.
         let greys =
             rgb.chunks_exact(3).filter(|p| p[0] == p[1] && p[1] == p[2] && p[0] > 30 && p[0] < 200).count();

@@ -2,6 +2,7 @@
 
 mod envs_cmd;
 mod model_cmd;
+mod rprm_cmd;
 
 use std::path::PathBuf;
 
@@ -66,6 +67,9 @@ enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(model_cmd::BenchCommand),
+    /// The process reward model (RPRM): pseudo-labels from demonstrations.
+    #[command(subcommand)]
+    Rprm(rprm_cmd::RprmCommand),
 }
 
 fn load_config(args: &TrainArgs) -> Result<TrainConfig> {
@@ -85,6 +89,7 @@ fn main() -> Result<()> {
         Some(Command::InitModel(args)) => model_cmd::init_model(args),
         Some(Command::Predict(args)) => model_cmd::predict(args),
         Some(Command::Bench(command)) => model_cmd::bench(command),
+        Some(Command::Rprm(command)) => rprm_cmd::run(command, &load_config(&cli.train)?),
         Some(Command::Eval { policy }) => {
             trainer::pipeline::evaluate_command(&load_config(&cli.train)?, &policy)
         }
