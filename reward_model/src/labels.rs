@@ -34,10 +34,19 @@
 //!    of ±`milestone_half_window` steps around each gripper change, centred `close_offset` steps
 //!    after an open→close flip (when the grasp has settled) and at a close→open flip, 1 on the
 //!    last `final_steps` steps of a successful episode, 0 elsewhere. The released code uses ±2,
-//!    11 and 10 steps on LIBERO's teleoperated demos at 20 Hz (a few hundred steps, the gripper
-//!    takes ~10 steps to close); our scripted demos are 16-24 steps (lift) to ~100 (long tasks)
-//!    at 25 Hz, the fingers close within one step and the expert holds the grasp 3 steps, so the
-//!    defaults are ±1, 2 and 3: the window after a close covers the 3 held steps.
+//!    11 and 10 steps on LIBERO (episodes of up to 220-520 steps at 20 Hz); our scripted demos
+//!    are 15-24 steps (lift) to at most ~100 (long tasks) at 25 Hz, the fingers close within one
+//!    step and the expert holds the grasp for 3 steps, so the defaults are ±1, 2 and 3: the
+//!    window after a close at e covers e+1..e+3, the steps after the fingers have shut on the
+//!    object (the grasp held, then the first lift step).
+//!
+//! Defaults, checked on 300 lift demos recorded with the default `[demos]` settings and on
+//! freshly recorded goal, spatial and long demos (reward_model/README.md): `speed_window = 1`,
+//! because the expert's slow-downs at waypoints last a single control step and a 3-step average
+//! erases most of them (lift demos: 0.34 -> 0.07 keyframes per episode); noisier data wants a
+//! wider window (demos recorded with `noise_std` 0.6: 6.6 keyframes per episode, 3.1 with 3
+//! steps). `keyframe_speed_fraction = 0.8`: the minima that the demos' action noise makes sit at
+//! 0.85-1 x the median speed, the expert's waypoint stops at 0.03-0.8 x.
 
 use anyhow::{bail, ensure, Context, Result};
 use rollout::demos::DemoEpisode;

@@ -9,9 +9,10 @@
 //!
 //! ```no_run
 //! use plot::{Panel, Series};
-//! let panel = Panel::new("success", "env steps", "success rate")
-//!     .series(Series::line("sft", vec![(0.0, 0.1), (1e4, 0.3)]).band(vec![(0.0, 0.05, 0.2), (1e4, 0.2, 0.4)]))
-//!     .y_range(0.0, 1.0);
+//! // Success vs env steps with a shaded 95% interval.
+//! let sft = Series::line("sft", vec![(0.0, 0.1), (1e4, 0.3)])
+//!     .band(vec![(0.0, 0.05, 0.2), (1e4, 0.2, 0.4)]);
+//! let panel = Panel::new("success", "env steps", "success rate").series(sft).y_range(0.0, 1.0);
 //! plot::write_png("success.png".as_ref(), "lift_blue_can", &[panel], 1).unwrap();
 //! ```
 

@@ -89,7 +89,7 @@ fn label(demos: &Path, out: &Path, episodes_plot: usize, cfg: &LabelConfig) -> R
         .with_context(|| format!("writing {}", json_path.display()))?;
 
     let png_path = out.join("labels.png");
-    let shown = plotted(&index.episodes, episodes_plot);
+    let shown = plotted(&index.episodes, &labels, episodes_plot);
     if !shown.is_empty() {
         let panels: Vec<Panel> = shown.iter().map(|&i| panel(&index.episodes[i], &labels[i])).collect();
         let title = format!("RPRM pseudo-labels: {}", demos.display());
@@ -126,19 +126,25 @@ fn record<'a>(entry: &'a IndexEntry, l: &'a EpisodeLabels) -> EpisodeRecord<'a> 
     }
 }
 
-/// Up to `n` episode indices spread evenly over the index; the first failure replaces the last
-/// pick when none of them failed, so a failure's labels are seen too.
-fn plotted(episodes: &[IndexEntry], n: usize) -> Vec<usize> {
+/// Up to `n` episode indices spread evenly over the index. When none of them failed or none has
+/// a keyframe, the first episode that does replaces a pick from the end, so the figure shows
+/// those cases too when the folder has them.
+fn plotted(episodes: &[IndexEntry], labels: &[EpisodeLabels], n: usize) -> Vec<usize> {
     let n = n.min(episodes.len());
     let mut picks: Vec<usize> = (0..n).map(|k| k * episodes.len() / n).collect();
-    if let Some(first_failure) = episodes.iter().position(|e| !e.success) {
-        if !picks.iter().any(|&i| !episodes[i].success) {
-            if let Some(last) = picks.last_mut() {
-                *last = first_failure;
-            }
-            picks.sort_unstable();
+    let wanted: [&dyn Fn(usize) -> bool; 2] =
+        [&|i| !episodes[i].success, &|i| !labels[i].keyframes.is_empty()];
+    let mut replace = n;
+    for want in wanted {
+        if replace == 0 || picks.iter().any(|&i| want(i)) {
+            continue;
+        }
+        if let Some(first) = (0..episodes.len()).find(|&i| want(i) && !picks.contains(&i)) {
+            replace -= 1;
+            picks[replace] = first;
         }
     }
+    picks.sort_unstable();
     picks
 }
 
@@ -238,15 +244,32 @@ mod tests {
     }
 
     #[test]
-    fn the_plot_shows_a_failure_and_spreads_over_the_index() {
+    fn the_plot_spreads_over_the_index_and_shows_a_failure_and_a_keyframe() {
         let entry = |success| IndexEntry { path: "p".into(), task: "t".into(), length: 1, success };
+        let labels = |keyframes: &[usize]| -> Vec<EpisodeLabels> {
+            (0..8)
+                .map(|i| EpisodeLabels {
+                    progress: vec![0.0],
+                    milestone: vec![0.0],
+                    speed: vec![0.0],
+                    speed_threshold: 0.0,
+                    gripper_closed: vec![false],
+                    events: vec![],
+                    keyframes: if keyframes.contains(&i) { vec![0] } else { vec![] },
+                })
+                .collect()
+        };
         let all_ok: Vec<IndexEntry> = (0..8).map(|_| entry(true)).collect();
-        assert_eq!(plotted(&all_ok, 4), [0, 2, 4, 6]);
-        assert_eq!(plotted(&all_ok, 20).len(), 8);
+        assert_eq!(plotted(&all_ok, &labels(&[]), 4), [0, 2, 4, 6]);
+        assert_eq!(plotted(&all_ok, &labels(&[]), 20).len(), 8);
+        assert_eq!(plotted(&all_ok, &labels(&[2]), 4), [0, 2, 4, 6], "2 has a keyframe already");
+        assert_eq!(plotted(&all_ok, &labels(&[3, 5]), 4), [0, 2, 3, 4]);
         let mut one_failure = all_ok.clone();
         one_failure[7].success = false;
-        assert_eq!(plotted(&one_failure, 4), [0, 2, 4, 7]);
-        assert_eq!(plotted(&one_failure, 0), Vec::<usize>::new());
+        assert_eq!(plotted(&one_failure, &labels(&[]), 4), [0, 2, 4, 7]);
+        assert_eq!(plotted(&one_failure, &labels(&[5]), 4), [0, 2, 5, 7]);
+        assert_eq!(plotted(&one_failure, &labels(&[5]), 1), [7]);
+        assert_eq!(plotted(&one_failure, &labels(&[]), 0), Vec::<usize>::new());
     }
 
     #[test]
