@@ -10,6 +10,7 @@ pub mod layers;
 pub mod llama;
 pub mod lora;
 pub mod openvla;
+pub mod optim;
 pub mod preprocess;
 pub mod projector;
 pub mod value_head;

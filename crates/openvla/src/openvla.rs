@@ -243,6 +243,16 @@ impl OpenVla {
         })
     }
 
+    /// The LLM's hidden state at each example's last real prompt position, [B, hidden], with
+    /// gradients: the state that predicts the first action token, which heads on the VLM (the
+    /// reward model's progress head) read.
+    pub fn prompt_hidden_from_patches(&self, patches: &Tensor, prompts: &PromptBatch) -> Result<Tensor> {
+        let mm = self.multimodal_inputs_from_patches(patches, &prompts.input_ids, &prompts.attention_mask)?;
+        let h = self.language_model.forward_embeds(&mm.embeds, &mm.positions, &mm.mask, None);
+        let last = last_real_index(&mm.mask);
+        Ok(h.gather(1, &last.view([-1, 1, 1]).expand([-1, 1, h.size()[2]], false), false).squeeze_dim(1))
+    }
+
     /// Teacher-forced log-probs/entropy of given action tokens [B, action_dim] (with gradients).
     pub fn score(
         &self,
