@@ -7,7 +7,11 @@
 use std::path::{Path, PathBuf};
 
 fn main() {
-    println!("cargo:rerun-if-changed=../../build/link.rs");
+    let manifest = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap());
+    // This script's path from the crate using it (crates/* and reward_model/ sit at two depths).
+    if let Some(root) = manifest.ancestors().find(|d| d.join("build/link.rs").is_file()) {
+        println!("cargo:rerun-if-changed={}", root.join("build/link.rs").display());
+    }
     println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
     let mut rpaths: Vec<PathBuf> = Vec::new();
     if let Ok(lib) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
@@ -24,7 +28,6 @@ fn main() {
     for dir in rpaths {
         println!("cargo:rustc-link-arg=-Wl,-rpath,{}", dir.display());
     }
-    let manifest = PathBuf::from(std::env::var("CARGO_MANIFEST_DIR").unwrap());
     if let Some(venv) = find_venv(&manifest) {
         println!("cargo:rustc-env=VLA_RL_BUILD_VENV={}", venv.display());
     }

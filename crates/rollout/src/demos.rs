@@ -296,6 +296,77 @@ fn rows7(path: &Path, name: &str, view: &TensorView<'_>, steps: usize) -> Result
     Ok(flat.chunks_exact(ACTION_DIM).map(|r| r.try_into().expect("7 floats")).collect())
 }
 
+/// One episode for `write_episode`: flat row-major arrays, T steps.
+pub struct EpisodeData<'a> {
+    /// uint8 [T, hw, hw, 3].
+    pub images: &'a [u8],
+    pub image_hw: usize,
+    /// f32 [T, 7]: what was executed (a policy's actions are their own labels).
+    pub actions: &'a [f32],
+    /// f32 [T, proprio_len].
+    pub proprio: &'a [f32],
+    pub proprio_len: usize,
+    pub rewards: &'a [f32],
+    /// The string metadata (`task`, `instruction`, `success`, ...; envs/README.md).
+    pub metadata: HashMap<String, String>,
+}
+
+/// Writes one episode file of this format (`vla_rl_envs.record` writes the experts'; this writes
+/// a policy's, e.g. `vla-rl eval --save-episodes`), with `gripper_events` computed as the
+/// environment counts them.
+pub fn write_episode(path: &Path, e: &EpisodeData<'_>) -> Result<()> {
+    let steps = e.rewards.len();
+    ensure!(
+        e.actions.len() == steps * ACTION_DIM
+            && e.images.len() == steps * e.image_hw * e.image_hw * 3
+            && e.proprio.len() == steps * e.proprio_len,
+        "{}: inconsistent episode arrays for {steps} steps",
+        path.display()
+    );
+    let f32_bytes = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    let (actions, proprio, rewards) = (f32_bytes(e.actions), f32_bytes(e.proprio), f32_bytes(e.rewards));
+    let events = gripper_events(e.actions);
+    let events: Vec<u8> = events.iter().flat_map(|x| x.to_le_bytes()).collect();
+    let hw = e.image_hw;
+    let views = [
+        ("images", TensorView::new(Dtype::U8, vec![steps, hw, hw, 3], e.images)?),
+        ("actions", TensorView::new(Dtype::F32, vec![steps, ACTION_DIM], &actions)?),
+        ("executed_actions", TensorView::new(Dtype::F32, vec![steps, ACTION_DIM], &actions)?),
+        ("proprio", TensorView::new(Dtype::F32, vec![steps, e.proprio_len], &proprio)?),
+        ("gripper_events", TensorView::new(Dtype::I64, vec![events.len() / 8], &events)?),
+        ("rewards", TensorView::new(Dtype::F32, vec![steps], &rewards)?),
+    ];
+    if let Some(parent) = path.parent() {
+        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+    }
+    safetensors::serialize_to_file(views, Some(e.metadata.clone()), path)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// Writes `dir/index.json` for `entries`.
+pub fn write_index(dir: &Path, entries: &[IndexEntry]) -> Result<()> {
+    let path = dir.join("index.json");
+    let json = serde_json::json!({"format": FORMAT, "episodes": entries});
+    std::fs::write(&path, serde_json::to_string_pretty(&json)?).with_context(|| format!("writing {}", path.display()))
+}
+
+/// Steps t where the commanded gripper flips, as the environment counts them (envs/env.py):
+/// the gripper starts open, a positive command closes it, zero leaves it as it is.
+pub fn gripper_events(actions: &[f32]) -> Vec<i64> {
+    let mut closed = false;
+    let mut events = Vec::new();
+    for (t, a) in actions.chunks(ACTION_DIM).enumerate() {
+        if a[6] != 0.0 {
+            let c = a[6] > 0.0;
+            if c != closed {
+                events.push(t as i64);
+            }
+            closed = c;
+        }
+    }
+    events
+}
+
 /// Writes demo folders in the recorder's format, for tests here and in other crates
 /// (`vla_rl_envs.record` is the real writer).
 pub mod fixture {
@@ -397,6 +468,45 @@ pub mod fixture {
 mod tests {
     use super::fixture::{write, Episode};
     use super::*;
+
+    #[test]
+    fn gripper_events_count_flips_from_open() {
+        let mut actions = vec![0.0f32; 7 * 6];
+        for (t, g) in [-1.0, 0.5, 0.0, 1.0, -0.2, -1.0].iter().enumerate() {
+            actions[t * 7 + 6] = *g;
+        }
+        // open (no event), close at 1, hold at 2, still closed at 3, open at 4.
+        assert_eq!(gripper_events(&actions), vec![1, 4]);
+    }
+
+    /// What `write_episode` writes, the reader reads back as it was given.
+    #[test]
+    fn a_written_policy_episode_reads_back() {
+        let dir = std::env::temp_dir().join(format!("vla-rl-write-episode-{}", std::process::id()));
+        let steps = 3;
+        let images: Vec<u8> = (0..steps * 2 * 2 * 3).map(|k| k as u8).collect();
+        let mut actions = vec![0.1f32; steps * 7];
+        for t in 0..steps {
+            actions[t * 7 + 6] = if t == 1 { 1.0 } else { -1.0 };
+        }
+        let proprio: Vec<f32> = (0..steps * 8).map(|k| k as f32 * 0.01).collect();
+        let rewards = vec![0.0, 0.0, 1.0];
+        let metadata: HashMap<String, String> = [("task", "s/t"), ("instruction", "do it"), ("success", "true")]
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect();
+        let data = EpisodeData { images: &images, image_hw: 2, actions: &actions, proprio: &proprio, proprio_len: 8, rewards: &rewards, metadata };
+        write_episode(&dir.join("s/t/0000.safetensors"), &data).unwrap();
+        let entry = IndexEntry { path: "s/t/0000.safetensors".into(), task: "s/t".into(), length: steps, success: true };
+        write_index(&dir, std::slice::from_ref(&entry)).unwrap();
+        let index = DemoIndex::load(&dir).unwrap();
+        let back = index.episode(0).unwrap();
+        assert_eq!(back.images, images);
+        assert_eq!(back.actions.iter().flatten().copied().collect::<Vec<f32>>(), actions);
+        assert_eq!(back.gripper_events.as_deref(), Some(&[1i64, 2][..]));
+        assert!(back.metadata.success);
+        std::fs::remove_dir_all(dir).unwrap();
+    }
 
     fn scripted(task: &str, success: bool) -> Episode {
         let mut ep = Episode::still(task, 5, success);

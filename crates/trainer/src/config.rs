@@ -25,6 +25,8 @@ pub struct TrainConfig {
     pub sft: SftConfig,
     pub ppo: PpoSection,
     pub curriculum: CurriculumConfig,
+    /// Sparse success, or success + λ · shaping from the RPRM (reward_model/README.md).
+    pub reward: reward_model::RewardConfig,
     pub eval: EvalConfig,
     /// The process reward model (issue 6): `[rprm.labels]` are its pseudo-labels
     /// (reward_model/README.md).

@@ -9,6 +9,7 @@ use serde::Serialize;
 use tch::Tensor;
 
 use crate::policy::Policy;
+use crate::record::EpisodeRecorder;
 use crate::sft::progress;
 use crate::stats::wilson_interval;
 
@@ -46,6 +47,7 @@ pub fn evaluate(
     episodes_per_task: usize,
     seed: u64,
     temperature: f64,
+    mut record: Option<&mut EpisodeRecorder>,
 ) -> Result<EvalReport> {
     let mut queue: VecDeque<ResetSpec> = VecDeque::new();
     for task in tasks {
@@ -77,12 +79,22 @@ pub fn evaluate(
         }
         let batch = Tensor::from_slice(&images).view([n as i64, side, side, 3]);
         let instructions: Vec<String> = (0..n).map(|i| env.instruction(i).to_string()).collect();
+        if let Some(r) = record.as_deref_mut() {
+            (0..n).filter(|&i| current[i].is_some()).for_each(|i| r.observe(env, i));
+        }
         let acted = policy.act(&batch, &instructions, temperature)?;
         let actions = policy.decode_actions(&acted.out.tokens)?;
         let next: Vec<ResetSpec> =
             (0..n).map(|i| upcoming[i].clone().unwrap_or_else(|| filler(env, i))).collect();
         let steps = env.step(&actions, &next)?;
         for (i, s) in steps.iter().enumerate() {
+            if let (Some(r), Some(spec)) = (record.as_deref_mut(), &current[i]) {
+                r.act(i, &actions[i], s.reward);
+                if s.reset {
+                    let number = (spec.seed - seed) as usize;
+                    r.finish(i, &spec.task, &instructions[i], spec.seed, number, s.success)?;
+                }
+            }
             if !s.reset {
                 continue;
             }

@@ -6,11 +6,14 @@ pub mod curriculum;
 pub mod demos;
 pub mod eval;
 pub mod gae;
-pub mod optim;
+/// AdamW lives with the model crate, so the reward model trains with the same optimiser.
+pub use openvla::optim;
 pub mod pipeline;
 pub mod policy;
 pub mod ppo;
+pub mod record;
 pub mod rl;
+pub mod rprm;
 pub mod sft;
 pub mod stats;
 pub mod tensorboard;

@@ -14,6 +14,7 @@ use crate::config::TrainConfig;
 use crate::curriculum::{Curriculum, Pair};
 use crate::demos::DemoSet;
 use crate::eval::{evaluate, table, EvalReport};
+use crate::record::EpisodeRecorder;
 use crate::policy::Policy;
 use crate::rl::{IterationSummary, PpoTrainer};
 use crate::tensorboard::EventWriter;
@@ -124,6 +125,13 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
             (0..n).map(move |k| (t.clone(), k))
         })
         .collect();
+    // The dense reward's model, trained on demos and the SFT policy's own episodes (cached).
+    let rprm_dir = if config.reward.kind()? != reward_model::shaping::Kind::Sparse {
+        println!("[3/4] RPRM for reward.kind = {:?}", config.reward.kind);
+        Some(crate::rprm::build(config, &mut policy, &mut env, &task_names, &demo_dir, device)?)
+    } else {
+        None
+    };
     policy.prepare_for_rl(&config.ppo, config.seed)?;
     let mut trainer = PpoTrainer::new(
         &policy,
@@ -132,6 +140,10 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
         candidates,
         config.seed,
     )?;
+    if let Some(dir) = rprm_dir {
+        let rprm = reward_model::Rprm::load(&dir, device)?;
+        trainer.shaper = Some(crate::rl::RewardShaper::new(config.reward.clone(), rprm, &policy)?);
+    }
     let checkpoints = run_dir.join("checkpoints");
     let metrics_path = run_dir.join("metrics.jsonl");
     match (checkpoint::latest(&checkpoints), resume) {
@@ -198,7 +210,7 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
     Ok(())
 }
 
-fn make_env(config: &TrainConfig, task_names: &[String]) -> Result<VecEnv> {
+pub fn make_env(config: &TrainConfig, task_names: &[String]) -> Result<VecEnv> {
     let mut env_config = VecEnvConfig::new(
         (0..config.env.num_envs).map(|i| task_names[i % task_names.len()].clone()).collect(),
         config.env.image_size,
@@ -209,7 +221,7 @@ fn make_env(config: &TrainConfig, task_names: &[String]) -> Result<VecEnv> {
     VecEnv::new(env_config)
 }
 
-fn device_of(config: &TrainConfig) -> Result<Device> {
+pub fn device_of(config: &TrainConfig) -> Result<Device> {
     Ok(match config.model.device.as_str() {
         "cpu" => Device::Cpu,
         "cuda" => Device::cuda_if_available(),
@@ -221,7 +233,7 @@ fn device_of(config: &TrainConfig) -> Result<Device> {
 /// `eval` settings. `which`: `latest` (the newest RL checkpoint, else the SFT policy), `sft`, an
 /// RL checkpoint folder (`.../checkpoints/iter-NNNNNN`) or a HF checkpoint folder. Writes
 /// `eval-<label>-t<temperature>.json` into the run folder and prints the success table.
-pub fn evaluate_command(config: &TrainConfig, which: &str) -> Result<()> {
+pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option<&Path>) -> Result<()> {
     let run_dir = config.run_dir();
     let task_names = tasks::resolve(&config.tasks)?;
     let device = device_of(config)?;
@@ -279,7 +291,19 @@ pub fn evaluate_command(config: &TrainConfig, which: &str) -> Result<()> {
         "evaluating {label}: {} episodes per task, temperature {}, random init states (seeds {}..)",
         e.episodes_per_task, e.temperature, e.seed
     );
-    let report = evaluate(&mut policy, &mut env, &task_names, e.episodes_per_task, e.seed, e.temperature)?;
+    let mut recorder = save_episodes.map(|dir| EpisodeRecorder::new(dir, &env)).transpose()?;
+    let report = evaluate(
+        &mut policy,
+        &mut env,
+        &task_names,
+        e.episodes_per_task,
+        e.seed,
+        e.temperature,
+        recorder.as_mut(),
+    )?;
+    if let (Some(r), Some(dir)) = (recorder.as_mut(), save_episodes) {
+        println!("episodes written: {} in {} (demos format)", r.write_index()?, dir.display());
+    }
     let path = run_dir.join(format!("eval-{label}-t{}.json", e.temperature));
     std::fs::write(&path, serde_json::to_string_pretty(&report)?)?;
     for (task, r) in report.tasks.iter().chain([(&"all".to_string(), &report.overall)]) {
@@ -328,7 +352,7 @@ fn evaluate_and_log(
     step: i64,
 ) -> Result<EvalReport> {
     let e = &config.eval;
-    let report = evaluate(policy, env, tasks, e.episodes_per_task, e.seed, e.temperature)?;
+    let report = evaluate(policy, env, tasks, e.episodes_per_task, e.seed, e.temperature, None)?;
     write_eval(&run_dir.join(format!("{tag}.json")), &report, log, tag, step)?;
     Ok(report)
 }

@@ -32,6 +32,8 @@ use crate::optim::AdamW;
 use crate::policy::Policy;
 use crate::ppo::{explained_variance, ppo_losses, Minibatch, PpoConfig};
 use crate::tensorboard::EventWriter;
+use reward_model::shaping::{shaping, Kind as RewardKind, Next};
+use reward_model::{RewardConfig, Rprm};
 
 /// Everything a rollout stores per (step, env), row-major [T][N].
 struct Buffer {
@@ -43,8 +45,45 @@ struct Buffer {
     tokens: Vec<i64>,
     logp: Vec<f32>,
     values: Vec<f32>,
+    /// Success reward + λ · shaping (what advantages see).
     rewards: Vec<f32>,
+    /// The shaping part of each reward, for the logs.
+    shaping: Vec<f32>,
     ends: Vec<StepEnd>,
+}
+
+/// The dense reward's parts: the RPRM and how its progress enters the reward.
+pub struct RewardShaper {
+    pub config: RewardConfig,
+    kind: RewardKind,
+    rprm: Rprm,
+    /// The RPRM's vision and projector are the policy's own, frozen: it scores the rollout's
+    /// patch embeddings instead of running the vision towers again.
+    shares_patches: bool,
+}
+
+impl RewardShaper {
+    pub fn new(config: RewardConfig, rprm: Rprm, policy: &Policy) -> Result<Self> {
+        let kind = config.kind()?;
+        let shares_patches = rprm.vision_frozen() && policy.vision_frozen() && same_vision(policy, &rprm);
+        Ok(Self { config, kind, rprm, shares_patches })
+    }
+
+    /// φ of a batch of observations: from the policy's patch embeddings when shared.
+    fn progress(&mut self, images: &Tensor, patches: Option<&Tensor>, instructions: &[&str]) -> Result<Vec<f32>> {
+        match (self.shares_patches, patches) {
+            (true, Some(p)) => self.rprm.score_patches(p, instructions),
+            _ => self.rprm.score(images, instructions),
+        }
+    }
+}
+
+fn same_vision(policy: &Policy, rprm: &Rprm) -> bool {
+    let ours = policy.checkpoint.vs.variables();
+    let theirs = rprm.checkpoint.vs.variables();
+    let vision: Vec<&String> = ours.keys().filter(|n| openvla::OpenVla::is_vision_variable(n)).collect();
+    !vision.is_empty()
+        && vision.iter().all(|n| theirs.get(*n).is_some_and(|t| t.size() == ours[*n].size() && t.equal(&ours[*n])))
 }
 
 /// The trainer's RL state: optimisers, curriculum, RNG and the env's episode bookkeeping.
@@ -58,6 +97,8 @@ pub struct PpoTrainer {
     current: Vec<Pair>,
     upcoming: Vec<Pair>,
     episode_return: Vec<f32>,
+    /// Dense reward from the RPRM (`reward.kind` other than sparse).
+    pub shaper: Option<RewardShaper>,
     seed: u64,
     pub iteration: usize,
     pub env_steps: u64,
@@ -93,6 +134,7 @@ impl PpoTrainer {
             current: Vec::new(),
             upcoming: Vec::new(),
             episode_return: Vec::new(),
+            shaper: None,
             iteration: 0,
             env_steps: 0,
         })
@@ -172,7 +214,7 @@ impl PpoTrainer {
         self.rng = ChaCha8Rng::seed_from_u64(iteration_seed);
         tch::manual_seed(iteration_seed as i64);
         self.start(env)?;
-        let (buffer, episodes, last_values) = self.rollout(policy, env, log)?;
+        let (buffer, episodes, last_values, rprm_secs) = self.rollout(policy, env, log)?;
         let rollout_secs = started.elapsed().as_secs_f64();
         let cfg = self.config.clone();
         let mut adv = gae(
@@ -215,6 +257,15 @@ impl PpoTrainer {
                 episodes.iter().map(|e| e.3 as f64).sum::<f64>() / episodes.len() as f64,
             );
         }
+        let mean = |v: &[f32]| v.iter().map(|&x| f64::from(x)).sum::<f64>() / v.len().max(1) as f64;
+        let shaping_mean = mean(&buffer.shaping);
+        scalars.insert("reward/total_per_step", mean(&buffer.rewards));
+        scalars.insert("reward/shaping_per_step", shaping_mean);
+        scalars.insert("reward/success_per_step", mean(&buffer.rewards) - shaping_mean);
+        if let Some(shaper) = &self.shaper {
+            scalars.insert("reward/coef", shaper.config.coef_at(self.iteration - 1, cfg.iterations)?);
+            scalars.insert("perf/rprm_seconds", rprm_secs);
+        }
         scalars.insert("perf/env_steps_per_s", samples as f64 / rollout_secs);
         scalars.insert("perf/action_tokens_per_s", 7.0 * samples as f64 / rollout_secs);
         scalars.insert("perf/update_samples_per_s", update.samples as f64 / update.seconds);
@@ -253,14 +304,15 @@ impl PpoTrainer {
         })
     }
 
-    /// Returns the buffer, finished episodes (task, success, return, length) and V(s_T).
+    /// Returns the buffer, finished episodes (task, success, return, length), V(s_T) and the
+    /// seconds spent in the reward model.
     #[allow(clippy::type_complexity)]
     fn rollout(
         &mut self,
         policy: &mut Policy,
         env: &mut VecEnv,
         log: &mut EventWriter,
-    ) -> Result<(Buffer, Vec<(String, bool, f32, u32)>, Vec<f32>)> {
+    ) -> Result<(Buffer, Vec<(String, bool, f32, u32)>, Vec<f32>, f64)> {
         let n = env.num_envs();
         let t_len = self.config.rollout_steps;
         let image_len = env.layout().image_len();
@@ -274,15 +326,41 @@ impl PpoTrainer {
             logp: Vec::with_capacity(t_len * n),
             values: Vec::with_capacity(t_len * n),
             rewards: Vec::with_capacity(t_len * n),
+            shaping: Vec::with_capacity(t_len * n),
             ends: Vec::with_capacity(t_len * n),
         };
         let mut episodes = Vec::new();
         let mut faults = 0u64;
+        // Dense reward: step t's shaping needs φ(s_{t+1}), known when the next observation is
+        // scored (next step), or at once from the final observation when the episode ends.
+        let coef = match &self.shaper {
+            Some(s) => s.config.coef_at(self.iteration, self.config.iterations)?,
+            None => 0.0,
+        };
+        let gamma = self.config.gamma;
+        let mut phi = vec![0.0f32; n];
+        let mut pending: Vec<Option<usize>> = vec![None; n];
+        let mut rprm_secs = 0.0;
         for t in 0..t_len {
             env.copy_images(&mut images);
             let batch = Tensor::from_slice(&images).view([n as i64, side, side, 3]);
             let instructions: Vec<String> = (0..n).map(|i| env.instruction(i).to_string()).collect();
             let acted = policy.act(&batch, &instructions, self.config.temperature)?;
+            if let Some(shaper) = self.shaper.as_mut() {
+                let timer = Instant::now();
+                let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
+                let now = shaper.progress(&batch, Some(&acted.patches), &instr)?;
+                for i in 0..n {
+                    if let Some(j) = pending[i].take() {
+                        let r = shaping(shaper.kind, coef, gamma, phi[i], Next::State(now[i]));
+                        buffer.rewards[j] += r;
+                        buffer.shaping[j] += r;
+                        self.episode_return[i] += r;
+                    }
+                }
+                phi = now;
+                rprm_secs += timer.elapsed().as_secs_f64();
+            }
             buffer.observations.push(if cache_patches { acted.patches.shallow_clone() } else { batch });
             let actions = policy.decode_actions(&acted.out.tokens)?;
             let next: Vec<ResetSpec> = self.upcoming.iter().map(|p| self.spec(p)).collect();
@@ -303,9 +381,32 @@ impl PpoTrainer {
                 let v = Vec::<f32>::try_from(policy.values(&finals, &instr)?)?;
                 bootstrap.extend(truncated.iter().copied().zip(v));
             }
+            // Shaping of the steps that ended an episode, from φ of its final observation.
+            let mut final_shaping = vec![0.0f32; n];
+            if let Some(shaper) = self.shaper.as_mut() {
+                let timer = Instant::now();
+                let ended: Vec<usize> = (0..n).filter(|&i| steps[i].reset && steps[i].fault.is_none()).collect();
+                if !ended.is_empty() {
+                    let finals: Vec<u8> = ended.iter().flat_map(|&i| env.final_obs(i).image.to_vec()).collect();
+                    let finals = Tensor::from_slice(&finals).view([ended.len() as i64, side, side, 3]);
+                    let instr: Vec<&str> = ended.iter().map(|&i| instructions[i].as_str()).collect();
+                    let p = shaper.progress(&finals, None, &instr)?;
+                    for (k, &i) in ended.iter().enumerate() {
+                        let next = if steps[i].terminated { Next::Terminal(p[k]) } else { Next::State(p[k]) };
+                        final_shaping[i] = shaping(shaper.kind, coef, gamma, phi[i], next);
+                    }
+                }
+                for (i, s) in steps.iter().enumerate() {
+                    if !s.reset {
+                        pending[i] = Some(t * n + i);
+                    }
+                }
+                rprm_secs += timer.elapsed().as_secs_f64();
+            }
             for (i, s) in steps.iter().enumerate() {
-                buffer.rewards.push(s.reward);
-                self.episode_return[i] += s.reward;
+                buffer.rewards.push(s.reward + final_shaping[i]);
+                buffer.shaping.push(final_shaping[i]);
+                self.episode_return[i] += s.reward + final_shaping[i];
                 buffer.ends.push(if s.terminated {
                     StepEnd::Terminated
                 } else if s.truncated {
@@ -337,7 +438,20 @@ impl PpoTrainer {
         let batch = Tensor::from_slice(&images).view([n as i64, side, side, 3]);
         let instructions: Vec<String> = (0..n).map(|i| env.instruction(i).to_string()).collect();
         let last_values = Vec::<f32>::try_from(policy.values(&batch, &instructions)?)?;
-        Ok((buffer, episodes, last_values))
+        if let Some(shaper) = self.shaper.as_mut() {
+            let timer = Instant::now();
+            let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
+            let last = shaper.progress(&batch, None, &instr)?;
+            for i in 0..n {
+                if let Some(j) = pending[i].take() {
+                    let r = shaping(shaper.kind, coef, gamma, phi[i], Next::State(last[i]));
+                    buffer.rewards[j] += r;
+                    buffer.shaping[j] += r;
+                }
+            }
+            rprm_secs += timer.elapsed().as_secs_f64();
+        }
+        Ok((buffer, episodes, last_values, rprm_secs))
     }
 
     fn update(

@@ -54,6 +54,10 @@ enum Command {
         /// latest (newest RL checkpoint, else SFT), sft, an RL checkpoint or a HF checkpoint folder.
         #[arg(long, default_value = "latest")]
         policy: String,
+        /// Also write every evaluated episode here, in the demonstrations' format (e.g. failed
+        /// rollouts as the RPRM's negative examples).
+        #[arg(long, value_name = "DIR")]
+        save_episodes: Option<PathBuf>,
     },
     /// Print the resolved configuration (defaults + file + overrides) as TOML.
     Config,
@@ -90,8 +94,8 @@ fn main() -> Result<()> {
         Some(Command::Predict(args)) => model_cmd::predict(args),
         Some(Command::Bench(command)) => model_cmd::bench(command),
         Some(Command::Rprm(command)) => rprm_cmd::run(command, &load_config(&cli.train)?),
-        Some(Command::Eval { policy }) => {
-            trainer::pipeline::evaluate_command(&load_config(&cli.train)?, &policy)
+        Some(Command::Eval { policy, save_episodes }) => {
+            trainer::pipeline::evaluate_command(&load_config(&cli.train)?, &policy, save_episodes.as_deref())
         }
         Some(Command::Config) => {
             print!("{}", toml::to_string_pretty(&load_config(&cli.train)?)?);

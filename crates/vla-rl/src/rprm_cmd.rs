@@ -17,6 +17,35 @@ pub enum RprmCommand {
     /// Pseudo-label every episode of a demo folder (the config's `[rprm.labels]`): writes
     /// OUT/labels.json and a figure of a few episodes, OUT/labels.png.
     Label(LabelArgs),
+    /// Record the run's SFT policy's episodes (`rprm.train.rollout_episodes` per task, sampled
+    /// at the RL temperature, layouts no evaluation uses) in the demos format: the RPRM's
+    /// negative examples. Default OUT: <run>/rprm/rollouts.
+    Collect {
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Train the RPRM (`[rprm.train]`) on demos-format folders (default: the run's demos and
+    /// <run>/rprm/rollouts), validate it on held-out episodes, save it (default:
+    /// <run>/rprm/model, with validation.json and validation.png).
+    Train {
+        /// A demos-format folder (repeatable).
+        #[arg(long = "data", value_name = "DIR")]
+        data: Vec<PathBuf>,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Score every episode of demos-format folders with a trained RPRM: Spearman against labels
+    /// and time, failed vs successful episodes (pass folders it did not train on).
+    Eval {
+        /// The RPRM folder (default: <run>/rprm/model).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        #[arg(long = "data", value_name = "DIR", required = true)]
+        data: Vec<PathBuf>,
+        /// Write the report (JSON) and a figure (PNG) with this path stem.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
 }
 
 #[derive(Args)]
@@ -38,6 +67,16 @@ pub fn run(command: RprmCommand, config: &trainer::config::TrainConfig) -> Resul
         RprmCommand::Label(args) => {
             let summary = label(&args.demos, &args.out, args.episodes_plot, &config.rprm.labels)?;
             println!("{summary}");
+            Ok(())
+        }
+        RprmCommand::Collect { out } => trainer::rprm::collect_command(config, out.as_deref()),
+        RprmCommand::Train { data, out } => trainer::rprm::train_command(config, &data, out.as_deref()),
+        RprmCommand::Eval { model, data, out } => {
+            let model = model.unwrap_or_else(|| trainer::rprm::model_dir(config));
+            let v = trainer::rprm::eval_command(config, &model, &data)?;
+            if let Some(stem) = out {
+                trainer::rprm::write_validation(&v, &stem)?;
+            }
             Ok(())
         }
     }

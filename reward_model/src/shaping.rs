@@ -1,0 +1,115 @@
+//! Reward = success + λ · shaping, the shaping from the RPRM's progress φ(s) in [0, 1].
+//!
+//! - `sparse`: no shaping (1.0 on the successful step, as the environments give).
+//! - `rprm`: the raw progress of the state reached, λ · φ(s_{t+1}) (VLA-RL's paper adds the
+//!   RPRM's score to the reward; it changes which policy is optimal, so λ must stay small).
+//! - `rprm_potential`: potential-based shaping λ · (γ φ(s_{t+1}) − φ(s_t)) (Ng et al. 1999),
+//!   which leaves the optimal policy unchanged; φ of a terminal state is 0, and a truncated
+//!   episode uses φ of its final observation (the episode would have gone on).
+
+use anyhow::{bail, Result};
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RewardConfig {
+    /// `sparse` | `rprm` | `rprm_potential`.
+    pub kind: String,
+    /// λ, the weight of the shaping term.
+    pub coef: f64,
+    /// How λ changes over RL: `constant`, or `linear_decay` (λ · (1 − iteration / iterations),
+    /// handing the objective back to success alone by the end).
+    pub schedule: String,
+    /// The RPRM folder (`vla-rl rprm train`); empty: `<run>/rprm/model`, trained by the main job
+    /// when `kind` is not `sparse`.
+    pub model: String,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        Self { kind: "sparse".into(), coef: 0.1, schedule: "constant".into(), model: String::new() }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kind {
+    Sparse,
+    Rprm,
+    RprmPotential,
+}
+
+/// What followed step t: the next state of the same episode, or the episode's end.
+#[derive(Clone, Copy, Debug)]
+pub enum Next {
+    /// φ(s_{t+1}) of the episode's next observation (or of a truncated episode's final one).
+    State(f32),
+    /// The episode terminated; φ of its final observation.
+    Terminal(f32),
+}
+
+impl RewardConfig {
+    pub fn kind(&self) -> Result<Kind> {
+        Ok(match self.kind.as_str() {
+            "sparse" => Kind::Sparse,
+            "rprm" => Kind::Rprm,
+            "rprm_potential" => Kind::RprmPotential,
+            other => bail!("reward.kind = {other:?}: expected sparse, rprm or rprm_potential"),
+        })
+    }
+
+    /// λ at RL iteration `iteration` of `iterations`.
+    pub fn coef_at(&self, iteration: usize, iterations: usize) -> Result<f64> {
+        Ok(match self.schedule.as_str() {
+            "constant" => self.coef,
+            "linear_decay" => self.coef * (1.0 - iteration as f64 / iterations.max(1) as f64).max(0.0),
+            other => bail!("reward.schedule = {other:?}: expected constant or linear_decay"),
+        })
+    }
+}
+
+/// The shaping term of step t (to be multiplied by nothing more: λ is applied here).
+pub fn shaping(kind: Kind, coef: f64, gamma: f64, phi_t: f32, next: Next) -> f32 {
+    let (coef, gamma) = (coef as f32, gamma as f32);
+    match (kind, next) {
+        (Kind::Sparse, _) => 0.0,
+        (Kind::Rprm, Next::State(p) | Next::Terminal(p)) => coef * p,
+        (Kind::RprmPotential, Next::State(p)) => coef * (gamma * p - phi_t),
+        (Kind::RprmPotential, Next::Terminal(_)) => -coef * phi_t,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Potential-based shaping telescopes: over an episode it sums to −λ φ(s_0) when γ = 1,
+    /// whatever path the states took, so it cannot make a detour pay.
+    #[test]
+    fn potential_shaping_telescopes_over_an_episode() {
+        let phis = [0.1f32, 0.5, 0.3, 0.9, 0.7];
+        let total: f32 = (0..phis.len())
+            .map(|t| {
+                let next = if t + 1 < phis.len() { Next::State(phis[t + 1]) } else { Next::Terminal(1.0) };
+                shaping(Kind::RprmPotential, 0.5, 1.0, phis[t], next)
+            })
+            .sum();
+        assert!((total - (-0.5 * phis[0])).abs() < 1e-6, "{total}");
+    }
+
+    #[test]
+    fn raw_progress_rewards_the_state_reached_and_sparse_adds_nothing() {
+        assert!((shaping(Kind::Rprm, 0.2, 0.99, 0.1, Next::State(0.6)) - 0.12).abs() < 1e-6);
+        assert!((shaping(Kind::Rprm, 0.2, 0.99, 0.1, Next::Terminal(1.0)) - 0.2).abs() < 1e-6);
+        assert_eq!(shaping(Kind::Sparse, 0.2, 0.99, 0.1, Next::State(0.6)), 0.0);
+    }
+
+    #[test]
+    fn bad_kind_and_schedule_are_named() {
+        let mut c = RewardConfig { kind: "dense".into(), ..RewardConfig::default() };
+        assert!(c.kind().unwrap_err().to_string().contains("\"dense\""));
+        c.schedule = "cosine".into();
+        assert!(c.coef_at(0, 10).unwrap_err().to_string().contains("\"cosine\""));
+        c.schedule = "linear_decay".into();
+        assert!((c.coef_at(5, 10).unwrap() - 0.05).abs() < 1e-12);
+    }
+}
