@@ -102,24 +102,34 @@ impl Default for LabelConfig {
 
 impl LabelConfig {
     pub fn validate(&self) -> Result<()> {
+        let weights_ok = [self.event_weight, self.keyframe_weight].iter().all(|w| w.is_finite() && *w >= 0.0);
         let checks = [
-            (self.speed_window % 2 == 1, "speed_window must be odd (a centred window)"),
+            (
+                self.speed_window % 2 == 1,
+                format!("speed_window must be odd (centred), got {}", self.speed_window),
+            ),
             (
                 self.keyframe_speed_fraction.is_finite() && self.keyframe_speed_fraction >= 0.0,
-                "keyframe_speed_fraction must be ≥ 0",
+                format!("keyframe_speed_fraction must be ≥ 0, got {}", self.keyframe_speed_fraction),
             ),
             (
-                self.event_weight.is_finite()
-                    && self.event_weight >= 0.0
-                    && self.keyframe_weight.is_finite()
-                    && self.keyframe_weight >= 0.0,
-                "event_weight and keyframe_weight must be ≥ 0",
+                weights_ok,
+                format!(
+                    "event_weight and keyframe_weight must be ≥ 0, got {} and {}",
+                    self.event_weight, self.keyframe_weight
+                ),
             ),
-            (self.final_weight.is_finite() && self.final_weight > 0.0, "final_weight must be > 0"),
-            ((0.0..1.0).contains(&self.failure_scale), "failure_scale must be in [0, 1)"),
+            (
+                self.final_weight.is_finite() && self.final_weight > 0.0,
+                format!("final_weight must be > 0, got {}", self.final_weight),
+            ),
+            (
+                (0.0..1.0).contains(&self.failure_scale),
+                format!("failure_scale must be in [0, 1), got {}", self.failure_scale),
+            ),
         ];
         for (ok, message) in checks {
-            ensure!(ok, "invalid rprm.labels: {message} ({self:?})");
+            ensure!(ok, "invalid rprm.labels: {message}");
         }
         Ok(())
     }
@@ -582,7 +592,7 @@ mod tests {
         let e = err(&ep, &cfg);
         assert!(e.contains("0007.safetensors: `actions` holds inf at step 3"), "{e}");
         let e = err(&pick(true), &LabelConfig { speed_window: 4, ..cfg.clone() });
-        assert!(e.contains("speed_window must be odd"), "{e}");
+        assert!(e.contains("speed_window must be odd") && e.contains("got 4"), "{e}");
         let e = err(&pick(true), &LabelConfig { failure_scale: 1.0, ..cfg });
         assert!(e.contains("failure_scale"), "{e}");
     }

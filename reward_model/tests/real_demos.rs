@@ -36,8 +36,8 @@ fn recorded_demos_get_sensible_labels() {
         // The layout envs/README.md documents: fingers are proprio[6..8], and the commanded
         // gripper shows in them one step later (closed on an object: ~2 cm each, open 4.5 cm).
         let proprio = ep.proprio.as_ref().unwrap();
-        for t in 1..ep.len() {
-            let fingers = proprio[t][6] + proprio[t][7];
+        for (t, row) in proprio.iter().enumerate().skip(1) {
+            let fingers = row[6] + row[7];
             let closed = l.gripper_closed[t - 1];
             assert!(if closed { fingers < 0.06 } else { fingers > 0.08 }, "{name} step {t}: {fingers}");
         }

@@ -56,8 +56,8 @@ pub struct LabelArgs {
     /// Output folder (created if missing).
     #[arg(long)]
     out: PathBuf,
-    /// Episodes drawn in labels.png, one panel each: spread evenly over the index, the first
-    /// failed episode among them if there is one.
+    /// Episodes drawn in labels.png, one panel each: spread evenly over the index, with a failed
+    /// episode and one with a keyframe among them when the folder has such episodes.
     #[arg(long, default_value_t = 4)]
     episodes_plot: usize,
 }
@@ -129,7 +129,10 @@ fn label(demos: &Path, out: &Path, episodes_plot: usize, cfg: &LabelConfig) -> R
 
     let png_path = out.join("labels.png");
     let shown = plotted(&index.episodes, &labels, episodes_plot);
-    if !shown.is_empty() {
+    if shown.is_empty() {
+        // No figure asked for: one from an earlier run would not match labels.json.
+        let _ = std::fs::remove_file(&png_path);
+    } else {
         let panels: Vec<Panel> = shown.iter().map(|&i| panel(&index.episodes[i], &labels[i])).collect();
         let title = format!("RPRM pseudo-labels: {}", demos.display());
         plot::write_png(&png_path, &title, &panels, 2)?;
