@@ -121,3 +121,37 @@ fn bad_input_gives_one_clear_error_each() {
     let msg = text(&out);
     assert!(msg.contains(not_a_checkpoint.path().to_str().unwrap()), "{msg}");
 }
+
+/// `reward.kind = "rprm_potential"`: the main job records the SFT policy's episodes, trains and
+/// validates an RPRM, and the rollout adds its shaping to the rewards.
+#[test]
+fn the_dense_reward_trains_an_rprm_and_shapes_the_rewards() {
+    let runs = tempfile::tempdir().unwrap();
+    let mut args = tiny_args(runs.path(), "dense");
+    for set in [
+        "ppo.iterations=2",
+        "reward.kind=\"rprm_potential\"",
+        "reward.coef=0.5",
+        "rprm.train.steps=10",
+        "rprm.train.rollout_episodes=4",
+        "rprm.train.val_every=2",
+    ] {
+        args.extend(["--set".into(), set.into()]);
+    }
+    let out = vla_rl(&args);
+    assert!(out.status.success(), "dense-reward run failed:\n{}", text(&out));
+    let dir = runs.path().join("dense");
+    let rollouts = read(dir.join("rprm/rollouts/index.json"));
+    assert_eq!(rollouts.matches("\"path\"").count(), 4, "{rollouts}");
+    for file in ["rprm.json", "progress_head.safetensors", "validation.json", "validation.png", "config.json"] {
+        assert!(dir.join("rprm/model").join(file).is_file(), "rprm/model/{file} missing");
+    }
+    assert!(text(&out).contains("Spearman vs label"), "{}", text(&out));
+    let metrics = read(dir.join("metrics.jsonl"));
+    let shaping: Vec<f64> = metrics
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["shaping_per_step"].as_f64().unwrap())
+        .collect();
+    assert_eq!(shaping.len(), 2);
+    assert!(shaping.iter().all(|s| s.is_finite() && *s != 0.0), "no shaping reached the rewards: {shaping:?}");
+}

@@ -3,6 +3,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod curriculum;
+pub mod curves;
 pub mod demos;
 pub mod eval;
 pub mod gae;

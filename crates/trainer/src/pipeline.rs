@@ -391,6 +391,10 @@ fn append_metrics(path: &Path, s: &IterationSummary, iteration: usize, env_steps
         "value_loss": s.value_loss,
         "approx_kl": s.approx_kl,
     });
+    let mut line = line;
+    if let Some(shaping) = s.shaping_per_step {
+        line["shaping_per_step"] = shaping.into();
+    }
     let mut f = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
     writeln!(f, "{line}").with_context(|| format!("appending to {}", path.display()))
 }

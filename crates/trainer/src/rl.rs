@@ -111,6 +111,8 @@ pub struct IterationSummary {
     pub policy_loss: f64,
     pub value_loss: f64,
     pub approx_kl: f64,
+    /// Mean shaping reward per step (dense reward only).
+    pub shaping_per_step: Option<f64>,
 }
 
 impl PpoTrainer {
@@ -301,6 +303,7 @@ impl PpoTrainer {
             policy_loss: update.policy_loss,
             value_loss: update.value_loss,
             approx_kl: update.approx_kl,
+            shaping_per_step: self.shaper.is_some().then_some(shaping_mean),
         })
     }
 
@@ -337,7 +340,11 @@ impl PpoTrainer {
             Some(s) => s.config.coef_at(self.iteration, self.config.iterations)?,
             None => 0.0,
         };
-        let gamma = self.config.gamma;
+        // Group advantages compare undiscounted episode returns: with γ = 1 potential shaping
+        // sums to φ(s_T) − φ(s_0) over an episode (φ(s_0) is the group's common start), i.e.
+        // partial credit for how far a failed episode got; γ < 1 would also tax time spent in
+        // high-progress states.
+        let gamma = if self.config.advantage == "group" { 1.0 } else { self.config.gamma };
         let mut phi = vec![0.0f32; n];
         let mut pending: Vec<Option<usize>> = vec![None; n];
         let mut rprm_secs = 0.0;

@@ -125,8 +125,8 @@ pub fn train_rprm(config: &TrainConfig, init_dir: &Path, dirs: &[PathBuf], out: 
         },
     });
     rprm.save(out, meta)?;
-    std::fs::write(out.join("validation.json"), serde_json::to_string_pretty(&validation)?)?;
     print_validation(&validation);
+    write_validation(&validation, &out.join("validation"))?;
     Ok(validation)
 }
 

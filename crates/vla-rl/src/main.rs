@@ -68,6 +68,18 @@ enum Command {
     InitModel(model_cmd::InitModelArgs),
     /// Predict one action from an image and an instruction (greedy, as upstream predict_action).
     Predict(model_cmd::PredictArgs),
+    /// Learning curves of run folders in one PNG: rollout success vs env steps (pooled, Wilson
+    /// intervals) and held-out success before/after RL.
+    Curves {
+        /// LABEL=RUN_DIR (repeatable), e.g. --run sparse=runs/exp11.
+        #[arg(long = "run", value_name = "LABEL=DIR", required = true)]
+        runs: Vec<String>,
+        #[arg(long)]
+        out: PathBuf,
+        /// Iterations pooled per point.
+        #[arg(long, default_value_t = 10)]
+        window: usize,
+    },
     /// Benchmarks.
     #[command(subcommand)]
     Bench(model_cmd::BenchCommand),
@@ -93,6 +105,24 @@ fn main() -> Result<()> {
         Some(Command::InitModel(args)) => model_cmd::init_model(args),
         Some(Command::Predict(args)) => model_cmd::predict(args),
         Some(Command::Bench(command)) => model_cmd::bench(command),
+        Some(Command::Curves { runs, out, window }) => {
+            let runs = runs
+                .iter()
+                .map(|r| {
+                    let (label, dir) = r
+                        .split_once('=')
+                        .ok_or_else(|| anyhow::anyhow!("--run {r:?}: expected LABEL=RUN_DIR"))?;
+                    Ok((label.to_string(), PathBuf::from(dir)))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            for c in trainer::curves::plot_runs(&runs, window, &out)? {
+                let last = c.points.last().map_or(0.0, |p| p.1);
+                let held: Vec<String> = c.held_out.iter().map(|h| format!("{:.1}%", 100.0 * h.1)).collect();
+                println!("{:<16} last window {:.1}%  held-out {}", c.label, 100.0 * last, held.join(" -> "));
+            }
+            println!("written: {}", out.display());
+            Ok(())
+        }
         Some(Command::Rprm(command)) => rprm_cmd::run(command, &load_config(&cli.train)?),
         Some(Command::Eval { policy, save_episodes }) => {
             trainer::pipeline::evaluate_command(&load_config(&cli.train)?, &policy, save_episodes.as_deref())
