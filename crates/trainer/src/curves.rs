@@ -82,8 +82,9 @@ pub fn plot_runs(runs: &[(String, PathBuf)], window: usize, out: &Path) -> Resul
         "success rate",
     )
     .y_range(0.0, 1.0);
-    let mut held_out = Panel::new("held-out success (greedy), before and after RL", "env steps", "success rate")
-        .y_range(0.0, 1.0);
+    let mut held_out =
+        Panel::new("held-out success (greedy), before and after RL", "env steps", "success rate")
+            .y_range(0.0, 1.0);
     for (k, c) in curves.iter().enumerate() {
         let xy = c.points.iter().map(|p| (p.0, p.1)).collect();
         let band = c.points.iter().map(|p| (p.0, p.2, p.3)).collect();

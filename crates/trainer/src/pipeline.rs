@@ -14,8 +14,8 @@ use crate::config::TrainConfig;
 use crate::curriculum::{Curriculum, Pair};
 use crate::demos::DemoSet;
 use crate::eval::{evaluate, table, EvalReport};
-use crate::record::EpisodeRecorder;
 use crate::policy::Policy;
+use crate::record::EpisodeRecorder;
 use crate::rl::{IterationSummary, PpoTrainer};
 use crate::tensorboard::EventWriter;
 
@@ -243,40 +243,30 @@ pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option
     } else {
         config.model.init.clone()
     };
-    let create = |init: &str| {
-        std::fs::create_dir_all(&run_dir)?;
-        Policy::create(init, &run_dir, config.model.value_mlp_dim, device, config.seed)
-    };
-    let rl_checkpoint = |policy: &mut Policy, dir: &Path| -> Result<()> {
-        policy.prepare_for_rl(&config.ppo, config.seed)?;
-        policy.load_rl_checkpoint(dir).map(|_| ())
-    };
-    let (mut policy, label) = match which {
+    // Which policy: the SFT checkpoint alone, or an RL checkpoint on top of it, or any HF folder.
+    let (init, rl, label) = match which {
         "sft" => {
             anyhow::ensure!(
                 sft_dir.join("config.json").is_file(),
                 "{}: no SFT policy in this run folder (run the main job first)",
                 sft_dir.display()
             );
-            (create(&base)?, "sft".to_string())
+            (base, None, "sft".to_string())
         }
         "latest" => match checkpoint::latest(&run_dir.join("checkpoints")) {
             Some(dir) => {
-                let mut policy = create(&base)?;
-                rl_checkpoint(&mut policy, &dir)?;
-                (policy, dir.file_name().unwrap_or_default().to_string_lossy().into_owned())
+                let label = dir.file_name().unwrap_or_default().to_string_lossy().into_owned();
+                (base, Some(dir), label)
             }
-            None => (create(&base)?, "sft".to_string()),
+            None => (base, None, "sft".to_string()),
         },
         path => {
             let dir = Path::new(path);
             let label = dir.file_name().unwrap_or_default().to_string_lossy().into_owned();
             if dir.join("state.json").is_file() {
-                let mut policy = create(&base)?;
-                rl_checkpoint(&mut policy, dir)?;
-                (policy, label)
+                (base, Some(dir.to_path_buf()), label)
             } else if dir.join("config.json").is_file() {
-                (create(path)?, label)
+                (path.to_string(), None, label)
             } else {
                 bail!(
                     "{path}: neither an RL checkpoint (state.json) nor a HF checkpoint folder \
@@ -285,6 +275,12 @@ pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option
             }
         }
     };
+    std::fs::create_dir_all(&run_dir)?;
+    let mut policy = Policy::create(&init, &run_dir, config.model.value_mlp_dim, device, config.seed)?;
+    if let Some(dir) = rl {
+        policy.prepare_for_rl(&config.ppo, config.seed)?;
+        policy.load_rl_checkpoint(&dir)?;
+    }
     let mut env = make_env(config, &task_names)?;
     let e = &config.eval;
     println!(
