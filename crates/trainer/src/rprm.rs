@@ -161,14 +161,14 @@ pub fn train_rprm(
 
 pub fn print_validation(v: &Validation) {
     println!(
-        "      held out: {} episodes, {} frames | Spearman vs label {:.3}, vs time {:.3} (per episode {:.3}) | MSE {:.4} | failed below successful at {:.0}% of steps",
+        "      held out: {} episodes, {} frames | Spearman vs label {:.3}, vs time {:.3} (per episode {:.3}) | MSE {:.4} | failed below successful at {} of steps",
         v.episodes,
         v.frames,
         v.spearman_label,
         v.spearman_time,
         v.spearman_time_per_episode,
         v.mse,
-        100.0 * v.failure_lower_fraction
+        v.failure_lower_fraction.map_or("- (no failed and successful episodes to compare)".into(), |f| format!("{:.0}%", 100.0 * f))
     );
 }
 

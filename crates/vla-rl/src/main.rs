@@ -109,8 +109,9 @@ fn main() -> Result<()> {
             let runs = runs
                 .iter()
                 .map(|r| {
+                    // The last '=': labels may hold one ("lambda=0.5").
                     let (label, dir) = r
-                        .split_once('=')
+                        .rsplit_once('=')
                         .ok_or_else(|| anyhow::anyhow!("--run {r:?}: expected LABEL=RUN_DIR"))?;
                     Ok((label.to_string(), PathBuf::from(dir)))
                 })
