@@ -194,8 +194,9 @@ pub struct Validation {
     /// Mean predicted progress per step over successful and over failed episodes.
     pub mean_by_step_success: Vec<f64>,
     pub mean_by_step_failure: Vec<f64>,
-    /// Among the steps where both exist: the fraction where failed episodes score lower.
-    pub failure_lower_fraction: f64,
+    /// Among the steps where both exist: the fraction where failed episodes score lower (None
+    /// without both kinds of episode).
+    pub failure_lower_fraction: Option<f64>,
     pub per_episode: Vec<EpisodeScore>,
 }
 
@@ -257,7 +258,7 @@ pub fn validate(rprm: &mut Rprm, episodes: &[LabelledEpisode]) -> Result<Validat
     let both: Vec<(f64, f64)> =
         report.mean_by_step_success.iter().zip(&report.mean_by_step_failure).map(|(&s, &f)| (s, f)).collect();
     report.failure_lower_fraction =
-        both.iter().filter(|(s, f)| f < s).count() as f64 / both.len().max(1) as f64;
+        (!both.is_empty()).then(|| both.iter().filter(|(s, f)| f < s).count() as f64 / both.len() as f64);
     Ok(report)
 }
 

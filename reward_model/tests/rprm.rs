@@ -53,7 +53,7 @@ fn rprm_learns_progress_and_round_trips_through_its_checkpoint() {
     assert!(after.mse < before.mse / 2.0, "MSE {} -> {}", before.mse, after.mse);
     assert!(after.spearman_label > 0.9, "Spearman {}", after.spearman_label);
     assert!(
-        after.failure_lower_fraction > 0.8,
+        after.failure_lower_fraction.unwrap() > 0.8,
         "failed episodes not lower: {:?}",
         after.mean_by_step_failure
     );
