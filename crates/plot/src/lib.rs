@@ -274,6 +274,7 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, panel: &Panel) -> Re
         .configure_mesh()
         .x_desc(&panel.x_label)
         .y_desc(&panel.y_label)
+        .x_label_formatter(&|x| compact_number(*x))
         .label_style((FONT, 12))
         .axis_desc_style((FONT, 13))
         .light_line_style(RGBColor(245, 245, 245))
@@ -323,6 +324,32 @@ fn draw_panel(area: &DrawingArea<BitMapBackend<'_>, Shift>, panel: &Panel) -> Re
         draw_legend(&legend_area, panel)?;
     }
     Ok(())
+}
+
+/// A tick label that stays short on wide axes: 20000 -> "20k", 1250000 -> "1.25M", 0.25 ->
+/// "0.25" (env-step axes otherwise read "20000.0").
+pub fn compact_number(v: f64) -> String {
+    if !v.is_finite() {
+        return format!("{v}");
+    }
+    let a = v.abs();
+    let (scaled, suffix) = match a {
+        a if a >= 1e9 => (v / 1e9, "G"),
+        a if a >= 1e6 => (v / 1e6, "M"),
+        a if a >= 1e3 => (v / 1e3, "k"),
+        _ => (v, ""),
+    };
+    // Two decimals after a suffix (ticks are round numbers); below 1000, four significant digits.
+    let decimals =
+        if !suffix.is_empty() || a == 0.0 { 2 } else { (3 - a.log10().floor() as i32).clamp(0, 9) as usize };
+    let mut s = format!("{scaled:.decimals$}");
+    if s.contains('.') {
+        s = s.trim_end_matches('0').trim_end_matches('.').to_string();
+    }
+    if s == "-0" {
+        s = "0".into();
+    }
+    s + suffix
 }
 
 /// Legend entry widths and the number of lines they wrap into.
@@ -470,6 +497,27 @@ mod tests {
             err(&[Panel::new("p", "x", "y").series(Series::line("s", vec![(0.0, 1.0)])).y_range(1.0, 1.0)]);
         assert!(e.contains("y_range (1, 1)"), "{e}");
         assert!(!path.exists(), "nothing is written on error");
+    }
+
+    #[test]
+    fn tick_labels_are_compact() {
+        let cases = [
+            (0.0, "0"),
+            (20000.0, "20k"),
+            (12500.0, "12.5k"),
+            (1280.0, "1.28k"),
+            (1_250_000.0, "1.25M"),
+            (3e9, "3G"),
+            (999.0, "999"),
+            (40.0, "40"),
+            (0.25, "0.25"),
+            (0.0001, "0.0001"),
+            (-5000.0, "-5k"),
+            (-0.0, "0"),
+        ];
+        for (v, want) in cases {
+            assert_eq!(compact_number(v), want, "{v}");
+        }
     }
 
     #[test]
