@@ -17,4 +17,5 @@ pub mod rl;
 pub mod rprm;
 pub mod sft;
 pub mod stats;
+pub mod sweep;
 pub mod tensorboard;
