@@ -164,7 +164,9 @@ pub fn plot_curves(curves: &[Curve], window: usize, title: &str, out: &Path) -> 
         if !c.points.is_empty() {
             let xy = c.points.iter().map(|p| (p.0, p.1)).collect();
             let band = c.points.iter().map(|p| (p.0, p.2, p.3)).collect();
-            rollout = rollout.series(Series::new(&c.label, xy, Style::Line).band(band).colour(k));
+            // A line through one point (fewer iterations than a window) draws nothing.
+            let style = if c.points.len() == 1 { Style::Markers } else { Style::Line };
+            rollout = rollout.series(Series::new(&c.label, xy, style).band(band).colour(k));
         }
         if !c.held_out.is_empty() {
             let xy = c.held_out.iter().map(|p| (p.0, p.1)).collect();

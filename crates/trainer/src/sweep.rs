@@ -1080,7 +1080,7 @@ fn read_wall(dir: &Path) -> Option<f64> {
 }
 
 fn duration(d: Duration) -> String {
-    let s = d.as_secs();
+    let s = d.as_secs_f64().round() as u64;
     match s {
         s if s >= 3600 => format!("{}h{:02}m", s / 3600, s % 3600 / 60),
         s if s >= 60 => format!("{}m{:02}s", s / 60, s % 60),
