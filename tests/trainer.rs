@@ -143,7 +143,8 @@ fn the_dense_reward_trains_an_rprm_and_shapes_the_rewards() {
     let dir = runs.path().join("dense");
     let rollouts = read(dir.join("rprm/rollouts/index.json"));
     assert_eq!(rollouts.matches("\"path\"").count(), 4, "{rollouts}");
-    for file in ["rprm.json", "progress_head.safetensors", "validation.json", "validation.png", "config.json"] {
+    for file in ["rprm.json", "progress_head.safetensors", "validation.json", "validation.png", "config.json"]
+    {
         assert!(dir.join("rprm/model").join(file).is_file(), "rprm/model/{file} missing");
     }
     assert!(text(&out).contains("Spearman vs label"), "{}", text(&out));
@@ -153,5 +154,8 @@ fn the_dense_reward_trains_an_rprm_and_shapes_the_rewards() {
         .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["shaping_per_step"].as_f64().unwrap())
         .collect();
     assert_eq!(shaping.len(), 2);
-    assert!(shaping.iter().all(|s| s.is_finite() && *s != 0.0), "no shaping reached the rewards: {shaping:?}");
+    assert!(
+        shaping.iter().all(|s| s.is_finite() && *s != 0.0),
+        "no shaping reached the rewards: {shaping:?}"
+    );
 }

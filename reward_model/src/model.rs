@@ -104,12 +104,14 @@ impl Rprm {
                 .with_context(|| format!("{}: not an RPRM folder (no {META_FILE})", dir.display()))?,
         )
         .with_context(|| format!("parsing {}", meta_path.display()))?;
-        let mlp = meta["head_mlp_dim"].as_i64().with_context(|| format!("{}: no head_mlp_dim", meta_path.display()))?;
+        let mlp = meta["head_mlp_dim"]
+            .as_i64()
+            .with_context(|| format!("{}: no head_mlp_dim", meta_path.display()))?;
         let checkpoint = openvla::load(dir, LoadOptions { device, kind: Kind::Float })
             .with_context(|| format!("loading the RPRM from {}", dir.display()))?;
         let mut rprm = Self::with_head(checkpoint, mlp, 0)?;
         let head_path = dir.join(HEAD_FILE);
-        openvla::checkpoint::load_weights(&rprm.head_vs, &[head_path.clone()])
+        openvla::checkpoint::load_weights(&rprm.head_vs, std::slice::from_ref(&head_path))
             .with_context(|| format!("loading {}", head_path.display()))?;
         rprm.checkpoint.vs.freeze();
         rprm.head_vs.freeze();
@@ -121,7 +123,8 @@ impl Rprm {
         self.set_merged(true);
         let ckpt = &self.checkpoint;
         let tokenizer = std::fs::read_to_string(ckpt.dir.join("tokenizer.json")).ok();
-        let saved = openvla::save(dir, &ckpt.vs, &ckpt.model.config, tokenizer.as_deref(), Default::default());
+        let saved =
+            openvla::save(dir, &ckpt.vs, &ckpt.model.config, tokenizer.as_deref(), Default::default());
         self.set_merged(false);
         saved?;
         let head: Vec<(String, Tensor)> = self.head_vs.variables().into_iter().collect();
@@ -154,7 +157,12 @@ impl Rprm {
 
     /// True when vision and projector are frozen: patch embeddings can be computed once.
     pub fn vision_frozen(&self) -> bool {
-        !self.checkpoint.vs.variables().iter().any(|(n, t)| OpenVla::is_vision_variable(n) && t.requires_grad())
+        !self
+            .checkpoint
+            .vs
+            .variables()
+            .iter()
+            .any(|(n, t)| OpenVla::is_vision_variable(n) && t.requires_grad())
     }
 
     /// uint8 [B, H, W, 3] -> projected patch embeddings [B, P, hidden], no gradients.
@@ -187,7 +195,11 @@ impl Rprm {
     }
 
     /// Progress logits [B] from patch embeddings, with gradients (training: through adapters).
-    pub fn logits_from_patches<S: AsRef<str>>(&mut self, patches: &Tensor, instructions: &[S]) -> Result<Tensor> {
+    pub fn logits_from_patches<S: AsRef<str>>(
+        &mut self,
+        patches: &Tensor,
+        instructions: &[S],
+    ) -> Result<Tensor> {
         self.set_merged(false);
         let prompts = self.prompts(instructions)?;
         let hidden = self.checkpoint.model.prompt_hidden_from_patches(patches, &prompts)?;

@@ -107,7 +107,11 @@ fn frames(rprm: &Rprm, episodes: &[LabelledEpisode]) -> Result<Frames> {
             e.images.size()[0],
             e.len()
         );
-        inputs.push(if rprm.vision_frozen() { rprm.patch_embeddings(&e.images)? } else { e.images.shallow_clone() });
+        inputs.push(if rprm.vision_frozen() {
+            rprm.patch_embeddings(&e.images)?
+        } else {
+            e.images.shallow_clone()
+        });
         instructions.extend(std::iter::repeat_n(e.instruction.clone(), e.len()));
         targets.extend_from_slice(&e.targets);
     }
@@ -123,15 +127,18 @@ fn frames(rprm: &Rprm, episodes: &[LabelledEpisode]) -> Result<Frames> {
 pub fn train(rprm: &mut Rprm, episodes: &[LabelledEpisode], settings: &TrainSettings) -> Result<Vec<f64>> {
     let data = frames(rprm, episodes)?;
     let n = data.instructions.len();
-    let mut opts: Vec<AdamW> = rprm.trained_stores().into_iter().map(|vs| AdamW::new(vs, settings.lr, 0.0)).collect();
+    let mut opts: Vec<AdamW> =
+        rprm.trained_stores().into_iter().map(|vs| AdamW::new(vs, settings.lr, 0.0)).collect();
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
     tch::manual_seed(settings.seed as i64);
     let mut order: Vec<usize> = (0..n).collect();
     let mut cursor = n;
     let bar = indicatif::ProgressBar::new(settings.steps as u64);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("  rprm {bar:40} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}")
-            .expect("valid template"),
+        indicatif::ProgressStyle::with_template(
+            "  rprm {bar:40} {pos}/{len} [{elapsed_precise}<{eta_precise}] {msg}",
+        )
+        .expect("valid template"),
     );
     let mut losses = Vec::with_capacity(settings.steps);
     for step in 0..settings.steps {
@@ -139,7 +146,8 @@ pub fn train(rprm: &mut Rprm, episodes: &[LabelledEpisode], settings: &TrainSett
             order.shuffle(&mut rng);
             cursor = 0;
         }
-        let idx: Vec<i64> = order[cursor..(cursor + settings.batch_size).min(n)].iter().map(|&i| i as i64).collect();
+        let idx: Vec<i64> =
+            order[cursor..(cursor + settings.batch_size).min(n)].iter().map(|&i| i as i64).collect();
         cursor += settings.batch_size;
         let rows = Tensor::from_slice(&idx).to_device(rprm.device());
         let instr: Vec<&str> = idx.iter().map(|&i| data.instructions[i as usize].as_str()).collect();
@@ -202,7 +210,9 @@ pub struct EpisodeScore {
 pub fn validate(rprm: &mut Rprm, episodes: &[LabelledEpisode]) -> Result<Validation> {
     let mut report = Validation { episodes: episodes.len(), ..Default::default() };
     let (mut pred_s, mut label_s, mut time_s) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut sums_s, mut sums_f): (Vec<(f64, usize)>, Vec<(f64, usize)>) = (Vec::new(), Vec::new());
+    // Per step: (sum of predictions, episodes), of successful and of failed episodes.
+    let mut sums_s: Vec<(f64, usize)> = Vec::new();
+    let mut sums_f: Vec<(f64, usize)> = Vec::new();
     let (mut se, mut per_ep_rho) = (0.0, Vec::new());
     for e in episodes {
         let instr = vec![e.instruction.as_str(); e.len()];
@@ -244,12 +254,8 @@ pub fn validate(rprm: &mut Rprm, episodes: &[LabelledEpisode]) -> Result<Validat
     let mean = |v: &[(f64, usize)]| v.iter().map(|(s, c)| s / *c as f64).collect::<Vec<f64>>();
     report.mean_by_step_success = mean(&sums_s);
     report.mean_by_step_failure = mean(&sums_f);
-    let both: Vec<(f64, f64)> = report
-        .mean_by_step_success
-        .iter()
-        .zip(&report.mean_by_step_failure)
-        .map(|(&s, &f)| (s, f))
-        .collect();
+    let both: Vec<(f64, f64)> =
+        report.mean_by_step_success.iter().zip(&report.mean_by_step_failure).map(|(&s, &f)| (s, f)).collect();
     report.failure_lower_fraction =
         both.iter().filter(|(s, f)| f < s).count() as f64 / both.len().max(1) as f64;
     Ok(report)

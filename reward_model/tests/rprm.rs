@@ -11,9 +11,8 @@ fn episodes(n: usize, seed: i64, success: bool) -> Vec<LabelledEpisode> {
     (0..n)
         .map(|k| {
             let len = 12 + (k % 5);
-            let targets: Vec<f32> = (0..len)
-                .map(|t| t as f32 / (len - 1) as f32 * if success { 1.0 } else { 0.4 })
-                .collect();
+            let targets: Vec<f32> =
+                (0..len).map(|t| t as f32 / (len - 1) as f32 * if success { 1.0 } else { 0.4 }).collect();
             let level = Tensor::from_slice(&targets).view([-1, 1, 1, 1]) * 200.0 + 20.0;
             let noise = Tensor::randn([len as i64, 64, 64, 3], (Kind::Float, Device::Cpu)) * 8.0;
             let images = (level + noise).clamp(0.0, 255.0).to_kind(Kind::Uint8);
@@ -45,10 +44,19 @@ fn rprm_learns_progress_and_round_trips_through_its_checkpoint() {
     let settings = TrainSettings { steps: 150, batch_size: 32, lr: 1e-3, seed: 0 };
     let losses = train(&mut rprm, &data, &settings).unwrap();
     let after = validate(&mut rprm, &held_out).unwrap();
-    assert!(losses.last().unwrap() < &losses[0], "loss did not fall: {} -> {}", losses[0], losses.last().unwrap());
+    assert!(
+        losses.last().unwrap() < &losses[0],
+        "loss did not fall: {} -> {}",
+        losses[0],
+        losses.last().unwrap()
+    );
     assert!(after.mse < before.mse / 2.0, "MSE {} -> {}", before.mse, after.mse);
     assert!(after.spearman_label > 0.9, "Spearman {}", after.spearman_label);
-    assert!(after.failure_lower_fraction > 0.8, "failed episodes not lower: {:?}", after.mean_by_step_failure);
+    assert!(
+        after.failure_lower_fraction > 0.8,
+        "failed episodes not lower: {:?}",
+        after.mean_by_step_failure
+    );
 
     let saved = dir.path().join("rprm");
     rprm.save(&saved, serde_json::json!({"test": true})).unwrap();

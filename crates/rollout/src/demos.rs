@@ -347,7 +347,8 @@ pub fn write_episode(path: &Path, e: &EpisodeData<'_>) -> Result<()> {
 pub fn write_index(dir: &Path, entries: &[IndexEntry]) -> Result<()> {
     let path = dir.join("index.json");
     let json = serde_json::json!({"format": FORMAT, "episodes": entries});
-    std::fs::write(&path, serde_json::to_string_pretty(&json)?).with_context(|| format!("writing {}", path.display()))
+    std::fs::write(&path, serde_json::to_string_pretty(&json)?)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 /// Steps t where the commanded gripper flips, as the environment counts them (envs/env.py):
@@ -491,13 +492,27 @@ mod tests {
         }
         let proprio: Vec<f32> = (0..steps * 8).map(|k| k as f32 * 0.01).collect();
         let rewards = vec![0.0, 0.0, 1.0];
-        let metadata: HashMap<String, String> = [("task", "s/t"), ("instruction", "do it"), ("success", "true")]
-            .into_iter()
-            .map(|(k, v)| (k.to_string(), v.to_string()))
-            .collect();
-        let data = EpisodeData { images: &images, image_hw: 2, actions: &actions, proprio: &proprio, proprio_len: 8, rewards: &rewards, metadata };
+        let metadata: HashMap<String, String> =
+            [("task", "s/t"), ("instruction", "do it"), ("success", "true")]
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .collect();
+        let data = EpisodeData {
+            images: &images,
+            image_hw: 2,
+            actions: &actions,
+            proprio: &proprio,
+            proprio_len: 8,
+            rewards: &rewards,
+            metadata,
+        };
         write_episode(&dir.join("s/t/0000.safetensors"), &data).unwrap();
-        let entry = IndexEntry { path: "s/t/0000.safetensors".into(), task: "s/t".into(), length: steps, success: true };
+        let entry = IndexEntry {
+            path: "s/t/0000.safetensors".into(),
+            task: "s/t".into(),
+            length: steps,
+            success: true,
+        };
         write_index(&dir, std::slice::from_ref(&entry)).unwrap();
         let index = DemoIndex::load(&dir).unwrap();
         let back = index.episode(0).unwrap();

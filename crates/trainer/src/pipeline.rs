@@ -14,8 +14,8 @@ use crate::config::TrainConfig;
 use crate::curriculum::{Curriculum, Pair};
 use crate::demos::DemoSet;
 use crate::eval::{evaluate, table, EvalReport};
-use crate::record::EpisodeRecorder;
 use crate::policy::Policy;
+use crate::record::EpisodeRecorder;
 use crate::rl::{IterationSummary, PpoTrainer};
 use crate::tensorboard::EventWriter;
 

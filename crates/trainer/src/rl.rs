@@ -70,7 +70,12 @@ impl RewardShaper {
     }
 
     /// φ of a batch of observations: from the policy's patch embeddings when shared.
-    fn progress(&mut self, images: &Tensor, patches: Option<&Tensor>, instructions: &[&str]) -> Result<Vec<f32>> {
+    fn progress(
+        &mut self,
+        images: &Tensor,
+        patches: Option<&Tensor>,
+        instructions: &[&str],
+    ) -> Result<Vec<f32>> {
         match (self.shares_patches, patches) {
             (true, Some(p)) => self.rprm.score_patches(p, instructions),
             _ => self.rprm.score(images, instructions),
@@ -83,7 +88,9 @@ fn same_vision(policy: &Policy, rprm: &Rprm) -> bool {
     let theirs = rprm.checkpoint.vs.variables();
     let vision: Vec<&String> = ours.keys().filter(|n| openvla::OpenVla::is_vision_variable(n)).collect();
     !vision.is_empty()
-        && vision.iter().all(|n| theirs.get(*n).is_some_and(|t| t.size() == ours[*n].size() && t.equal(&ours[*n])))
+        && vision
+            .iter()
+            .all(|n| theirs.get(*n).is_some_and(|t| t.size() == ours[*n].size() && t.equal(&ours[*n])))
 }
 
 /// The trainer's RL state: optimisers, curriculum, RNG and the env's episode bookkeeping.
@@ -392,9 +399,11 @@ impl PpoTrainer {
             let mut final_shaping = vec![0.0f32; n];
             if let Some(shaper) = self.shaper.as_mut() {
                 let timer = Instant::now();
-                let ended: Vec<usize> = (0..n).filter(|&i| steps[i].reset && steps[i].fault.is_none()).collect();
+                let ended: Vec<usize> =
+                    (0..n).filter(|&i| steps[i].reset && steps[i].fault.is_none()).collect();
                 if !ended.is_empty() {
-                    let finals: Vec<u8> = ended.iter().flat_map(|&i| env.final_obs(i).image.to_vec()).collect();
+                    let finals: Vec<u8> =
+                        ended.iter().flat_map(|&i| env.final_obs(i).image.to_vec()).collect();
                     let finals = Tensor::from_slice(&finals).view([ended.len() as i64, side, side, 3]);
                     let instr: Vec<&str> = ended.iter().map(|&i| instructions[i].as_str()).collect();
                     let p = shaper.progress(&finals, None, &instr)?;

@@ -33,7 +33,13 @@ pub fn model_dir(config: &TrainConfig) -> PathBuf {
 
 /// Records `rprm.train.rollout_episodes` episodes per task of `policy` (sampled at the RL
 /// temperature) from init states no evaluation uses, into `out` in the demos format.
-pub fn collect(config: &TrainConfig, policy: &mut Policy, env: &mut VecEnv, tasks: &[String], out: &Path) -> Result<()> {
+pub fn collect(
+    config: &TrainConfig,
+    policy: &mut Policy,
+    env: &mut VecEnv,
+    tasks: &[String],
+    out: &Path,
+) -> Result<()> {
     let t = &config.rprm.train;
     println!(
         "      recording {} policy episodes per task (temperature {}) into {}",
@@ -42,14 +48,17 @@ pub fn collect(config: &TrainConfig, policy: &mut Policy, env: &mut VecEnv, task
         out.display()
     );
     let mut recorder = EpisodeRecorder::new(out, env)?;
-    let report =
-        evaluate(policy, env, tasks, t.rollout_episodes, t.rollout_seed, config.ppo.temperature, Some(&mut recorder))?;
+    let report = evaluate(
+        policy,
+        env,
+        tasks,
+        t.rollout_episodes,
+        t.rollout_seed,
+        config.ppo.temperature,
+        Some(&mut recorder),
+    )?;
     recorder.write_index()?;
-    println!(
-        "      {} episodes, {:.1}% successful",
-        report.overall.episodes,
-        100.0 * report.overall.rate
-    );
+    println!("      {} episodes, {:.1}% successful", report.overall.episodes, 100.0 * report.overall.rate);
     Ok(())
 }
 
@@ -74,7 +83,10 @@ pub fn label_folder(config: &TrainConfig, dir: &Path) -> Result<Vec<LabelledEpis
 
 /// The folders' episodes split into (train, held out): every `rprm.train.val_every`-th episode
 /// of each folder is held out, whole.
-pub fn labelled_episodes(config: &TrainConfig, dirs: &[PathBuf]) -> Result<(Vec<LabelledEpisode>, Vec<LabelledEpisode>)> {
+pub fn labelled_episodes(
+    config: &TrainConfig,
+    dirs: &[PathBuf],
+) -> Result<(Vec<LabelledEpisode>, Vec<LabelledEpisode>)> {
     let every = config.rprm.train.val_every.max(2);
     let (mut train_set, mut val_set) = (Vec::new(), Vec::new());
     for dir in dirs {
@@ -90,11 +102,21 @@ pub fn labelled_episodes(config: &TrainConfig, dirs: &[PathBuf]) -> Result<(Vec<
 }
 
 /// Trains an RPRM from `init_dir` (a VLM checkpoint) on `dirs`, validates it, saves it to `out`.
-pub fn train_rprm(config: &TrainConfig, init_dir: &Path, dirs: &[PathBuf], out: &Path, device: Device) -> Result<Validation> {
+pub fn train_rprm(
+    config: &TrainConfig,
+    init_dir: &Path,
+    dirs: &[PathBuf],
+    out: &Path,
+    device: Device,
+) -> Result<Validation> {
     let t = &config.rprm.train;
     let (train_set, val_set) = labelled_episodes(config, dirs)?;
     if train_set.is_empty() || val_set.is_empty() {
-        bail!("the RPRM needs episodes to train and to hold out; {dirs:?} have {} + {}", train_set.len(), val_set.len());
+        bail!(
+            "the RPRM needs episodes to train and to hold out; {dirs:?} have {} + {}",
+            train_set.len(),
+            val_set.len()
+        );
     }
     let count = |v: &[LabelledEpisode], s: bool| v.iter().filter(|e| e.success == s).count();
     println!(
@@ -105,8 +127,15 @@ pub fn train_rprm(config: &TrainConfig, init_dir: &Path, dirs: &[PathBuf], out: 
         val_set.len(),
         count(&val_set, false)
     );
-    let mut rprm =
-        Rprm::from_vlm(init_dir, device, t.head_mlp_dim, t.lora_rank, t.lora_alpha, t.train_vision, config.seed)?;
+    let mut rprm = Rprm::from_vlm(
+        init_dir,
+        device,
+        t.head_mlp_dim,
+        t.lora_rank,
+        t.lora_alpha,
+        t.train_vision,
+        config.seed,
+    )?;
     let settings = TrainSettings { steps: t.steps, batch_size: t.batch_size, lr: t.lr, seed: config.seed };
     let losses = train(&mut rprm, &train_set, &settings)?;
     let validation = validate(&mut rprm, &val_set)?;
@@ -201,9 +230,19 @@ pub fn build(
 pub fn collect_command(config: &TrainConfig, out: Option<&Path>) -> Result<()> {
     let tasks = rollout::tasks::resolve(&config.tasks)?;
     let sft = config.run_dir().join("sft");
-    anyhow::ensure!(sft.join("config.json").is_file(), "{}: no SFT policy (run `vla-rl sft` first)", sft.display());
+    anyhow::ensure!(
+        sft.join("config.json").is_file(),
+        "{}: no SFT policy (run `vla-rl sft` first)",
+        sft.display()
+    );
     let device = crate::pipeline::device_of(config)?;
-    let mut policy = Policy::create(&sft.to_string_lossy(), &config.run_dir(), config.model.value_mlp_dim, device, config.seed)?;
+    let mut policy = Policy::create(
+        &sft.to_string_lossy(),
+        &config.run_dir(),
+        config.model.value_mlp_dim,
+        device,
+        config.seed,
+    )?;
     let mut env = crate::pipeline::make_env(config, &tasks)?;
     let out = out.map_or_else(|| rprm_dir(config).join("rollouts"), Path::to_path_buf);
     collect(config, &mut policy, &mut env, &tasks, &out)
@@ -213,13 +252,21 @@ pub fn collect_command(config: &TrainConfig, out: Option<&Path>) -> Result<()> {
 /// `<run>/rprm/rollouts`), saved to `out` (default: `<run>/rprm/model`).
 pub fn train_command(config: &TrainConfig, data: &[PathBuf], out: Option<&Path>) -> Result<()> {
     let data: Vec<PathBuf> = if data.is_empty() {
-        let demos = if config.demos.dir.is_empty() { config.run_dir().join("demos") } else { config.demos.dir.clone().into() };
+        let demos = if config.demos.dir.is_empty() {
+            config.run_dir().join("demos")
+        } else {
+            config.demos.dir.clone().into()
+        };
         vec![demos, rprm_dir(config).join("rollouts")]
     } else {
         data.to_vec()
     };
     for d in &data {
-        anyhow::ensure!(d.join("index.json").is_file(), "{}: no index.json (not a demos-format folder)", d.display());
+        anyhow::ensure!(
+            d.join("index.json").is_file(),
+            "{}: no index.json (not a demos-format folder)",
+            d.display()
+        );
     }
     let out = out.map_or_else(|| model_dir(config), Path::to_path_buf);
     let device = crate::pipeline::device_of(config)?;
@@ -247,8 +294,10 @@ pub fn eval_command(config: &TrainConfig, model: &Path, data: &[PathBuf]) -> Res
 pub fn write_validation(v: &Validation, stem: &Path) -> Result<()> {
     use plot::{Panel, Series, Style};
     let json = stem.with_extension("json");
-    std::fs::write(&json, serde_json::to_string_pretty(v)?).with_context(|| format!("writing {}", json.display()))?;
-    let curve = |ys: &[f32]| ys.iter().enumerate().map(|(t, &y)| (t as f64, f64::from(y))).collect::<Vec<_>>();
+    std::fs::write(&json, serde_json::to_string_pretty(v)?)
+        .with_context(|| format!("writing {}", json.display()))?;
+    let curve =
+        |ys: &[f32]| ys.iter().enumerate().map(|(t, &y)| (t as f64, f64::from(y))).collect::<Vec<_>>();
     let mut panels = Vec::new();
     let pick = |success: bool| v.per_episode.iter().filter(move |e| e.success == success).take(2);
     for e in pick(true).chain(pick(false)) {
@@ -268,16 +317,21 @@ pub fn write_validation(v: &Validation, stem: &Path) -> Result<()> {
     }
     let means = |ys: &[f64]| ys.iter().enumerate().map(|(t, &y)| (t as f64, y)).collect::<Vec<_>>();
     let mut summary = Panel::new(
-        format!("mean prediction per step (Spearman vs label {:.2}, vs time {:.2})", v.spearman_label, v.spearman_time),
+        format!(
+            "mean prediction per step (Spearman vs label {:.2}, vs time {:.2})",
+            v.spearman_label, v.spearman_time
+        ),
         "step",
         "predicted progress",
     )
     .y_range(0.0, 1.05);
     if !v.mean_by_step_success.is_empty() {
-        summary = summary.series(Series::new("successful", means(&v.mean_by_step_success), Style::Line).colour(2));
+        summary =
+            summary.series(Series::new("successful", means(&v.mean_by_step_success), Style::Line).colour(2));
     }
     if !v.mean_by_step_failure.is_empty() {
-        summary = summary.series(Series::new("failed", means(&v.mean_by_step_failure), Style::Line).colour(3));
+        summary =
+            summary.series(Series::new("failed", means(&v.mean_by_step_failure), Style::Line).colour(3));
     }
     panels.push(summary);
     let png = stem.with_extension("png");
