@@ -434,6 +434,27 @@ impl Plan {
         })
     }
 
+    /// Fails if a run folder last ran with another config than the plan gives it (its
+    /// `config.toml`): the sweep file changed after the run started, and skipping (finished) or
+    /// resuming it would mix two configs under one arm. Names every such run and field.
+    pub fn check_unchanged(&self) -> Result<()> {
+        let mut changed = Vec::new();
+        for r in &self.runs {
+            let fields = drift(&r.dir(), &r.config)?;
+            if !fields.is_empty() {
+                changed.push(format!("  {}: {}", r.dir().display(), fields.join(", ")));
+            }
+        }
+        ensure!(
+            changed.is_empty(),
+            "{}: these runs ran with another config than the sweep file now gives them (was -> now):\n{}\n\
+             restore the file, remove those run folders to run them again, or give the sweep another name",
+            self.file.display(),
+            changed.join("\n")
+        );
+        Ok(())
+    }
+
     /// The runs of arm `a`, in seed order.
     pub fn runs_of(&self, a: usize) -> impl Iterator<Item = &Run> {
         self.runs.iter().filter(move |r| r.arm == a)
@@ -503,12 +524,15 @@ impl Plan {
         }
         out += "runs:\n";
         for r in &self.runs {
-            let state = if r.finished() {
-                "finished (skipped)"
+            let changed = drift(&r.dir(), &r.config).unwrap_or_else(|e| vec![format!("{e:#}")]);
+            let state = if !changed.is_empty() {
+                format!("ran with another config ({}): the sweep refuses to run", changed.join(", "))
+            } else if r.finished() {
+                "finished (skipped)".into()
             } else if r.dir().join("checkpoints").is_dir() {
-                "to resume"
+                "to resume".into()
             } else {
-                "to run"
+                "to run".into()
             };
             let _ =
                 writeln!(out, "  {} s{} -> {}: {state}", self.arms[r.arm].name, r.seed, r.dir().display());
@@ -516,6 +540,32 @@ impl Plan {
         }
         out
     }
+}
+
+/// The fields (`section.field: was -> now`) where the run folder's `config.toml` differs from
+/// `config`; none when the folder has no config yet.
+fn drift(dir: &Path, config: &TrainConfig) -> Result<Vec<String>> {
+    fn diff(key: &str, was: Option<&toml::Value>, now: Option<&toml::Value>, out: &mut Vec<String>) {
+        let show = |v: Option<&toml::Value>| v.map_or("(none)".to_string(), |v| v.to_string());
+        match (was, now) {
+            (Some(toml::Value::Table(a)), Some(toml::Value::Table(b))) => {
+                let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+                for k in keys {
+                    let key = if key.is_empty() { k.clone() } else { format!("{key}.{k}") };
+                    diff(&key, a.get(k), b.get(k), out);
+                }
+            }
+            (a, b) if a != b => out.push(format!("{key}: {} -> {}", show(a), show(b))),
+            _ => {}
+        }
+    }
+    let path = dir.join("config.toml");
+    let Ok(text) = std::fs::read_to_string(&path) else { return Ok(Vec::new()) };
+    let was: toml::Value = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let now = toml::Value::try_from(config)?;
+    let mut out = Vec::new();
+    diff("", Some(&was), Some(&now), &mut out);
+    Ok(out)
 }
 
 fn identity(run_name: &str, seed: u64) -> [String; 2] {
@@ -784,6 +834,7 @@ pub fn run(plan: &Plan, exe: &Path, opts: &RunOptions) -> Result<()> {
         std::fs::copy(&plan.file, &copy)
             .with_context(|| format!("copying {} to {}", plan.file.display(), copy.display()))?;
     }
+    plan.check_unchanged()?;
     let mut jobs = schedule(plan);
     let finished_before = plan.runs.iter().filter(|r| r.finished()).count();
     println!(
@@ -1533,6 +1584,29 @@ set = ["sft.steps=10"]
         assert_eq!(again.stages[2].dir(), plan.stages[2].dir());
         assert!(
             plan.stages[2].key.contains("[rprm.train]") && plan.stages[2].key.contains("ppo_temperature")
+        );
+    }
+
+    #[test]
+    fn a_run_folder_of_another_config_is_refused_naming_the_field() {
+        let dir = tempfile::tempdir().unwrap();
+        let body = "name = \"d\"\nseeds = [0]\nset = [RUNS_DIR, \"ppo.iterations=8\"]\n[[arms]]\nname = \"a\"\n[[arms]]\nname = \"b\"\n";
+        let plan = Plan::load(&sweep_file(dir.path(), body), &[]).unwrap();
+        plan.check_unchanged().unwrap();
+        // As the pipeline writes it when a run starts.
+        for r in &plan.runs {
+            write(r.dir().join("config.toml"), &toml::to_string_pretty(&r.config).unwrap());
+        }
+        plan.check_unchanged().unwrap();
+        let plan =
+            Plan::load(&sweep_file(dir.path(), &body.replace("=8", "=10")), &["eval.seed=5".into()]).unwrap();
+        let e = format!("{:#}", plan.check_unchanged().unwrap_err());
+        assert!(e.contains("d/a-s0: ") && e.contains("d/b-s0: "), "{e}");
+        assert!(e.contains("ppo.iterations: 8 -> 10") && e.contains("eval.seed: 1000000000000 -> 5"), "{e}");
+        assert!(
+            plan.describe("vla-rl").contains("ran with another config (eval.seed"),
+            "{}",
+            plan.describe("vla-rl")
         );
     }
 
