@@ -127,7 +127,9 @@ impl Rprm {
             openvla::save(dir, &ckpt.vs, &ckpt.model.config, tokenizer.as_deref(), Default::default());
         self.set_merged(false);
         saved?;
-        let head: Vec<(String, Tensor)> = self.head_vs.variables().into_iter().collect();
+        // In name order, so one model gives one file, byte for byte.
+        let mut head: Vec<(String, Tensor)> = self.head_vs.variables().into_iter().collect();
+        head.sort_by(|a, b| a.0.cmp(&b.0));
         openvla::checkpoint::write_safetensors(&dir.join(HEAD_FILE), &head)?;
         meta["format"] = "vla_rl.rprm.v1".into();
         meta["head_mlp_dim"] = self.head.fc1.weight.size()[0].into();

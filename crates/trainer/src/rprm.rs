@@ -47,6 +47,9 @@ pub fn collect(
         config.ppo.temperature,
         out.display()
     );
+    // Sampling draws from libtorch's generator: seed it, so the episodes do not depend on what
+    // ran before in this process (an SFT stage trained here, or loaded from disk).
+    tch::manual_seed(t.rollout_seed as i64 ^ config.seed as i64);
     let mut recorder = EpisodeRecorder::new(out, env)?;
     let report = evaluate(
         policy,
