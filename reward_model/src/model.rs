@@ -11,7 +11,6 @@
 //! Checkpoint: the policy's format: an HF-layout OpenVLA folder (LoRA merged in, as the
 //! sampler's weights are) plus `progress_head.safetensors` and `rprm.json`.
 
-use std::collections::HashMap;
 use std::path::Path;
 
 use anyhow::{ensure, Context, Result};
@@ -49,7 +48,7 @@ pub struct Rprm {
     pub head_vs: nn::VarStore,
     head: ProgressHead,
     lora: Option<(nn::VarStore, Lora)>,
-    prompt_ids: HashMap<String, Vec<i64>>,
+    prompt_cache: openvla::preprocess::PromptCache,
 }
 
 impl Rprm {
@@ -93,7 +92,7 @@ impl Rprm {
         let head_vs = nn::VarStore::new(checkpoint.model.device());
         let hidden = checkpoint.model.config.text_config.hidden_size;
         let head = ProgressHead::new(&head_vs.root(), hidden, head_mlp_dim);
-        Ok(Self { checkpoint, head_vs, head, lora: None, prompt_ids: HashMap::new() })
+        Ok(Self { checkpoint, head_vs, head, lora: None, prompt_cache: Default::default() })
     }
 
     /// A trained RPRM folder (`save`), frozen: for scoring.
@@ -185,15 +184,8 @@ impl Rprm {
 
     fn prompts<S: AsRef<str>>(&mut self, instructions: &[S]) -> Result<PromptBatch> {
         let tokenizer = self.checkpoint.tokenizer.as_ref().context("the RPRM has no tokenizer")?;
-        let mut ids = Vec::with_capacity(instructions.len());
-        for instruction in instructions {
-            let instruction = instruction.as_ref();
-            if !self.prompt_ids.contains_key(instruction) {
-                self.prompt_ids.insert(instruction.to_string(), tokenizer.encode(instruction)?);
-            }
-            ids.push(self.prompt_ids[instruction].clone());
-        }
-        Ok(PromptBatch::from_ids(&ids, tokenizer.pad_id, self.device()))
+        let device = self.checkpoint.model.device();
+        self.prompt_cache.batch(tokenizer, instructions, device)
     }
 
     /// Progress logits [B] from patch embeddings, with gradients (training: through adapters).

@@ -56,6 +56,33 @@ pub fn prompt_text(instruction: &str) -> String {
     format!("In: What action should the robot take to {}?\nOut:", instruction.to_lowercase())
 }
 
+/// Prompt ids by instruction, tokenized once: an RL batch repeats a few instructions at every
+/// step.
+#[derive(Debug, Default)]
+pub struct PromptCache {
+    ids: std::collections::HashMap<String, Vec<i64>>,
+}
+
+impl PromptCache {
+    /// The left-padded prompt batch of `instructions`.
+    pub fn batch<S: AsRef<str>>(
+        &mut self,
+        tokenizer: &PromptTokenizer,
+        instructions: &[S],
+        device: Device,
+    ) -> Result<PromptBatch> {
+        let mut ids = Vec::with_capacity(instructions.len());
+        for instruction in instructions {
+            let instruction = instruction.as_ref();
+            if !self.ids.contains_key(instruction) {
+                self.ids.insert(instruction.to_string(), tokenizer.encode(instruction)?);
+            }
+            ids.push(self.ids[instruction].clone());
+        }
+        Ok(PromptBatch::from_ids(&ids, tokenizer.pad_id, device))
+    }
+}
+
 /// Left-padded prompt ids [B,T] (Int64) and mask [B,T] (Bool, true = real).
 #[derive(Debug)]
 pub struct PromptBatch {

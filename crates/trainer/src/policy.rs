@@ -1,7 +1,6 @@
 //! The OpenVLA actor as the trainer uses it: environment images and instructions in, action
 //! tokens, their log-probabilities, values and environment actions out.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
@@ -19,7 +18,7 @@ pub struct Policy {
     pub value_head: ValueHead,
     pub action_stats: ActionStats,
     pub action_tokenizer: ActionTokenizer,
-    prompt_ids: HashMap<String, Vec<i64>>,
+    prompt_cache: openvla::preprocess::PromptCache,
     /// RL's LoRA adapters (their own VarStore: the actor's trained variables), if any.
     lora: Option<(nn::VarStore, openvla::Lora)>,
 }
@@ -81,7 +80,7 @@ impl Policy {
             value_head,
             action_stats,
             action_tokenizer: ActionTokenizer::openvla(),
-            prompt_ids: HashMap::new(),
+            prompt_cache: Default::default(),
             lora: None,
         })
     }
@@ -185,15 +184,8 @@ impl Policy {
 
     pub fn prompts<S: AsRef<str>>(&mut self, instructions: &[S]) -> Result<PromptBatch> {
         let tokenizer = self.checkpoint.tokenizer.as_ref().context("the checkpoint has no tokenizer.json")?;
-        let mut ids = Vec::with_capacity(instructions.len());
-        for instruction in instructions {
-            let instruction = instruction.as_ref();
-            if !self.prompt_ids.contains_key(instruction) {
-                self.prompt_ids.insert(instruction.to_string(), tokenizer.encode(instruction)?);
-            }
-            ids.push(self.prompt_ids[instruction].clone());
-        }
-        Ok(PromptBatch::from_ids(&ids, tokenizer.pad_id, self.device()))
+        let device = self.checkpoint.model.device();
+        self.prompt_cache.batch(tokenizer, instructions, device)
     }
 
     fn options(temperature: f64) -> SampleOptions {
