@@ -138,11 +138,7 @@ impl Rprm {
 
     fn set_merged(&mut self, merged: bool) {
         if self.lora.is_some() {
-            if merged {
-                self.checkpoint.model.merge_lora();
-            } else {
-                self.checkpoint.model.unmerge_lora();
-            }
+            self.checkpoint.model.set_lora_merged(merged);
         }
     }
 

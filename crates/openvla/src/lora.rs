@@ -207,6 +207,16 @@ impl OpenVla {
         });
     }
 
+    /// `merge_lora` or `unmerge_lora` (each a no-op where there is nothing to do): samplers run
+    /// merged, training through the adapters.
+    pub fn set_lora_merged(&mut self, merged: bool) {
+        if merged {
+            self.merge_lora();
+        } else {
+            self.unmerge_lora();
+        }
+    }
+
     /// Drops all adapters (merged ones stay in the weights).
     pub fn remove_lora(&mut self) {
         for (_, lin) in self.language_model.linears_mut() {

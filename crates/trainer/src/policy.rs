@@ -133,11 +133,7 @@ impl Policy {
     /// with gradients runs through the adapters. Unmerging restores the base bit for bit.
     fn set_merged(&mut self, merged: bool) {
         if self.lora.is_some() {
-            if merged {
-                self.checkpoint.model.merge_lora();
-            } else {
-                self.checkpoint.model.unmerge_lora();
-            }
+            self.checkpoint.model.set_lora_merged(merged);
         }
     }
 
