@@ -23,6 +23,6 @@ pub use checkpoint::{
 };
 pub use config::{OpenVlaConfig, TextConfig, VitDims};
 pub use lora::{export_peft, import_peft, Lora, LoraConfig, LoraInit};
-pub use openvla::{ActionOutput, OpenVla, SampleOptions};
+pub use openvla::{time_stage, ActionOutput, OpenVla, SampleOptions, SampleTimings};
 pub use preprocess::{preprocess_images, prompt_text, PromptBatch, PromptTokenizer};
 pub use value_head::ValueHead;

@@ -3,6 +3,8 @@
 //!
 //! Also the actor API used by RL: batched action sampling (prefill + cached decode steps) and
 //! teacher-forced scoring of given action tokens (with gradients).
+use std::time::Instant;
+
 use anyhow::{bail, ensure, Context, Result};
 use tch::nn;
 use tch::{Device, Kind, Tensor};
@@ -52,6 +54,33 @@ pub struct ActionOutput {
     /// Final-normed LLM hidden state [B, hidden] at the position predicting the first action
     /// token (input for a value head), in the model's kind.
     pub hidden: Tensor,
+}
+
+/// Wall seconds spent in each stage of `sample_from_patches_timed`, added up over calls (what
+/// `vla-rl bench rollout` breaks an env step into).
+#[derive(Debug, Clone, Default)]
+pub struct SampleTimings {
+    /// Prompt embeddings, patch insertion after BOS, masks and positions.
+    pub assemble: f64,
+    /// The LLM over prompt + patches, filling the KV cache.
+    pub prefill: f64,
+    /// The cached LLM steps of action tokens 2..action_dim.
+    pub decode: f64,
+    /// Every token's `lm_head` rows, log-softmax, entropy and draw.
+    pub sampling: f64,
+}
+
+/// Runs `f`, adding its wall time to `slot` when there is one. On CUDA it synchronises first,
+/// so that the time is the stage's own and not the queue's; with `None` it only runs `f`.
+pub fn time_stage<T>(slot: Option<&mut f64>, device: Device, f: impl FnOnce() -> T) -> T {
+    let Some(slot) = slot else { return f() };
+    let started = Instant::now();
+    let out = f();
+    if let Device::Cuda(i) = device {
+        tch::Cuda::synchronize(i as i64);
+    }
+    *slot += started.elapsed().as_secs_f64();
+    out
 }
 
 /// Multimodal LLM inputs.
@@ -206,22 +235,39 @@ impl OpenVla {
         prompts: &PromptBatch,
         opts: &SampleOptions,
     ) -> Result<ActionOutput> {
+        self.sample_from_patches_timed(patches, prompts, opts, None)
+    }
+
+    /// `sample_from_patches`, adding each stage's wall time to `timings` when given (for
+    /// benchmarks; with `None` nothing is measured).
+    pub fn sample_from_patches_timed(
+        &self,
+        patches: &Tensor,
+        prompts: &PromptBatch,
+        opts: &SampleOptions,
+        mut timings: Option<&mut SampleTimings>,
+    ) -> Result<ActionOutput> {
+        let dev = self.device();
         tch::no_grad(|| {
-            let mm =
-                self.multimodal_inputs_from_patches(patches, &prompts.input_ids, &prompts.attention_mask)?;
+            let mm = time_stage(timings.as_deref_mut().map(|t| &mut t.assemble), dev, || {
+                self.multimodal_inputs_from_patches(patches, &prompts.input_ids, &prompts.attention_mask)
+            })?;
             let mut cache = KvCache::new(self.language_model.num_layers());
-            let h = self.language_model.forward_embeds(&mm.embeds, &mm.positions, &mm.mask, Some(&mut cache));
             let last = last_real_index(&mm.mask);
-            let first_hidden =
-                h.gather(1, &last.view([-1, 1, 1]).expand([-1, 1, h.size()[2]], false), false).squeeze_dim(1);
+            let first_hidden = time_stage(timings.as_deref_mut().map(|t| &mut t.prefill), dev, || {
+                let h =
+                    self.language_model.forward_embeds(&mm.embeds, &mm.positions, &mm.mask, Some(&mut cache));
+                h.gather(1, &last.view([-1, 1, 1]).expand([-1, 1, h.size()[2]], false), false).squeeze_dim(1)
+            });
             let mut pos = mm.positions.gather(1, &last.view([-1, 1]), false);
             let mut mask = mm.mask;
             let mut cur = first_hidden.shallow_clone();
             let (mut toks, mut lps, mut ents) = (vec![], vec![], vec![]);
             let offset = if opts.restrict_to_actions { self.action_token_range().0 } else { 0 };
             for step in 0..opts.action_dim {
-                let logits = self.head_logits(&cur, opts);
-                let (idx, lp, ent) = choose(&logits, opts.temperature);
+                let (idx, lp, ent) = time_stage(timings.as_deref_mut().map(|t| &mut t.sampling), dev, || {
+                    choose(&self.head_logits(&cur, opts), opts.temperature)
+                });
                 let tok = &idx + offset;
                 toks.push(tok.shallow_clone());
                 lps.push(lp);
@@ -229,10 +275,12 @@ impl OpenVla {
                 if step + 1 == opts.action_dim {
                     break;
                 }
-                pos += 1;
-                mask = Tensor::cat(&[&mask, &mask.ones_like().narrow(1, 0, 1)], 1);
-                let emb = self.language_model.embed(&tok.view([-1, 1]));
-                cur = self.language_model.forward_embeds(&emb, &pos, &mask, Some(&mut cache)).squeeze_dim(1);
+                cur = time_stage(timings.as_deref_mut().map(|t| &mut t.decode), dev, || {
+                    pos += 1;
+                    mask = Tensor::cat(&[&mask, &mask.ones_like().narrow(1, 0, 1)], 1);
+                    let emb = self.language_model.embed(&tok.view([-1, 1]));
+                    self.language_model.forward_embeds(&emb, &pos, &mask, Some(&mut cache)).squeeze_dim(1)
+                });
             }
             Ok(ActionOutput {
                 tokens: Tensor::stack(&toks, 1),

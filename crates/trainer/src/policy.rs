@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use openvla::config::ActionStats;
 use openvla::{
-    ActionOutput, ActionTokenizer, Checkpoint, LoadOptions, OpenVla, OpenVlaConfig, PromptBatch,
-    SampleOptions, ValueHead,
+    time_stage, ActionOutput, ActionTokenizer, Checkpoint, LoadOptions, OpenVla, OpenVlaConfig, PromptBatch,
+    SampleOptions, SampleTimings, ValueHead,
 };
 use tch::{nn, Device, Kind, Tensor};
 
@@ -21,6 +21,19 @@ pub struct Policy {
     prompt_cache: openvla::preprocess::PromptCache,
     /// RL's LoRA adapters (their own VarStore: the actor's trained variables), if any.
     lora: Option<(nn::VarStore, openvla::Lora)>,
+}
+
+/// Wall seconds of each stage of `Policy::act_timed`, added up over calls.
+#[derive(Debug, Clone, Default)]
+pub struct ActTimings {
+    /// uint8 images -> pixel values (both towers' normalisations).
+    pub preprocess: f64,
+    /// Both vision towers and the projector.
+    pub vision: f64,
+    /// Prompt token ids (tokenized once per instruction) and left padding.
+    pub prompts: f64,
+    pub sample: SampleTimings,
+    pub value: f64,
 }
 
 /// What one batched forward pass of the actor gives.
@@ -195,12 +208,36 @@ impl Policy {
         instructions: &[S],
         temperature: f64,
     ) -> Result<Acted> {
+        self.act_timed(images, instructions, temperature, None)
+    }
+
+    /// `act`, adding each stage's wall time to `timings` when given (`vla-rl bench rollout`);
+    /// with `None` nothing is measured.
+    pub fn act_timed<S: AsRef<str>>(
+        &mut self,
+        images: &Tensor,
+        instructions: &[S],
+        temperature: f64,
+        mut timings: Option<&mut ActTimings>,
+    ) -> Result<Acted> {
         self.set_merged(true);
-        let patches = self.patch_embeddings(images)?;
-        let prompts = self.prompts(instructions)?;
-        let out =
-            self.checkpoint.model.sample_from_patches(&patches, &prompts, &Self::options(temperature))?;
-        let values = tch::no_grad(|| self.value_head.forward(&out.hidden));
+        let dev = self.device();
+        let pixels =
+            time_stage(timings.as_deref_mut().map(|t| &mut t.preprocess), dev, || self.pixel_values(images))?;
+        let patches = time_stage(timings.as_deref_mut().map(|t| &mut t.vision), dev, || {
+            tch::no_grad(|| self.checkpoint.model.patch_embeddings(&pixels))
+        })?;
+        let prompts =
+            time_stage(timings.as_deref_mut().map(|t| &mut t.prompts), dev, || self.prompts(instructions))?;
+        let out = self.checkpoint.model.sample_from_patches_timed(
+            &patches,
+            &prompts,
+            &Self::options(temperature),
+            timings.as_deref_mut().map(|t| &mut t.sample),
+        )?;
+        let values = time_stage(timings.map(|t| &mut t.value), dev, || {
+            tch::no_grad(|| self.value_head.forward(&out.hidden))
+        });
         Ok(Acted { logp: out.log_probs.sum_dim_intlist(1, false, Kind::Float), values, out, patches })
     }
 
