@@ -2,7 +2,7 @@
 
 use std::time::{Duration, Instant};
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
 use rollout::{tasks, OutOfRange, ResetSpec, VecEnv, VecEnvConfig};
 
@@ -20,8 +20,9 @@ pub enum EnvsCommand {
 pub struct BenchArgs {
     #[arg(long, default_value = "tabletop_40")]
     pub tasks: String,
-    #[arg(long, default_value_t = 2)]
-    pub workers: usize,
+    /// Worker processes; a list (e.g. 1,2) runs the benchmark once per value.
+    #[arg(long, default_value = "2", value_delimiter = ',')]
+    pub workers: Vec<usize>,
     #[arg(long, default_value_t = 8)]
     pub envs: usize,
     #[arg(long, default_value_t = 200)]
@@ -30,6 +31,9 @@ pub struct BenchArgs {
     pub image_size: u32,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Also write the results as a markdown table here.
+    #[arg(long, value_name = "FILE.md")]
+    pub out: Option<std::path::PathBuf>,
 }
 
 #[derive(Args)]
@@ -88,9 +92,34 @@ impl SplitMix {
 }
 
 fn bench(args: BenchArgs) -> Result<()> {
+    anyhow::ensure!(!args.workers.is_empty(), "--workers: give at least one count");
+    let mut table = String::from(
+        "| workers | envs | image | env-steps/s | batch step p50 / p99 | episodes ended | faults |\n\
+         |---:|---:|---:|---:|---:|---:|---|\n",
+    );
+    for &workers in &args.workers {
+        table.push_str(&bench_once(&args, workers)?);
+    }
+    if let Some(out) = &args.out {
+        let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+        let text = format!(
+            "Random actions in [-1, 1], `{}` ({} envs cycling its tasks), {} batched steps after the \
+             reset; load average after: {}.\n\n{table}",
+            args.tasks,
+            args.envs,
+            args.steps,
+            load.split_whitespace().take(3).collect::<Vec<_>>().join(" ")
+        );
+        std::fs::write(out, text).with_context(|| format!("writing {}", out.display()))?;
+    }
+    Ok(())
+}
+
+/// One run with `workers` processes: prints the result line, returns its markdown table row.
+fn bench_once(args: &BenchArgs, workers: usize) -> Result<String> {
     let names = tasks::resolve(&args.tasks)?;
     let env_tasks: Vec<String> = (0..args.envs).map(|i| names[i % names.len()].clone()).collect();
-    let mut config = VecEnvConfig::new(env_tasks.clone(), args.image_size, args.workers);
+    let mut config = VecEnvConfig::new(env_tasks.clone(), args.image_size, workers);
     config.out_of_range = OutOfRange::Clip;
     let started = Instant::now();
     let mut env = VecEnv::new(config)?;
@@ -124,19 +153,31 @@ fn bench(args: BenchArgs) -> Result<()> {
     latencies.sort();
     let pct = |p: f64| latencies[((latencies.len() as f64 - 1.0) * p).round() as usize];
     let ms = |d: Duration| d.as_secs_f64() * 1e3;
+    let rate = (args.envs * args.steps) as f64 / total;
     println!(
         "{} envs, {} workers, {}x{} images: {:.1} env-steps/s; batch step p50 {:.2} ms, p99 {:.2} ms; {} episodes ended; faults {:?}",
         args.envs,
         env.worker_pids().len(),
         args.image_size,
         args.image_size,
-        (args.envs * args.steps) as f64 / total,
+        rate,
         ms(pct(0.5)),
         ms(pct(0.99)),
         episodes_done,
         env.stats()
     );
-    Ok(())
+    let stats = env.stats();
+    Ok(format!(
+        "| {} | {} | {}x{} | {rate:.1} | {:.1} / {:.1} ms | {episodes_done} | {} restarts, {} lost episodes |\n",
+        env.worker_pids().len(),
+        args.envs,
+        args.image_size,
+        args.image_size,
+        ms(pct(0.5)),
+        ms(pct(0.99)),
+        stats.worker_restarts,
+        stats.lost_episodes
+    ))
 }
 
 fn record(args: RecordArgs) -> Result<()> {
