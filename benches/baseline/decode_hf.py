@@ -145,20 +145,31 @@ def features(vit, x):
     return x[:, vit.num_prefix_tokens:]
 
 
-@torch.inference_mode()
-def predict(model, pv, ids, mask):
-    """Greedy action tokens [B, 7]: patches inserted after each row's BOS ([pads, BOS, patches, rest])."""
+def patch_embeddings(model, pv):
+    """Projected patch embeddings [B, P, hidden] of pixel values [B, 6, S, S] (both towers)."""
     feats = [features(v, pv[:, 3 * i: 3 * i + 3]) for i, v in enumerate(model.towers)]
-    patches = model.projector(torch.cat(feats, dim=2))
-    lm = model.language_model
-    emb = lm.get_input_embeddings()(ids)
+    return model.projector(torch.cat(feats, dim=2))
+
+
+def multimodal_inputs(model, patches, ids, mask):
+    """LLM input embeddings and attention mask with the patches inserted after each row's BOS:
+    [pads, BOS, patches, rest] (left padding stays on the left)."""
+    emb = model.language_model.get_input_embeddings()(ids)
     first = mask.long().argmax(1).tolist()
     ones = torch.ones(patches.shape[1], dtype=mask.dtype)
     embeds = torch.stack([torch.cat([emb[i, : f + 1], patches[i], emb[i, f + 1:]])
                           for i, f in enumerate(first)])
     am = torch.stack([torch.cat([mask[i, : f + 1], ones, mask[i, f + 1:]]) for i, f in enumerate(first)])
+    return embeds, am
+
+
+@torch.inference_mode()
+def predict(model, pv, ids, mask):
+    """Greedy action tokens [B, 7]."""
+    embeds, am = multimodal_inputs(model, patch_embeddings(model, pv), ids, mask)
     # With only inputs_embeds, generate returns just the new tokens.
-    return lm.generate(inputs_embeds=embeds, attention_mask=am.long(), generation_config=model.gen)
+    return model.language_model.generate(inputs_embeds=embeds, attention_mask=am.long(),
+                                         generation_config=model.gen)
 
 
 def random_inputs(cfg, b, seed):

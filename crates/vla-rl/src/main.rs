@@ -1,5 +1,6 @@
 //! `vla-rl`: online RL of vision-language-action policies.
 
+mod bench_cmd;
 mod envs_cmd;
 mod model_cmd;
 mod rprm_cmd;

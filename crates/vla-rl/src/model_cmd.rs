@@ -74,6 +74,9 @@ pub enum BenchCommand {
     /// The PPO update's scoring pass (teacher-forced log-probs + backward) per minibatch: from
     /// images with trainable vision, and from cached patch embeddings with frozen vision.
     Update(BenchCaseArgs),
+    /// Env-steps/s of a full PPO rollout (actor + envs + buffer), per-stage breakdown, and with
+    /// --baseline the PyTorch + HF + AsyncVectorEnv loop side by side.
+    Rollout(crate::bench_cmd::RolloutBenchArgs),
 }
 
 /// What to measure, for every model benchmark.
@@ -449,7 +452,7 @@ fn time_median(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     Ok(median(secs))
 }
 
-fn workspace_path(rel: &str) -> PathBuf {
+pub(crate) fn workspace_path(rel: &str) -> PathBuf {
     // Relative to the current folder if run from the workspace root, else to the source tree.
     let local = PathBuf::from(rel);
     if local.exists() {
@@ -459,7 +462,7 @@ fn workspace_path(rel: &str) -> PathBuf {
     }
 }
 
-fn default_python() -> PathBuf {
+pub(crate) fn default_python() -> PathBuf {
     match std::env::var_os("VLA_RL_VENV") {
         Some(v) => PathBuf::from(v).join("bin/python"),
         None => workspace_path(".venv/bin/python"),
@@ -470,6 +473,7 @@ pub fn bench(command: BenchCommand) -> Result<()> {
     match command {
         BenchCommand::Decode(args) => bench_decode(args),
         BenchCommand::Update(args) => bench_update(args),
+        BenchCommand::Rollout(args) => crate::bench_cmd::rollout(args),
     }
 }
 
