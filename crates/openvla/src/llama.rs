@@ -8,19 +8,67 @@ use tch::{Kind, Tensor};
 use crate::config::TextConfig;
 use crate::layers::{Linear, RmsNorm, WeightInit};
 
-/// Per-layer cached keys/values, [B, kv_heads, T_past, head_dim] each.
+/// Per-layer cached keys/values, for inference (under `no_grad`: new positions are copied into
+/// the buffers in place).
 #[derive(Debug, Default)]
 pub struct KvCache {
-    pub layers: Vec<Option<(Tensor, Tensor)>>,
+    pub layers: Vec<Option<LayerCache>>,
+    /// Positions each layer's buffers leave free after the first forward, so that that many
+    /// later single-token steps write in place instead of copying the whole cache.
+    reserve: i64,
+}
+
+/// One layer's keys and values: buffers [B, kv_heads, capacity, head_dim], the first `len`
+/// positions filled.
+#[derive(Debug)]
+pub struct LayerCache {
+    k: Tensor,
+    v: Tensor,
+    len: i64,
+}
+
+impl LayerCache {
+    /// Buffers holding `k`, `v` [B, kv_heads, t, head_dim] and `reserve` free positions.
+    fn new(k: &Tensor, v: &Tensor, reserve: i64) -> LayerCache {
+        LayerCache { k: with_room(k, reserve), v: with_room(v, reserve), len: k.size()[2] }
+    }
+
+    /// Appends [B, kv_heads, t, head_dim] keys and values; returns views of all cached ones.
+    fn append(&mut self, k: &Tensor, v: &Tensor, reserve: i64) -> (Tensor, Tensor) {
+        let t = k.size()[2];
+        if self.len + t > self.k.size()[2] {
+            // Out of room: one copy into buffers with `reserve` free positions again.
+            let cat = |buf: &Tensor, new: &Tensor| Tensor::cat(&[&buf.narrow(2, 0, self.len), new], 2);
+            *self = LayerCache::new(&cat(&self.k, k), &cat(&self.v, v), reserve);
+        } else {
+            self.k.narrow(2, self.len, t).copy_(k);
+            self.v.narrow(2, self.len, t).copy_(v);
+            self.len += t;
+        }
+        (self.k.narrow(2, 0, self.len), self.v.narrow(2, 0, self.len))
+    }
+}
+
+/// `x` [B, H, t, D] followed by `reserve` zero positions along dim 2.
+fn with_room(x: &Tensor, reserve: i64) -> Tensor {
+    let s = x.size();
+    Tensor::cat(&[x, &x.new_zeros([s[0], s[1], reserve, s[3]], (x.kind(), x.device()))], 2)
 }
 
 impl KvCache {
     pub fn new(n_layers: usize) -> KvCache {
-        KvCache { layers: (0..n_layers).map(|_| None).collect() }
+        Self::with_reserve(n_layers, 0)
+    }
+    /// A cache whose buffers keep room for `reserve` more positions after the first forward
+    /// (e.g. the 6 decode steps of an action): the KV-cached steps then copy one position per
+    /// layer instead of the whole cache (concatenation), the largest cost of a decode step at
+    /// B = 32 on CPU (docs/BENCHMARKS.md, "Profiling notes").
+    pub fn with_reserve(n_layers: usize, reserve: i64) -> KvCache {
+        KvCache { layers: (0..n_layers).map(|_| None).collect(), reserve: reserve.max(0) }
     }
     /// Number of cached positions.
     pub fn len(&self) -> i64 {
-        self.layers.first().and_then(|l| l.as_ref()).map_or(0, |(k, _)| k.size()[2])
+        self.layers.first().and_then(|l| l.as_ref()).map_or(0, |l| l.len)
     }
     pub fn is_empty(&self) -> bool {
         self.len() == 0
@@ -64,7 +112,7 @@ impl Attention {
         cos: &Tensor,
         sin: &Tensor,
         mask: &Tensor,
-        cache: Option<&mut Option<(Tensor, Tensor)>>,
+        cache: Option<(&mut Option<LayerCache>, i64)>,
     ) -> Tensor {
         let (b, t, _) = x.size3().unwrap();
         let shape = |y: Tensor, h: i64| y.view([b, t, h, self.head_dim]).transpose(1, 2);
@@ -72,22 +120,22 @@ impl Attention {
         let k = shape(self.k_proj.forward(x), self.kv_heads);
         let v = shape(self.v_proj.forward(x), self.kv_heads);
         let q = &q * cos + rotate_half(&q) * sin;
-        let mut k = &k * cos + rotate_half(&k) * sin;
-        let mut v = v;
-        if let Some(slot) = cache {
-            if let Some((pk, pv)) = slot.as_ref() {
-                k = Tensor::cat(&[pk, &k], 2);
-                v = Tensor::cat(&[pv, &v], 2);
-            }
-            *slot = Some((k.shallow_clone(), v.shallow_clone()));
-        }
-        let rep = self.heads / self.kv_heads;
-        let (k, v) = if rep > 1 {
-            (k.repeat_interleave_self_int(rep, 1, None), v.repeat_interleave_self_int(rep, 1, None))
-        } else {
-            (k, v)
+        let k = &k * cos + rotate_half(&k) * sin;
+        let (k, v) = match cache {
+            None => (k, v),
+            Some((slot, reserve)) => match slot {
+                Some(layer) => layer.append(&k, &v, reserve),
+                None => {
+                    let layer = slot.insert(LayerCache::new(&k, &v, reserve));
+                    (layer.k.narrow(2, 0, layer.len), layer.v.narrow(2, 0, layer.len))
+                }
+            },
         };
-        let o = Tensor::scaled_dot_product_attention(&q, &k, &v, Some(mask), 0.0, false, None, false);
+        // Grouped-query attention inside the kernel (`enable_gqa`): each K/V head serves
+        // heads / kv_heads query heads without the repeat_interleave copies of K and V, the same
+        // numbers and ~30% faster prefill attention on CPU (docs/BENCHMARKS.md, "Profiling notes").
+        let gqa = self.heads != self.kv_heads;
+        let o = Tensor::scaled_dot_product_attention(&q, &k, &v, Some(mask), 0.0, false, None, gqa);
         self.o_proj.forward(&o.transpose(1, 2).reshape([b, t, self.heads * self.head_dim]))
     }
 }
@@ -196,7 +244,7 @@ impl Llama {
         .logical_or(&diag.view([1, 1, t, past + t]));
         let mut x = embeds.shallow_clone();
         for (li, layer) in self.layers.iter().enumerate() {
-            let slot = cache.as_mut().map(|c| &mut c.layers[li]);
+            let slot = cache.as_mut().map(|c| (&mut c.layers[li], c.reserve));
             let h = layer.self_attn.forward(&layer.input_layernorm.forward(&x), &cos, &sin, &mask, slot);
             // Out of place on purpose: `+=` would overwrite a tensor autograd saved for backward.
             x = &x + h;

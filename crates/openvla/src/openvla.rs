@@ -252,7 +252,7 @@ impl OpenVla {
             let mm = time_stage(timings.as_deref_mut().map(|t| &mut t.assemble), dev, || {
                 self.multimodal_inputs_from_patches(patches, &prompts.input_ids, &prompts.attention_mask)
             })?;
-            let mut cache = KvCache::new(self.language_model.num_layers());
+            let mut cache = KvCache::with_reserve(self.language_model.num_layers(), opts.action_dim - 1);
             let last = last_real_index(&mm.mask);
             let first_hidden = time_stage(timings.as_deref_mut().map(|t| &mut t.prefill), dev, || {
                 let h =
