@@ -51,6 +51,9 @@ impl LayerCache {
 
 /// `x` [B, H, t, D] followed by `reserve` zero positions along dim 2.
 fn with_room(x: &Tensor, reserve: i64) -> Tensor {
+    if reserve == 0 {
+        return x.shallow_clone();
+    }
     let s = x.size();
     Tensor::cat(&[x, &x.new_zeros([s[0], s[1], reserve, s[3]], (x.kind(), x.device()))], 2)
 }
@@ -288,5 +291,55 @@ impl Llama {
         }
         out.push(("language_model.lm_head".to_string(), &mut self.lm_head));
         out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{nn, Device};
+
+    /// Decoding token by token through the cache gives the hidden states of one forward over the
+    /// whole sequence, whether the new positions fit in the reserved room (written in place) or
+    /// not (the buffers grow), and the GQA path is exercised (4 query heads, 2 KV heads).
+    #[test]
+    fn cached_steps_match_a_full_forward_in_place_and_when_the_cache_grows() {
+        tch::manual_seed(5);
+        let config = crate::config::OpenVlaConfig::builtin("tiny").unwrap().text_config;
+        assert_ne!(config.num_attention_heads, config.kv_heads(), "tiny must use GQA");
+        let vs = nn::VarStore::new(Device::Cpu);
+        let llama = Llama::new(vs.root() / "language_model", &config, WeightInit::Random);
+        let (b, prompt, steps) = (3, 5, 6);
+        let total = prompt + steps;
+        let embeds = Tensor::randn([b, total, config.hidden_size], (Kind::Float, Device::Cpu));
+        let mask = Tensor::ones([b, total], (Kind::Bool, Device::Cpu));
+        let positions = Tensor::arange(total, (Kind::Int64, Device::Cpu)).view([1, -1]).expand([b, -1], true);
+        let full = tch::no_grad(|| llama.forward_embeds(&embeds, &positions, &mask, None));
+        // Room for 2 of the 6 steps: the third step grows the buffers.
+        for reserve in [steps, 2, 0] {
+            let mut cache = KvCache::with_reserve(llama.num_layers(), reserve);
+            let mut outs = vec![tch::no_grad(|| {
+                llama.forward_embeds(
+                    &embeds.narrow(1, 0, prompt),
+                    &positions.narrow(1, 0, prompt),
+                    &mask.narrow(1, 0, prompt),
+                    Some(&mut cache),
+                )
+            })];
+            for s in prompt..total {
+                outs.push(tch::no_grad(|| {
+                    llama.forward_embeds(
+                        &embeds.narrow(1, s, 1),
+                        &positions.narrow(1, s, 1),
+                        &mask.narrow(1, 0, s + 1),
+                        Some(&mut cache),
+                    )
+                }));
+            }
+            assert_eq!(cache.len(), total);
+            let stepped = Tensor::cat(&outs, 1);
+            let diff = (&stepped - &full).abs().max().double_value(&[]);
+            assert!(diff < 1e-5, "reserve {reserve}: cached steps differ from the full forward by {diff}");
+        }
     }
 }
