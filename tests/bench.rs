@@ -141,6 +141,52 @@ fn rollout_bench_rejects_bad_settings_with_reasons() {
     assert!(err.contains("at least 2 environments"), "{err}");
 }
 
+/// The baseline's actor is the Rust actor: on one image, its greedy tokens over the 256 action
+/// rows are `vla-rl predict --actions-only`'s (the same checkpoint, preprocessing, prompt, head).
+#[test]
+fn baseline_actor_picks_the_rust_actors_greedy_tokens() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ck = tmp.path().join("tiny");
+    ok(vla_rl(&["init-model", "--config", "tiny", "--out", s(&ck), "--seed", "4"]), "init-model");
+    let png = tmp.path().join("scene.png");
+    image_png(&png);
+    let instr = "put the red cube on the plate";
+    let rust = ok(
+        vla_rl(&[
+            "predict",
+            "--checkpoint",
+            s(&ck),
+            "--image",
+            s(&png),
+            "--instruction",
+            instr,
+            "--actions-only",
+        ]),
+        "predict",
+    );
+    let rust: serde_json::Value = serde_json::from_str(rust.trim()).unwrap();
+    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../benches/baseline/rollout_torch.py");
+    let out = Command::new(python)
+        .arg(script)
+        .arg(&ck)
+        .args(["--threads", "1", "--greedy-tokens", s(&png), instr])
+        .output()
+        .expect("running rollout_torch.py");
+    let py = ok(out, "rollout_torch.py --greedy-tokens");
+    let py: serde_json::Value = serde_json::from_str(py.lines().last().unwrap()).unwrap();
+    assert_eq!(py["tokens"], rust["tokens"], "baseline {py} vs Rust {rust}");
+    assert_eq!(py["tokens"].as_array().map(Vec::len), Some(7), "{py}");
+}
+
+/// A 64x64 RGB PNG with structure (gradients), the model's own size.
+fn image_png(path: &Path) {
+    let img = image::RgbImage::from_fn(64, 64, |x, y| {
+        image::Rgb([(4 * x) as u8, (3 * y) as u8, (2 * (x ^ y)) as u8])
+    });
+    img.save(path).unwrap();
+}
+
 /// `--workers 1,2` runs twice and `--out` gets one table row per run.
 #[test]
 fn envs_bench_writes_a_row_per_worker_count() {

@@ -215,10 +215,21 @@ def main():
     p.add_argument("--value-mlp-dim", type=int, default=128)
     p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0 = torch default)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--greedy-tokens", nargs=2, metavar=("IMAGE", "INSTRUCTION"),
+                   help="print the actor's 7 greedy tokens for one RGB image file as JSON and exit (a parity "
+                        "check with `vla-rl predict --actions-only`)")
     a = p.parse_args()
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
+    if a.greedy_tokens:
+        from PIL import Image
+        path, instruction = a.greedy_tokens
+        actor = Actor(a.checkpoint, a.value_mlp_dim, 0.0)
+        image = np.asarray(Image.open(path).convert("RGB"))[None]
+        tokens, _, _, _ = actor.act(image, [instruction], Timer())
+        print(json.dumps({"tokens": tokens[0].tolist()}))
+        return
     t0 = time.perf_counter()
     actor = Actor(a.checkpoint, a.value_mlp_dim, a.temperature)
     suites = vla_rl_envs.suites()
