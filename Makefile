@@ -33,12 +33,10 @@ lint: setup
 	cargo fmt --all -- --check
 	cargo clippy --release --workspace --all-targets -- -D warnings
 
-## The benchmarks whose figures are in docs/BENCHMARKS.md and docs/TRAINER.md (prints them; run on an idle machine).
+## Every benchmark (rollout vs the PyTorch/gymnasium baseline, decode, PPO update, envs); writes
+## docs/BENCHMARKS.md (scripts/bench.sh; ~10 min on 2 cores; run on an idle machine).
 bench: build
-	target/release/vla-rl bench decode --configs tiny,small --batches 1,16,64
-	target/release/vla-rl bench update --configs tiny --batches 64 --reps 5
-	target/release/vla-rl envs bench --tasks tabletop_40 --workers 1 --envs 4 --steps 200
-	target/release/vla-rl envs bench --tasks tabletop_40 --workers 2 --envs 4 --steps 200
+	@bash scripts/bench.sh docs/BENCHMARKS.md
 
 ## Drop this clone's thin venv (the cached environment under ~/.cache/vla-rl stays).
 clean-venv:
