@@ -347,6 +347,22 @@ impl OpenVlaConfig {
         Ok(n as u64)
     }
 
+    /// Parameters one RL action step reads, from the dimensions: both towers up to the
+    /// second-to-last block (whose output is the feature), the projector, every LLM layer, the
+    /// `prompt_tokens` embedding rows looked up and the 256 action rows of `lm_head` the actor
+    /// scores (`SampleOptions::restrict_to_actions`).
+    pub fn activated_parameters(&self, prompt_tokens: i64) -> Result<u64> {
+        let d = self.dims()?;
+        let t = &self.text_config;
+        let h = t.hidden_size;
+        let mut n = self.num_parameters()? as i64 - 2 * t.vocab_size * h;
+        n += (prompt_tokens + self.n_action_bins) * h;
+        for tower in std::iter::once(&d.featurizer).chain(d.fused_featurizer.as_ref()) {
+            n -= tower.unused_parameters();
+        }
+        Ok(n as u64)
+    }
+
     /// Named built-in configs: `openvla-7b`, `tiny` (64 px, patch 8), `tiny-224` (224 px, patch 14).
     pub fn builtin(name: &str) -> Result<Self> {
         match name {
@@ -361,17 +377,36 @@ impl OpenVlaConfig {
 pub const BUILTIN_NAMES: &[&str] = &["openvla-7b", "tiny", "tiny-224"];
 
 fn vit_params(d: &VitDims, num_patches: i64) -> i64 {
-    let w = d.width;
-    let mut n = w * 3 * d.patch_size * d.patch_size + w; // patch_embed.proj
-    n += (d.num_prefix_tokens() + num_patches) * w; // cls, reg, pos_embed
-    let block = 4 * w /* norms */ + 3 * w * w + 3 * w + w * w + w + 2 * w * d.mlp_dim + d.mlp_dim + w
-        + if d.layer_scale { 2 * w } else { 0 };
-    n += d.depth * block + 2 * w; // + final norm
-    if d.attn_pool {
-        // latent, q, kv, proj, norm, mlp
-        n += w + (w * w + w) + (2 * w * w + 2 * w) + (w * w + w) + 2 * w + 2 * w * d.mlp_dim + d.mlp_dim + w;
+    d.num_parameters(num_patches)
+}
+
+impl VitDims {
+    /// Every tensor of the tower (as stored), from the dimensions.
+    pub fn num_parameters(&self, num_patches: i64) -> i64 {
+        let w = self.width;
+        let mut n = w * 3 * self.patch_size * self.patch_size + w; // patch_embed.proj
+        n += (self.num_prefix_tokens() + num_patches) * w; // cls, reg, pos_embed
+        n += self.depth * self.block_parameters() + 2 * w; // + final norm
+        n + self.unused_parameters() - self.block_parameters() - 2 * w
     }
-    n
+
+    fn block_parameters(&self) -> i64 {
+        let (w, m) = (self.width, self.mlp_dim);
+        4 * w /* norms */ + 3 * w * w + 3 * w + w * w + w + 2 * w * m + m + w
+            + if self.layer_scale { 2 * w } else { 0 }
+    }
+
+    /// Stored but not run for features: the last block, the final norm and SigLIP's attn_pool.
+    pub fn unused_parameters(&self) -> i64 {
+        let (w, m) = (self.width, self.mlp_dim);
+        let pool = if self.attn_pool {
+            // latent, q, kv, proj, norm, mlp
+            w + (w * w + w) + (2 * w * w + 2 * w) + (w * w + w) + 2 * w + 2 * w * m + m + w
+        } else {
+            0
+        };
+        self.block_parameters() + 2 * w + pool
+    }
 }
 
 /// The released `openvla/openvla-7b` config.json, norm_stats reduced to `bridge_orig`'s action

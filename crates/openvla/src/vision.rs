@@ -130,6 +130,13 @@ impl VisionTransformer {
 
     /// Patch features from the second-to-last block: [B,3,H,W] -> [B, num_patches, width].
     pub fn forward_features(&self, pixels: &Tensor) -> Result<Tensor> {
+        let np = self.pos_embed.size()[1];
+        Ok(self.forward_tokens(pixels)?.narrow(1, self.dims.num_prefix_tokens(), np))
+    }
+
+    /// All tokens from the second-to-last block, prefix (class, registers) first:
+    /// [B,3,H,W] -> [B, prefix + num_patches, width]. HyperVLA reads the class token.
+    pub fn forward_tokens(&self, pixels: &Tensor) -> Result<Tensor> {
         let size = pixels.size();
         let np = self.pos_embed.size()[1];
         let grid = (np as f64).sqrt() as i64;
@@ -156,7 +163,7 @@ impl VisionTransformer {
         for blk in &self.blocks[..n_run] {
             x = blk.forward(&x);
         }
-        Ok(x.narrow(1, self.dims.num_prefix_tokens(), np))
+        Ok(x)
     }
 }
 

@@ -114,6 +114,41 @@ fn tiny_model_parameter_count_matches_varstore() {
     }
 }
 
+/// The activated count is the VarStore minus what one action step never reads: the embedding
+/// rows other than the prompt's, the LM head's non-action rows, each tower's last block, final
+/// norm and attention pool.
+#[test]
+fn activated_parameters_are_the_variables_one_step_reads() {
+    let _g = serial();
+    let c = OpenVlaConfig::builtin("tiny").unwrap();
+    let vs = VarStore::new(Device::Cpu);
+    OpenVla::new(&vs.root(), &c, openvla::layers::WeightInit::Zeros).unwrap();
+    let h = c.text_config.hidden_size;
+    let dims = c.dims().unwrap();
+    let last = |tower: &str, depth: i64| format!("vision_backbone.{tower}.blocks.{}.", depth - 1);
+    let (dino_last, siglip_last) = (
+        last("featurizer", dims.featurizer.depth),
+        last("fused_featurizer", dims.fused_featurizer.unwrap().depth),
+    );
+    let read: i64 = vs
+        .variables()
+        .iter()
+        .filter(|(n, _)| {
+            !(n.starts_with(&dino_last)
+                || n.starts_with(&siglip_last)
+                || n.ends_with("featurizer.norm.weight")
+                || n.ends_with("featurizer.norm.bias")
+                || n.contains(".attn_pool."))
+        })
+        .map(|(n, t)| match n.as_str() {
+            "language_model.model.embed_tokens.weight" => 20 * h,
+            "language_model.lm_head.weight" => 256 * h,
+            _ => t.numel() as i64,
+        })
+        .sum();
+    assert_eq!(c.activated_parameters(20).unwrap() as i64, read);
+}
+
 fn tiny_ckpt() -> (tempfile::TempDir, checkpoint::Checkpoint) {
     let dir = tempdir();
     checkpoint::init_random_builtin("tiny", dir.path()).unwrap();
