@@ -159,3 +159,39 @@ fn the_dense_reward_trains_an_rprm_and_shapes_the_rewards() {
         "no shaping reached the rewards: {shaping:?}"
     );
 }
+
+/// `--actor hypervla`: the same main job (SFT, evaluation, PPO with checkpoints) with the
+/// HyperVLA actor; a run stopped after 2 iterations and resumed to 3 repeats the 3-iteration
+/// run exactly (the per-episode policy cache holds nothing a checkpoint would miss).
+#[test]
+fn the_hypervla_actor_trains_end_to_end_and_resumes_exactly() {
+    let runs = tempfile::tempdir().unwrap();
+    let hyper = |name: &str, extra: &[&str]| {
+        let mut args = tiny_args(runs.path(), name);
+        args.extend(["--actor".into(), "hypervla".into()]);
+        for set in extra {
+            args.extend(["--set".into(), set.to_string()]);
+        }
+        args
+    };
+    let whole = vla_rl(&hyper("whole", &[]));
+    assert!(whole.status.success(), "hypervla run failed:\n{}", text(&whole));
+    assert!(text(&whole).contains("SFT of the hypervla actor"), "{}", text(&whole));
+    let sft = read(runs.path().join("whole/sft/config.json"));
+    assert!(sft.contains("\"model_type\": \"hypervla\"") && sft.contains("\"q99\""), "{sft}");
+    let whole_metrics = read(runs.path().join("whole/metrics.jsonl"));
+    assert_eq!(whole_metrics.lines().count(), 3, "{whole_metrics}");
+
+    let first = vla_rl(&hyper("split", &["ppo.iterations=2"]));
+    assert!(first.status.success(), "{}", text(&first));
+    let mut rest = hyper("split", &["ppo.iterations=3"]);
+    rest.push("--resume".into());
+    let rest = vla_rl(&rest);
+    assert!(rest.status.success(), "{}", text(&rest));
+    assert!(text(&rest).contains("resuming from"), "{}", text(&rest));
+    assert_eq!(read(runs.path().join("split/metrics.jsonl")), whole_metrics);
+    assert_eq!(
+        read(runs.path().join("split/eval_after.json")),
+        read(runs.path().join("whole/eval_after.json"))
+    );
+}

@@ -36,9 +36,15 @@ pub struct TrainConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelConfig {
+    /// The actor: `openvla` (action tokens from the VLA, `init`) or `hypervla` (a generated
+    /// per-episode policy, `hypervla`); `--actor` on the command line.
+    pub actor: String,
     /// A built-in config name (`tiny`, `tiny-224`, `openvla-7b`: random weights) or a HF
     /// checkpoint folder (`config.json` + safetensors + `tokenizer.json`).
     pub init: String,
+    /// The HyperVLA actor's start: a built-in config (`hypervla-tiny`, `hypervla-small`:
+    /// random weights) or a HyperVLA checkpoint folder.
+    pub hypervla: String,
     /// Hidden width of the value head's MLP (0: a single linear layer).
     pub value_mlp_dim: i64,
     /// `cpu` or `cuda`.
@@ -105,6 +111,9 @@ pub struct PpoSection {
     pub value_coef: f64,
     pub entropy_coef: f64,
     pub actor_lr: f64,
+    /// The actor's learning rate instead of `actor_lr` when `model.actor = "hypervla"`: the
+    /// whole hypernetwork trains (no adapters), and 3e-4 moved its policy by KL ~7 in one update.
+    pub hypervla_actor_lr: f64,
     pub critic_lr: f64,
     pub epochs: usize,
     pub minibatch_size: usize,
@@ -197,6 +206,10 @@ impl TrainConfig {
                 "demos.init_states must be \"fixed\" or \"random\"",
             ),
             (!(1..=50).contains(&self.demos.train_init_states), "demos.train_init_states must be in 1..=50"),
+            (
+                !["openvla", "hypervla"].contains(&self.model.actor.as_str()),
+                "model.actor must be \"openvla\" or \"hypervla\"",
+            ),
             (p.minibatch_size == 0, "ppo.minibatch_size must be ≥ 1"),
             (p.grad_accum == 0, "ppo.grad_accum must be ≥ 1"),
             (

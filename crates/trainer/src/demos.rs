@@ -20,6 +20,9 @@ pub struct DemoSet {
     pub instruction_ids: Vec<usize>,
     pub instructions: Vec<String>,
     pub episodes: usize,
+    /// [start, end) sample rows of each sample's episode (HyperVLA reads the first frame, and
+    /// action chunks the following actions).
+    pub episode_rows: Vec<(usize, usize)>,
 }
 
 impl DemoSet {
@@ -27,6 +30,7 @@ impl DemoSet {
     pub fn load(dir: &Path) -> Result<Self> {
         let index = DemoIndex::load(dir)?;
         let (mut images, mut actions, mut instruction_ids) = (Vec::new(), Vec::new(), Vec::new());
+        let mut episode_rows = Vec::new();
         let mut instructions: Vec<String> = Vec::new();
         let mut first_shape: Option<(String, [usize; 4])> = None;
         for entry in index.episodes.iter().filter(|e| e.success) {
@@ -49,6 +53,8 @@ impl DemoSet {
                     instructions.len() - 1
                 }
             };
+            let start = instruction_ids.len();
+            episode_rows.extend(std::iter::repeat_n((start, start + steps), steps));
             instruction_ids.extend(std::iter::repeat_n(id, steps));
             images.push(Tensor::from_slice(&episode.images).view([
                 steps as i64,
@@ -69,6 +75,7 @@ impl DemoSet {
             instruction_ids,
             instructions,
             episodes,
+            episode_rows,
         })
     }
 
@@ -146,6 +153,7 @@ mod tests {
         assert_eq!(set.actions.double_value(&[1, 0]), 0.5);
         assert_eq!(set.images.int64_value(&[1, 0, 0, 0]), 7, "step 1 of the first episode");
         assert_eq!(set.instruction_ids, [0, 0, 0, 1, 1]);
+        assert_eq!(set.episode_rows, [(0, 3), (0, 3), (0, 3), (3, 5), (3, 5)]);
         assert_eq!(set.instructions, ["do s/a", "do s/c"]);
     }
 

@@ -8,7 +8,7 @@ use rollout::{ResetSpec, VecEnv};
 use serde::Serialize;
 use tch::Tensor;
 
-use crate::policy::Policy;
+use crate::actor::Actor;
 use crate::record::EpisodeRecorder;
 use crate::sft::progress;
 use crate::stats::wilson_interval;
@@ -41,7 +41,7 @@ fn result(successes: u64, episodes: u64) -> TaskResult {
 /// handful of fixed held-out states (which a greedy policy in a deterministic simulator would
 /// replay identically) every episode is an independent draw, as the Wilson interval assumes.
 pub fn evaluate(
-    policy: &mut Policy,
+    policy: &mut dyn Actor,
     env: &mut VecEnv,
     tasks: &[String],
     episodes_per_task: usize,
@@ -71,6 +71,7 @@ pub fn evaluate(
     let mut frames = Vec::new();
     let mut recording = true;
     let mut done = 0;
+    let mut new_episode = vec![true; n];
     while done < total {
         let mut images = vec![0u8; n * image_len];
         env.copy_images(&mut images);
@@ -82,11 +83,13 @@ pub fn evaluate(
         if let Some(r) = record.as_deref_mut() {
             (0..n).filter(|&i| current[i].is_some()).for_each(|i| r.observe(env, i));
         }
-        let acted = policy.act(&batch, &instructions, temperature)?;
-        let actions = policy.decode_actions(&acted.out.tokens)?;
+        let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
+        let acted = policy.act(&batch, &instr, &new_episode, temperature)?;
+        let actions = policy.decode_actions(&acted.action)?;
         let next: Vec<ResetSpec> =
             (0..n).map(|i| upcoming[i].clone().unwrap_or_else(|| filler(env, i))).collect();
         let steps = env.step(&actions, &next)?;
+        new_episode = steps.iter().map(|s| s.reset).collect();
         for (i, s) in steps.iter().enumerate() {
             if let (Some(r), Some(spec)) = (record.as_deref_mut(), &current[i]) {
                 r.act(i, &actions[i], s.reward);

@@ -5,16 +5,15 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use openvla::config::DatasetStats;
 use rollout::{tasks, OutOfRange, VecEnv, VecEnvConfig};
 use tch::Device;
 
+use crate::actor::{self, Actor};
 use crate::checkpoint;
 use crate::config::TrainConfig;
 use crate::curriculum::{Curriculum, Pair};
 use crate::demos::DemoSet;
 use crate::eval::{evaluate, table, EvalReport};
-use crate::policy::Policy;
 use crate::record::EpisodeRecorder;
 use crate::rl::{IterationSummary, PpoTrainer};
 use crate::tensorboard::EventWriter;
@@ -73,24 +72,23 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
 
     // 2. SFT.
     let sft_dir = run_dir.join("sft");
-    let mut policy = if config.sft.steps > 0 && sft_dir.join("config.json").is_file() {
-        println!("[2/4] SFT policy: {} (cached)", sft_dir.display());
-        Policy::create(
-            sft_dir.to_str().unwrap_or_default(),
-            &run_dir,
-            config.model.value_mlp_dim,
-            device,
-            config.seed,
-        )?
+    let mut policy: Box<dyn Actor> = if config.sft.steps > 0 && sft_dir.join("config.json").is_file() {
+        println!("[2/4] SFT {} policy: {} (cached)", config.model.actor, sft_dir.display());
+        actor::create(config, &sft_dir.to_string_lossy(), &run_dir, device)?
     } else {
-        let mut policy =
-            Policy::create(&config.model.init, &run_dir, config.model.value_mlp_dim, device, config.seed)?;
+        let mut policy = actor::create(config, actor::initial(config), &run_dir, device)?;
         if config.sft.steps > 0 {
             let demos = DemoSet::load(&demo_dir)?;
-            println!("[2/4] SFT on {} steps of {} demonstrations", demos.len(), demos.episodes);
-            let loss = crate::sft::train(&mut policy, &demos, &config.sft, config.seed, &mut log)?;
-            println!("      final loss {loss:.3}");
-            save_policy(&policy, &sft_dir)?;
+            println!(
+                "[2/4] SFT of the {} actor on {} steps of {} demonstrations",
+                policy.kind(),
+                demos.len(),
+                demos.episodes
+            );
+            let sft_started = Instant::now();
+            let loss = policy.behaviour_cloning(&demos, &config.sft, config.seed, &mut log)?;
+            println!("      final loss {loss:.3} ({:.0} s)", sft_started.elapsed().as_secs_f64());
+            policy.save(&sft_dir)?;
         }
         policy
     };
@@ -107,7 +105,7 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
         config.eval.episodes_per_task, config.eval.seed
     );
     let before =
-        evaluate_and_log(config, &mut policy, &mut env, &task_names, &run_dir, &mut log, "eval_before", 0)?;
+        evaluate_and_log(config, &mut *policy, &mut env, &task_names, &run_dir, &mut log, "eval_before", 0)?;
     println!(
         "      success {:.1}% [{:.1}, {:.1}]",
         100.0 * before.overall.rate,
@@ -128,13 +126,13 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
     // The dense reward's model, trained on demos and the SFT policy's own episodes (cached).
     let rprm_dir = if config.reward.kind()? != reward_model::shaping::Kind::Sparse {
         println!("[3/4] RPRM for reward.kind = {:?}", config.reward.kind);
-        Some(crate::rprm::build(config, &mut policy, &mut env, &task_names, &demo_dir, device)?)
+        Some(crate::rprm::build(config, &mut *policy, &mut env, &task_names, &demo_dir, device)?)
     } else {
         None
     };
     policy.prepare_for_rl(&config.ppo, config.seed)?;
     let mut trainer = PpoTrainer::new(
-        &policy,
+        &*policy,
         config.ppo.clone(),
         Curriculum::new(config.curriculum),
         candidates,
@@ -142,7 +140,7 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
     )?;
     if let Some(dir) = rprm_dir {
         let rprm = reward_model::Rprm::load(&dir, device)?;
-        trainer.shaper = Some(crate::rl::RewardShaper::new(config.reward.clone(), rprm, &policy)?);
+        trainer.shaper = Some(crate::rl::RewardShaper::new(config.reward.clone(), rprm, &*policy)?);
     }
     let checkpoints = run_dir.join("checkpoints");
     let metrics_path = run_dir.join("metrics.jsonl");
@@ -173,14 +171,14 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
         let rl_started = Instant::now();
         while trainer.iteration < config.ppo.iterations {
             let it = trainer.iteration;
-            let s = trainer.iterate(&mut policy, &mut env, &mut log)?;
+            let s = trainer.iterate(&mut *policy, &mut env, &mut log)?;
             append_metrics(&metrics_path, &s, trainer.iteration, trainer.env_steps)?;
             if trainer.iteration % config.ppo.checkpoint_every.max(1) == 0
                 || trainer.iteration == config.ppo.iterations
             {
                 checkpoint::save(
                     &checkpoints,
-                    trainer.checkpoint_parts(&policy),
+                    trainer.checkpoint_parts(&*policy),
                     config.ppo.keep_checkpoints,
                 )?;
             }
@@ -200,8 +198,16 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
         }
     }
     let step = trainer.env_steps as i64;
-    let after =
-        evaluate_and_log(config, &mut policy, &mut env, &task_names, &run_dir, &mut log, "eval_after", step)?;
+    let after = evaluate_and_log(
+        config,
+        &mut *policy,
+        &mut env,
+        &task_names,
+        &run_dir,
+        &mut log,
+        "eval_after",
+        step,
+    )?;
     let results = table(&before, &after);
     std::fs::write(run_dir.join("results.md"), &results)?;
     println!("\nSuccess on held-out init states (Wilson 95% intervals), SFT -> after RL:\n\n{results}");
@@ -241,7 +247,7 @@ pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option
     let base = if sft_dir.join("config.json").is_file() {
         sft_dir.to_string_lossy().into_owned()
     } else {
-        config.model.init.clone()
+        actor::initial(config).to_string()
     };
     // Which policy: the SFT checkpoint alone, or an RL checkpoint on top of it, or any HF folder.
     let (init, rl, label) = match which {
@@ -276,7 +282,7 @@ pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option
         }
     };
     std::fs::create_dir_all(&run_dir)?;
-    let mut policy = Policy::create(&init, &run_dir, config.model.value_mlp_dim, device, config.seed)?;
+    let mut policy = actor::create(config, &init, &run_dir, device)?;
     if let Some(dir) = rl {
         policy.prepare_for_rl(&config.ppo, config.seed)?;
         policy.load_rl_checkpoint(&dir)?;
@@ -289,7 +295,7 @@ pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option
     );
     let mut recorder = save_episodes.map(|dir| EpisodeRecorder::new(dir, &env)).transpose()?;
     let report = evaluate(
-        &mut policy,
+        &mut *policy,
         &mut env,
         &task_names,
         e.episodes_per_task,
@@ -316,30 +322,12 @@ pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option
     Ok(())
 }
 
-/// The policy as a HF-layout checkpoint, with its action statistics as dataset_statistics.json.
-fn save_policy(policy: &Policy, dir: &Path) -> Result<()> {
-    let ckpt = &policy.checkpoint;
-    let tokenizer = std::fs::read_to_string(ckpt.dir.join("tokenizer.json")).ok();
-    // The demos' statistics replace the base model's: one un-normalisation key, as upstream's
-    // fine-tunes carry theirs.
-    let mut stats = std::collections::BTreeMap::new();
-    stats.insert(
-        "tabletop".to_string(),
-        DatasetStats { action: policy.action_stats.clone(), extra: Default::default() },
-    );
-    let mut config = ckpt.model.config.clone();
-    config.norm_stats = Some(stats.clone());
-    openvla::save(dir, &ckpt.vs, &config, tokenizer.as_deref(), Default::default())?;
-    std::fs::write(dir.join("dataset_statistics.json"), serde_json::to_string_pretty(&stats)?)?;
-    Ok(())
-}
-
 /// The held-out evaluation (the same episodes before and after RL), written to `<tag>.json`
 /// and TensorBoard.
 #[allow(clippy::too_many_arguments)]
 fn evaluate_and_log(
     config: &TrainConfig,
-    policy: &mut Policy,
+    policy: &mut dyn Actor,
     env: &mut VecEnv,
     tasks: &[String],
     run_dir: &Path,

@@ -11,6 +11,8 @@ use openvla::{
 };
 use tch::{nn, Device, Kind, Tensor};
 
+use crate::actor;
+
 pub struct Policy {
     pub checkpoint: Checkpoint,
     /// The critic's head, in its own VarStore so it has its own optimiser and learning rate.
@@ -259,6 +261,112 @@ impl Policy {
                 Ok(std::array::from_fn(|i| (a[i] as f32).clamp(-1.0, 1.0)))
             })
             .collect()
+    }
+}
+
+impl crate::actor::Actor for Policy {
+    fn kind(&self) -> &'static str {
+        "openvla"
+    }
+
+    fn device(&self) -> Device {
+        Policy::device(self)
+    }
+
+    fn act(
+        &mut self,
+        images: &Tensor,
+        instructions: &[&str],
+        _new_episode: &[bool],
+        temperature: f64,
+    ) -> Result<actor::Acted> {
+        let a = Policy::act(self, images, instructions, temperature)?;
+        // Frozen vision: the update starts from the patch embeddings; else from the images.
+        let observation = vec![if self.vision_frozen() { a.patches } else { images.shallow_clone() }];
+        Ok(actor::Acted {
+            entropy: a.out.entropy.sum_dim_intlist(1, false, Kind::Float),
+            logp: a.logp,
+            values: a.values,
+            action: a.out.tokens,
+            observation,
+        })
+    }
+
+    fn score(
+        &mut self,
+        observation: &[Tensor],
+        instructions: &[&str],
+        actions: &Tensor,
+        temperature: f64,
+    ) -> Result<actor::Acted> {
+        let obs = &observation[0];
+        let a = if obs.kind() == Kind::Uint8 {
+            Policy::score(self, obs, instructions, actions, temperature)?
+        } else {
+            self.score_patches(obs, instructions, actions, temperature)?
+        };
+        Ok(actor::Acted {
+            entropy: a.out.entropy.sum_dim_intlist(1, false, Kind::Float),
+            logp: a.logp,
+            values: a.values,
+            action: actions.shallow_clone(),
+            observation: observation.iter().map(Tensor::shallow_clone).collect(),
+        })
+    }
+
+    fn values(&mut self, images: &Tensor, instructions: &[&str], _envs: &[usize]) -> Result<Tensor> {
+        Policy::values(self, images, instructions)
+    }
+
+    fn decode_actions(&self, actions: &Tensor) -> Result<Vec<[f32; 7]>> {
+        Policy::decode_actions(self, actions)
+    }
+
+    fn prepare_for_rl(&mut self, ppo: &crate::config::PpoSection, seed: u64) -> Result<()> {
+        Policy::prepare_for_rl(self, ppo, seed)
+    }
+
+    fn actor_vs(&self) -> &nn::VarStore {
+        Policy::actor_vs(self)
+    }
+
+    fn critic_vs(&self) -> &nn::VarStore {
+        &self.critic_vs
+    }
+
+    fn load_rl_checkpoint(&mut self, dir: &Path) -> Result<crate::checkpoint::Loaded> {
+        Policy::load_rl_checkpoint(self, dir)
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        let ckpt = &self.checkpoint;
+        let tokenizer = std::fs::read_to_string(ckpt.dir.join("tokenizer.json")).ok();
+        // The demos' statistics replace the base model's: one un-normalisation key, as
+        // upstream's fine-tunes carry theirs.
+        let mut stats = std::collections::BTreeMap::new();
+        stats.insert(
+            "tabletop".to_string(),
+            openvla::config::DatasetStats { action: self.action_stats.clone(), extra: Default::default() },
+        );
+        let mut config = ckpt.model.config.clone();
+        config.norm_stats = Some(stats.clone());
+        openvla::save(dir, &ckpt.vs, &config, tokenizer.as_deref(), Default::default())?;
+        std::fs::write(dir.join("dataset_statistics.json"), serde_json::to_string_pretty(&stats)?)?;
+        Ok(())
+    }
+
+    fn behaviour_cloning(
+        &mut self,
+        demos: &crate::demos::DemoSet,
+        config: &crate::config::SftConfig,
+        seed: u64,
+        log: &mut crate::tensorboard::EventWriter,
+    ) -> Result<f64> {
+        crate::sft::train(self, demos, config, seed, log)
+    }
+
+    fn openvla(&self) -> Option<&Policy> {
+        Some(self)
     }
 }
 

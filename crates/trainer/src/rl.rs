@@ -23,8 +23,9 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rollout::{ResetSpec, VecEnv};
-use tch::{Kind, Tensor};
+use tch::Tensor;
 
+use crate::actor::Actor;
 use crate::config::PpoSection;
 use crate::curriculum::{Curriculum, Pair};
 use crate::gae::{gae, group_advantages, normalize, StepEnd};
@@ -37,12 +38,12 @@ use reward_model::{RewardConfig, Rprm};
 
 /// Everything a rollout stores per (step, env), row-major [T][N].
 struct Buffer {
-    /// What the update's scoring pass starts from, one [N, ...] tensor per step: the projected
-    /// patch embeddings when the vision towers are frozen (no vision pass in the update), else
-    /// the uint8 images.
-    observations: Vec<Tensor>,
+    /// What the update's scoring pass starts from, per step the actor's parts [N, ...]
+    /// (`actor::Acted::observation`: e.g. cached patch embeddings, no vision pass in the update).
+    observations: Vec<Vec<Tensor>>,
     instructions: Vec<String>,
-    tokens: Vec<i64>,
+    /// The sampled actions in the actor's terms, one [N, ...] tensor per step.
+    actions: Vec<Tensor>,
     logp: Vec<f32>,
     values: Vec<f32>,
     /// Success reward + λ · shaping (what advantages see).
@@ -63,9 +64,11 @@ pub struct RewardShaper {
 }
 
 impl RewardShaper {
-    pub fn new(config: RewardConfig, rprm: Rprm, policy: &Policy) -> Result<Self> {
+    pub fn new(config: RewardConfig, rprm: Rprm, actor: &dyn Actor) -> Result<Self> {
         let kind = config.kind()?;
-        let shares_patches = rprm.vision_frozen() && policy.vision_frozen() && same_vision(policy, &rprm);
+        let shares_patches = actor.openvla().is_some_and(|policy| {
+            rprm.vision_frozen() && policy.vision_frozen() && same_vision(policy, &rprm)
+        });
         Ok(Self { config, kind, rprm, shares_patches })
     }
 
@@ -80,6 +83,15 @@ impl RewardShaper {
             (true, Some(p)) => self.rprm.score_patches(p, instructions),
             _ => self.rprm.score(images, instructions),
         }
+    }
+}
+
+/// `ppo.actor_lr`, or `ppo.hypervla_actor_lr` for the HyperVLA actor.
+fn actor_lr(config: &PpoSection, actor: &dyn Actor) -> f64 {
+    if actor.kind() == "hypervla" {
+        config.hypervla_actor_lr
+    } else {
+        config.actor_lr
     }
 }
 
@@ -124,14 +136,14 @@ pub struct IterationSummary {
 
 impl PpoTrainer {
     pub fn new(
-        policy: &Policy,
+        policy: &dyn Actor,
         config: PpoSection,
         curriculum: Curriculum,
         candidates: Vec<Pair>,
         seed: u64,
     ) -> Result<Self> {
-        let actor_opt = AdamW::new(policy.actor_vs(), config.actor_lr, 0.0).eps(1e-5);
-        let critic_opt = AdamW::new(&policy.critic_vs, config.critic_lr, 0.0).eps(1e-5);
+        let actor_opt = AdamW::new(policy.actor_vs(), actor_lr(&config, policy), 0.0).eps(1e-5);
+        let critic_opt = AdamW::new(policy.critic_vs(), config.critic_lr, 0.0).eps(1e-5);
         Ok(Self {
             config,
             actor_opt,
@@ -150,10 +162,10 @@ impl PpoTrainer {
     }
 
     /// What a checkpoint saves of this trainer (with the policy's weights).
-    pub fn checkpoint_parts<'a>(&self, policy: &'a Policy) -> crate::checkpoint::Parts<'a> {
+    pub fn checkpoint_parts<'a>(&self, policy: &'a dyn Actor) -> crate::checkpoint::Parts<'a> {
         crate::checkpoint::Parts {
             actor: policy.actor_vs(),
-            critic: &policy.critic_vs,
+            critic: policy.critic_vs(),
             actor_optimizer: self.actor_opt.state_tensors(),
             critic_optimizer: self.critic_opt.state_tensors(),
             state: crate::checkpoint::TrainerState {
@@ -213,7 +225,7 @@ impl PpoTrainer {
 
     pub fn iterate(
         &mut self,
-        policy: &mut Policy,
+        policy: &mut dyn Actor,
         env: &mut VecEnv,
         log: &mut EventWriter,
     ) -> Result<IterationSummary> {
@@ -290,7 +302,7 @@ impl PpoTrainer {
         scalars.insert("ppo/skipped_updates", update.skipped as f64);
         scalars.insert(
             "lr/actor",
-            if self.iteration <= cfg.critic_warmup_iterations { 0.0 } else { cfg.actor_lr },
+            if self.iteration <= cfg.critic_warmup_iterations { 0.0 } else { self.actor_opt.lr },
         );
         scalars.insert("lr/critic", cfg.critic_lr);
         for (name, value) in &scalars {
@@ -319,7 +331,7 @@ impl PpoTrainer {
     #[allow(clippy::type_complexity)]
     fn rollout(
         &mut self,
-        policy: &mut Policy,
+        policy: &mut dyn Actor,
         env: &mut VecEnv,
         log: &mut EventWriter,
     ) -> Result<(Buffer, Vec<(String, bool, f32, u32)>, Vec<f32>, f64)> {
@@ -327,12 +339,11 @@ impl PpoTrainer {
         let t_len = self.config.rollout_steps;
         let image_len = env.layout().image_len();
         let side = env.layout().image_size as i64;
-        let cache_patches = policy.vision_frozen();
         let mut images = vec![0u8; n * image_len];
         let mut buffer = Buffer {
             observations: Vec::with_capacity(t_len),
             instructions: Vec::with_capacity(t_len * n),
-            tokens: Vec::with_capacity(t_len * n * 7),
+            actions: Vec::with_capacity(t_len),
             logp: Vec::with_capacity(t_len * n),
             values: Vec::with_capacity(t_len * n),
             rewards: Vec::with_capacity(t_len * n),
@@ -355,15 +366,17 @@ impl PpoTrainer {
         let mut phi = vec![0.0f32; n];
         let mut pending: Vec<Option<usize>> = vec![None; n];
         let mut rprm_secs = 0.0;
+        // Every env starts an episode at t = 0 (`start`); later, those that reset last step.
+        let mut new_episode = vec![true; n];
         for t in 0..t_len {
             env.copy_images(&mut images);
             let batch = Tensor::from_slice(&images).view([n as i64, side, side, 3]);
             let instructions: Vec<String> = (0..n).map(|i| env.instruction(i).to_string()).collect();
-            let acted = policy.act(&batch, &instructions, self.config.temperature)?;
+            let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
+            let acted = policy.act(&batch, &instr, &new_episode, self.config.temperature)?;
             if let Some(shaper) = self.shaper.as_mut() {
                 let timer = Instant::now();
-                let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
-                let now = shaper.progress(&batch, Some(&acted.patches), &instr)?;
+                let now = shaper.progress(&batch, acted.observation.first(), &instr)?;
                 for i in 0..n {
                     if let Some(j) = pending[i].take() {
                         let r = shaping(shaper.kind, coef, gamma, phi[i], Next::State(now[i]));
@@ -375,12 +388,11 @@ impl PpoTrainer {
                 phi = now;
                 rprm_secs += timer.elapsed().as_secs_f64();
             }
-            buffer.observations.push(if cache_patches { acted.patches.shallow_clone() } else { batch });
-            let actions = policy.decode_actions(&acted.out.tokens)?;
+            let actions = policy.decode_actions(&acted.action)?;
             let next: Vec<ResetSpec> = self.upcoming.iter().map(|p| self.spec(p)).collect();
             let steps = env.step(&actions, &next)?;
             self.env_steps += n as u64;
-            buffer.tokens.extend(Vec::<i64>::try_from(acted.out.tokens.flatten(0, -1))?);
+            new_episode = steps.iter().map(|s| s.reset).collect();
             buffer.logp.extend(Vec::<f32>::try_from(&acted.logp)?);
             buffer.values.extend(Vec::<f32>::try_from(&acted.values)?);
             // Bootstrap values of truncated episodes from their final observations, batched.
@@ -392,7 +404,7 @@ impl PpoTrainer {
                     truncated.iter().flat_map(|&i| env.final_obs(i).image.to_vec()).collect();
                 let finals = Tensor::from_slice(&finals).view([truncated.len() as i64, side, side, 3]);
                 let instr: Vec<&str> = truncated.iter().map(|&i| instructions[i].as_str()).collect();
-                let v = Vec::<f32>::try_from(policy.values(&finals, &instr)?)?;
+                let v = Vec::<f32>::try_from(policy.values(&finals, &instr, &truncated)?)?;
                 bootstrap.extend(truncated.iter().copied().zip(v));
             }
             // Shaping of the steps that ended an episode, from φ of its final observation.
@@ -445,6 +457,8 @@ impl PpoTrainer {
                     self.current[i] = std::mem::replace(&mut self.upcoming[i], drawn);
                 }
             }
+            buffer.observations.push(acted.observation);
+            buffer.actions.push(acted.action);
             buffer.instructions.extend(instructions);
         }
         if faults > 0 {
@@ -453,10 +467,13 @@ impl PpoTrainer {
         env.copy_images(&mut images);
         let batch = Tensor::from_slice(&images).view([n as i64, side, side, 3]);
         let instructions: Vec<String> = (0..n).map(|i| env.instruction(i).to_string()).collect();
-        let last_values = Vec::<f32>::try_from(policy.values(&batch, &instructions)?)?;
+        let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
+        // Envs whose episode ended at the last step now show a new episode's first frame; their
+        // value is never used (the ended episode bootstrapped from its final observation).
+        let all: Vec<usize> = (0..n).collect();
+        let last_values = Vec::<f32>::try_from(policy.values(&batch, &instr, &all)?)?;
         if let Some(shaper) = self.shaper.as_mut() {
             let timer = Instant::now();
-            let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
             let last = shaper.progress(&batch, None, &instr)?;
             for i in 0..n {
                 if let Some(j) = pending[i].take() {
@@ -472,7 +489,7 @@ impl PpoTrainer {
 
     fn update(
         &mut self,
-        policy: &mut Policy,
+        policy: &mut dyn Actor,
         buffer: &Buffer,
         sample_ids: &[usize],
         advantages: &[f32],
@@ -482,8 +499,15 @@ impl PpoTrainer {
         let started = Instant::now();
         let samples = sample_ids.len();
         let device = policy.device();
-        let observations = Tensor::cat(&buffer.observations, 0).to_device(device);
-        let cached_patches = observations.kind() != Kind::Uint8;
+        // Each observation part over all steps, [T * N, ...] (row i is sample i).
+        let parts = buffer.observations.first().map_or(0, Vec::len);
+        let observations: Vec<Tensor> = (0..parts)
+            .map(|k| {
+                let steps: Vec<&Tensor> = buffer.observations.iter().map(|o| &o[k]).collect();
+                Tensor::cat(&steps, 0).to_device(device)
+            })
+            .collect();
+        let actions = Tensor::cat(&buffer.actions, 0).to_device(device);
         let ppo = PpoConfig {
             clip_low: cfg.clip_low,
             clip_high: cfg.clip_high,
@@ -502,20 +526,14 @@ impl PpoTrainer {
                 let idx = chunk;
                 let rows = Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<i64>>())
                     .to_device(device);
-                let obs = observations.index_select(0, &rows);
+                let obs: Vec<Tensor> = observations.iter().map(|o| o.index_select(0, &rows)).collect();
                 let instructions: Vec<&str> = idx.iter().map(|&i| buffer.instructions[i].as_str()).collect();
-                let tokens: Vec<i64> =
-                    idx.iter().flat_map(|&i| buffer.tokens[i * 7..(i + 1) * 7].iter().copied()).collect();
-                let tokens = Tensor::from_slice(&tokens).view([-1, 7]);
+                let taken = actions.index_select(0, &rows);
                 let pick = |v: &[f32]| {
                     Tensor::from_slice(&idx.iter().map(|&i| v[i]).collect::<Vec<f32>>()).to_device(device)
                 };
-                let acted = if cached_patches {
-                    policy.score_patches(&obs, &instructions, &tokens, cfg.temperature)?
-                } else {
-                    policy.score(&obs, &instructions, &tokens, cfg.temperature)?
-                };
-                let entropy = acted.out.entropy.sum_dim_intlist(1, false, Kind::Float);
+                let acted = policy.score(&obs, &instructions, &taken, cfg.temperature)?;
+                let entropy = acted.entropy;
                 let (old_logp, adv, old_v, ret) =
                     (pick(&buffer.logp), pick(advantages), pick(&buffer.values), pick(returns));
                 let batch = Minibatch {

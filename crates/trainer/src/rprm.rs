@@ -12,9 +12,9 @@ use rollout::demos::{DemoEpisode, DemoIndex};
 use rollout::VecEnv;
 use tch::Device;
 
+use crate::actor::Actor;
 use crate::config::TrainConfig;
 use crate::eval::evaluate;
-use crate::policy::Policy;
 use crate::record::EpisodeRecorder;
 
 /// `<run>/rprm`: `rollouts/` (the policy's episodes), `model/` (the trained RPRM).
@@ -35,7 +35,7 @@ pub fn model_dir(config: &TrainConfig) -> PathBuf {
 /// temperature) from init states no evaluation uses, into `out` in the demos format.
 pub fn collect(
     config: &TrainConfig,
-    policy: &mut Policy,
+    policy: &mut dyn Actor,
     env: &mut VecEnv,
     tasks: &[String],
     out: &Path,
@@ -180,6 +180,12 @@ pub fn print_validation(v: &Validation) {
 pub fn init_dir(config: &TrainConfig) -> Result<PathBuf> {
     let init = &config.rprm.train.init;
     if init == "sft" {
+        anyhow::ensure!(
+            config.model.actor == "openvla",
+            "rprm.train.init = \"sft\" starts the RPRM from the run's SFT OpenVLA, but model.actor is \
+             {:?}: set rprm.train.init to a built-in OpenVLA config (e.g. tiny) or a checkpoint folder",
+            config.model.actor
+        );
         let dir = config.run_dir().join("sft");
         anyhow::ensure!(
             dir.join("config.json").is_file(),
@@ -204,7 +210,7 @@ pub fn init_dir(config: &TrainConfig) -> Result<PathBuf> {
 /// The main job's RPRM stage (cached): the SFT policy's episodes, then the model.
 pub fn build(
     config: &TrainConfig,
-    policy: &mut Policy,
+    policy: &mut dyn Actor,
     env: &mut VecEnv,
     tasks: &[String],
     demo_dir: &Path,
@@ -239,16 +245,10 @@ pub fn collect_command(config: &TrainConfig, out: Option<&Path>) -> Result<()> {
         sft.display()
     );
     let device = crate::pipeline::device_of(config)?;
-    let mut policy = Policy::create(
-        &sft.to_string_lossy(),
-        &config.run_dir(),
-        config.model.value_mlp_dim,
-        device,
-        config.seed,
-    )?;
+    let mut policy = crate::actor::create(config, &sft.to_string_lossy(), &config.run_dir(), device)?;
     let mut env = crate::pipeline::make_env(config, &tasks)?;
     let out = out.map_or_else(|| rprm_dir(config).join("rollouts"), Path::to_path_buf);
-    collect(config, &mut policy, &mut env, &tasks, &out)
+    collect(config, &mut *policy, &mut env, &tasks, &out)
 }
 
 /// `vla-rl rprm train`: an RPRM on the given demo-format folders (default: the run's demos and

@@ -1,5 +1,7 @@
-//! Behaviour cloning of the VLA on demonstrations: cross-entropy on the 7 action tokens
-//! (the negative log-likelihood of the expert's tokens under the temperature-1 policy).
+//! Behaviour cloning on demonstrations. OpenVLA: cross-entropy on the 7 action tokens (the
+//! negative log-likelihood of the expert's tokens under the temperature-1 policy). HyperVLA: MSE
+//! on the normalised continuous actions and BCE on the gripper logit, for every step of the
+//! action chunk, each sample through the policy its episode's context generates.
 
 use anyhow::Result;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -10,6 +12,7 @@ use tch::{Kind, Tensor};
 
 use crate::config::SftConfig;
 use crate::demos::DemoSet;
+use crate::hyper_policy::HyperPolicy;
 use crate::optim::AdamW;
 use crate::policy::Policy;
 use crate::tensorboard::EventWriter;
@@ -50,6 +53,87 @@ pub fn train(
             acted.out.log_probs.gt((0.5f64).ln()).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
         log.add_scalar("sft/loss", loss as f32, step as i64)?;
         log.add_scalar("sft/confident_token_fraction", confident as f32, step as i64)?;
+        recent.push_back(loss);
+        if recent.len() > 20 {
+            recent.pop_front();
+        }
+        bar.set_message(format!("loss {loss:.3}"));
+        bar.inc(1);
+    }
+    bar.finish();
+    log.flush()?;
+    Ok(recent.iter().sum::<f64>() / recent.len().max(1) as f64)
+}
+
+/// HyperVLA behaviour cloning; every variable trains (the frozen text table aside), the shared
+/// ViT included. Returns the final loss (mean over the last 20 steps).
+pub fn train_hyper(
+    policy: &mut HyperPolicy,
+    demos: &DemoSet,
+    config: &SftConfig,
+    seed: u64,
+    log: &mut EventWriter,
+) -> Result<f64> {
+    let stats = demos.action_stats();
+    policy.set_action_stats(stats.clone());
+    let c = policy.model().config.clone();
+    let (a, chunk) = (c.action_dim, c.action_chunk);
+    // Targets [N, 7]: normalised motion, gripper 1 = close.
+    let raw = Vec::<f32>::try_from(demos.actions.flatten(0, -1))?;
+    let targets: Vec<f32> = raw
+        .chunks(7)
+        .flat_map(|row| {
+            let row64: Vec<f64> = row.iter().map(|&x| f64::from(x)).collect();
+            let mut t: Vec<f32> = crate::demos::normalize(&row64, &stats).iter().map(|&x| x as f32).collect();
+            t[6] = f32::from(row[6] > 0.0);
+            t
+        })
+        .collect();
+    let targets = Tensor::from_slice(&targets).view([-1, 7]);
+    let device = policy.device();
+    let mut opt = AdamW::new(&policy.checkpoint.vs, config.lr, config.weight_decay);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let bar = progress(config.steps as u64, "SFT");
+    let mut recent = std::collections::VecDeque::new();
+    for step in 0..config.steps {
+        let idx: Vec<usize> = sample(&mut rng, demos.len(), config.batch_size.min(demos.len())).into_vec();
+        let b = idx.len() as i64;
+        let firsts: Vec<i64> = idx.iter().map(|&i| demos.episode_rows[i].0 as i64).collect();
+        let rows: Vec<i64> = idx.iter().map(|&i| i as i64).collect();
+        // One ViT pass over the frames and their episodes' first frames.
+        let images = demos.images.index_select(0, &Tensor::from_slice(&[rows.clone(), firsts].concat()));
+        let (class, patches) = policy.frames(&images)?;
+        let instructions: Vec<&str> =
+            idx.iter().map(|&i| demos.instructions[demos.instruction_ids[i]].as_str()).collect();
+        let weights = policy.generate(&instructions, &class.narrow(0, b, b))?;
+        let head = policy.model().step(&weights, &patches.narrow(0, 0, b)).head;
+        // Chunk step j's target is the episode's action j steps later (its last action past the end).
+        let chunk_rows: Vec<i64> = (0..chunk)
+            .flat_map(|j| idx.iter().map(move |&i| i as i64 + j))
+            .zip((0..chunk).flat_map(|_| idx.iter()))
+            .map(|(r, &i)| r.min(demos.episode_rows[i].1 as i64 - 1))
+            .collect();
+        let target = targets
+            .index_select(0, &Tensor::from_slice(&chunk_rows))
+            .view([chunk, b, 7])
+            .transpose(0, 1)
+            .to_device(device);
+        let mse = (head.narrow(2, 0, a - 1) - target.narrow(2, 0, a - 1)).square().mean(Kind::Float);
+        let bce = head.select(2, a - 1).binary_cross_entropy_with_logits::<Tensor>(
+            &target.select(2, a - 1),
+            None,
+            None,
+            tch::Reduction::Mean,
+        );
+        let loss = &mse + &bce;
+        opt.zero_grad();
+        loss.backward();
+        opt.clip_grad_norm(1.0);
+        opt.step();
+        let loss = loss.double_value(&[]);
+        log.add_scalar("sft/loss", loss as f32, step as i64)?;
+        log.add_scalar("sft/action_mse", mse.double_value(&[]) as f32, step as i64)?;
+        log.add_scalar("sft/gripper_bce", bce.double_value(&[]) as f32, step as i64)?;
         recent.push_back(loss);
         if recent.len() > 20 {
             recent.pop_front();

@@ -1,5 +1,6 @@
 //! `vla-rl`: online RL of vision-language-action policies.
 
+mod actor_bench;
 mod envs_cmd;
 mod model_cmd;
 mod rprm_cmd;
@@ -33,6 +34,9 @@ struct TrainArgs {
     /// Tasks: a suite, a set (tabletop_40, libero_40) or a comma-separated list (= --set tasks=...).
     #[arg(long, global = true)]
     tasks: Option<String>,
+    /// The actor SFT and RL train: openvla or hypervla (= --set model.actor=...).
+    #[arg(long, global = true, value_parser = ["openvla", "hypervla"])]
+    actor: Option<String>,
     /// Override a config field, e.g. --set ppo.iterations=5 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE", global = true)]
     overrides: Vec<String>,
@@ -186,6 +190,9 @@ fn load_config(args: &TrainArgs) -> Result<TrainConfig> {
     let mut overrides = args.overrides.clone();
     if let Some(tasks) = &args.tasks {
         overrides.push(format!("tasks={tasks:?}"));
+    }
+    if let Some(actor) = &args.actor {
+        overrides.push(format!("model.actor={actor:?}"));
     }
     TrainConfig::load(args.config.as_deref(), &overrides)
 }

@@ -1,0 +1,333 @@
+//! The HyperVLA actor: at the first frame of each env's episode the hypernetwork writes that
+//! env's base policy from (instruction, first image); every step then runs only the shared ViT
+//! and the small generated policy. Continuous actions: a Gaussian over the normalised motion
+//! dimensions and a Bernoulli gripper (`hypervla::distribution`).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{ensure, Context, Result};
+use hypervla::model::Checkpoint;
+use hypervla::{ActionDistribution, HyperVla, HyperVlaConfig};
+use openvla::config::ActionStats;
+use openvla::layers::WeightInit;
+use openvla::ValueHead;
+use tch::{nn, Device, Kind, Tensor};
+
+use crate::actor::{self, Actor};
+
+pub struct HyperPolicy {
+    pub checkpoint: Checkpoint,
+    pub critic_vs: nn::VarStore,
+    pub value_head: ValueHead,
+    /// Per env: its episode's generated policy (one [N, ...] tensor per generated tensor) and
+    /// the first-image token it came from; regenerated at each env's new episode.
+    cache: Option<EpisodeCache>,
+    /// Whether the shared ViT trains (then frames are encoded with gradients and the update
+    /// re-encodes them); `prepare_for_rl` freezes it unless `ppo.train_vision`.
+    vision_trains: bool,
+}
+
+struct EpisodeCache {
+    weights: Vec<Tensor>,
+    image_tokens: Tensor,
+}
+
+impl HyperPolicy {
+    /// `init`: a HyperVLA checkpoint folder, or a built-in config written with random weights
+    /// into `scratch` first.
+    pub fn create(init: &str, scratch: &Path, value_mlp_dim: i64, device: Device, seed: u64) -> Result<Self> {
+        let dir = if Path::new(init).join(hypervla::model::CONFIG_FILE).is_file() {
+            PathBuf::from(init)
+        } else {
+            let config = HyperVlaConfig::builtin(init).with_context(|| {
+                format!(
+                    "model.hypervla = {init:?} is neither a HyperVLA checkpoint folder nor a built-in config"
+                )
+            })?;
+            let dir = scratch.join(format!("init-{init}"));
+            if !dir.join(hypervla::model::CONFIG_FILE).is_file() {
+                // q01 = -1, q99 = 1: the identity for envs that take actions in [-1, 1], until
+                // SFT sets the demos' statistics (as the tiny OpenVLA's `identity` key).
+                let config = HyperVlaConfig {
+                    action_stats: Some(ActionStats {
+                        q01: vec![-1.0; 7],
+                        q99: vec![1.0; 7],
+                        mask: Some(vec![true, true, true, true, true, true, false]),
+                        extra: Default::default(),
+                    }),
+                    ..config
+                };
+                tch::manual_seed(seed as i64);
+                Checkpoint::build(&config, Device::Cpu, WeightInit::Random)?.save(&dir)?;
+            }
+            dir
+        };
+        let checkpoint = Checkpoint::load(&dir, device)
+            .with_context(|| format!("loading the HyperVLA policy from {}", dir.display()))?;
+        tch::manual_seed(seed as i64);
+        let critic_vs = nn::VarStore::new(device);
+        let value_head = ValueHead::new(&critic_vs.root(), checkpoint.model.config.base.width, value_mlp_dim);
+        Ok(Self { checkpoint, critic_vs, value_head, cache: None, vision_trains: true })
+    }
+
+    pub fn model(&self) -> &HyperVla {
+        &self.checkpoint.model
+    }
+
+    pub fn action_stats(&self) -> Result<&ActionStats> {
+        self.model().config.action_stats.as_ref().with_context(|| {
+            format!(
+                "{}: the HyperVLA config has no action_stats (SFT writes them from the demos)",
+                self.checkpoint.dir.display()
+            )
+        })
+    }
+
+    pub fn set_action_stats(&mut self, stats: ActionStats) {
+        self.checkpoint.model.config.action_stats = Some(stats);
+    }
+
+    pub fn vision_frozen(&self) -> bool {
+        !self.vision_trains
+    }
+
+    /// uint8 images -> (class tokens, patch features); no gradients when vision is frozen.
+    pub fn frames(&self, images: &Tensor) -> Result<(Tensor, Tensor)> {
+        let pixels = self.model().pixel_values(images)?;
+        if self.vision_frozen() {
+            tch::no_grad(|| self.model().encode_frames(&pixels))
+        } else {
+            self.model().encode_frames(&pixels)
+        }
+    }
+
+    /// The generated policies of (instruction, first-image token) pairs, with gradients.
+    pub fn generate(&mut self, instructions: &[&str], image_tokens: &Tensor) -> Result<Vec<Tensor>> {
+        let text = self.checkpoint.tokenizer.batch(instructions, self.device())?;
+        let model = &self.checkpoint.model;
+        Ok(model.generate(&model.context(&text, image_tokens)))
+    }
+
+    pub fn device(&self) -> Device {
+        self.checkpoint.model.device()
+    }
+
+    /// Regenerates the cached policies of the envs that start an episode (all of them when the
+    /// batch changes size), from their instruction and this first frame.
+    fn refresh(&mut self, instructions: &[&str], new_episode: &[bool], class: &Tensor) -> Result<()> {
+        let n = instructions.len() as i64;
+        let stale = self.cache.as_ref().is_none_or(|c| c.image_tokens.size()[0] != n);
+        let envs: Vec<i64> = (0..n).filter(|&i| stale || new_episode[i as usize]).collect();
+        if envs.is_empty() {
+            return Ok(());
+        }
+        let rows = Tensor::from_slice(&envs).to_device(self.device());
+        let tokens = class.index_select(0, &rows);
+        let instr: Vec<&str> = envs.iter().map(|&i| instructions[i as usize]).collect();
+        let fresh = tch::no_grad(|| self.generate(&instr, &tokens))?;
+        if stale {
+            self.cache = Some(EpisodeCache { weights: fresh, image_tokens: tokens });
+        } else {
+            let cache = self.cache.as_mut().expect("not stale");
+            tch::no_grad(|| {
+                for (w, f) in cache.weights.iter_mut().zip(&fresh) {
+                    let _ = w.index_copy_(0, &rows, f);
+                }
+                let _ = cache.image_tokens.index_copy_(0, &rows, &tokens);
+            });
+        }
+        Ok(())
+    }
+}
+
+impl Actor for HyperPolicy {
+    fn kind(&self) -> &'static str {
+        "hypervla"
+    }
+
+    fn device(&self) -> Device {
+        HyperPolicy::device(self)
+    }
+
+    fn act(
+        &mut self,
+        images: &Tensor,
+        instructions: &[&str],
+        new_episode: &[bool],
+        temperature: f64,
+    ) -> Result<actor::Acted> {
+        ensure!(new_episode.len() == instructions.len(), "one new_episode flag per env");
+        tch::no_grad(|| {
+            let (class, patches) = self.frames(images)?;
+            self.refresh(instructions, new_episode, &class)?;
+            let cache = self.cache.as_ref().expect("refreshed");
+            let out = self.model().step(&cache.weights, &patches);
+            let dist = ActionDistribution::new(&out.head, &self.model().log_std, temperature);
+            let action = dist.sample();
+            // A copy: the cache is updated in place when episodes start, the buffer must not be.
+            let tokens = cache.image_tokens.copy();
+            let observation = if self.vision_frozen() {
+                vec![patches, tokens]
+            } else {
+                // Vision trains: the update re-encodes the frames (and uses the tokens as kept).
+                vec![images.to_device(self.device()), tokens]
+            };
+            Ok(actor::Acted {
+                logp: dist.log_prob(&action),
+                entropy: dist.entropy(),
+                values: self.value_head.forward(&out.hidden),
+                action,
+                observation,
+            })
+        })
+    }
+
+    fn score(
+        &mut self,
+        observation: &[Tensor],
+        instructions: &[&str],
+        actions: &Tensor,
+        temperature: f64,
+    ) -> Result<actor::Acted> {
+        let [obs, image_tokens] = observation else {
+            anyhow::bail!("HyperVLA observations are [patches or images, first-image tokens]");
+        };
+        let patches = if obs.kind() == Kind::Uint8 { self.frames(obs)?.1 } else { obs.shallow_clone() };
+        let weights = self.generate(instructions, image_tokens)?;
+        let out = self.model().step(&weights, &patches);
+        let dist = ActionDistribution::new(&out.head, &self.model().log_std, temperature);
+        Ok(actor::Acted {
+            logp: dist.log_prob(actions),
+            entropy: dist.entropy(),
+            values: self.value_head.forward(&out.hidden.detach()),
+            action: actions.shallow_clone(),
+            observation: observation.iter().map(Tensor::shallow_clone).collect(),
+        })
+    }
+
+    fn values(&mut self, images: &Tensor, _instructions: &[&str], envs: &[usize]) -> Result<Tensor> {
+        tch::no_grad(|| {
+            let (_, patches) = self.frames(images)?;
+            let cache = self.cache.as_ref().context("values() before any act(): no episode policies yet")?;
+            let rows = Tensor::from_slice(&envs.iter().map(|&i| i as i64).collect::<Vec<_>>())
+                .to_device(self.device());
+            let weights: Vec<Tensor> = cache.weights.iter().map(|w| w.index_select(0, &rows)).collect();
+            Ok(self.value_head.forward(&self.model().step(&weights, &patches).hidden))
+        })
+    }
+
+    fn decode_actions(&self, actions: &Tensor) -> Result<Vec<[f32; 7]>> {
+        let stats = self.action_stats()?;
+        let a = self.model().config.action_dim as usize;
+        ensure!(a == 7, "the environments take 7-D actions; the HyperVLA config has action_dim {a}");
+        let flat = Vec::<f32>::try_from(actions.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1))?;
+        flat.chunks(a)
+            .map(|row| {
+                let normalised: Vec<f64> =
+                    row[..a - 1].iter().map(|&x| f64::from(x).clamp(-1.0, 1.0)).collect();
+                let mut full = normalised;
+                full.push(0.0);
+                let u = openvla::unnormalize(&full, stats)?;
+                Ok(std::array::from_fn(|i| {
+                    if i == a - 1 {
+                        // Gripper bit 1 closes (+1), 0 opens (-1).
+                        if row[i] > 0.5 {
+                            1.0
+                        } else {
+                            -1.0
+                        }
+                    } else {
+                        (u[i] as f32).clamp(-1.0, 1.0)
+                    }
+                }))
+            })
+            .collect()
+    }
+
+    fn prepare_for_rl(&mut self, ppo: &crate::config::PpoSection, _seed: u64) -> Result<()> {
+        if !ppo.train_vision {
+            for (name, mut t) in self.checkpoint.vs.variables() {
+                if HyperVla::is_vision_variable(&name) {
+                    let _ = t.requires_grad_(false);
+                }
+            }
+            self.vision_trains = false;
+        }
+        Ok(())
+    }
+
+    fn actor_vs(&self) -> &nn::VarStore {
+        &self.checkpoint.vs
+    }
+
+    fn critic_vs(&self) -> &nn::VarStore {
+        &self.critic_vs
+    }
+
+    fn load_rl_checkpoint(&mut self, dir: &Path) -> Result<crate::checkpoint::Loaded> {
+        self.cache = None;
+        crate::checkpoint::load(dir, &mut self.checkpoint.vs, &mut self.critic_vs)
+            .with_context(|| format!("loading the RL checkpoint {}", dir.display()))
+    }
+
+    fn save(&self, dir: &Path) -> Result<()> {
+        self.checkpoint.save(dir)
+    }
+
+    fn behaviour_cloning(
+        &mut self,
+        demos: &crate::demos::DemoSet,
+        config: &crate::config::SftConfig,
+        seed: u64,
+        log: &mut crate::tensorboard::EventWriter,
+    ) -> Result<f64> {
+        crate::sft::train_hyper(self, demos, config, seed, log)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn images(b: i64, seed: i64) -> Tensor {
+        tch::manual_seed(seed);
+        Tensor::randint(256, [b, 64, 64, 3], (Kind::Uint8, Device::Cpu))
+    }
+
+    /// The episode cache: the rollout's log-probs (cached per-episode policies, no gradients)
+    /// are what the update's regenerated policies give, and only new episodes regenerate.
+    #[test]
+    fn cached_episode_policies_score_like_regenerated_ones() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut policy = HyperPolicy::create("hypervla-tiny", dir.path(), 32, Device::Cpu, 1).unwrap();
+        tch::no_grad(|| {
+            for (name, mut v) in policy.checkpoint.vs.variables() {
+                if name.starts_with("hypernet.heads.") && name.ends_with(".weight") {
+                    let _ = v.g_add_(&(v.randn_like() * 0.02));
+                }
+            }
+        });
+        let ppo = crate::config::TrainConfig::load(None, &[]).unwrap().ppo;
+        policy.prepare_for_rl(&ppo, 0).unwrap();
+        assert!(policy.vision_frozen());
+        let instr = ["pick up the blue can", "open the top drawer", "pick up the blue can"];
+        let first = policy.act(&images(3, 2), &instr, &[true; 3], 1.0).unwrap();
+        // Step 2: env 1 starts a new episode; envs 0 and 2 keep their first-frame context.
+        let second = policy.act(&images(3, 3), &instr, &[false, true, false], 1.0).unwrap();
+        assert!(second.observation[1].get(0).equal(&first.observation[1].get(0)));
+        assert!(!second.observation[1].get(1).equal(&first.observation[1].get(1)));
+        let scored = policy.score(&second.observation, &instr, &second.action, 1.0).unwrap();
+        let diff = (&scored.logp - &second.logp).abs().max().double_value(&[]);
+        assert!(diff < 1e-4, "rollout and update log-probs differ by {diff}");
+        scored.logp.sum(Kind::Float).backward();
+        let trained = policy.checkpoint.vs.variables();
+        assert!(trained["log_std"].grad().defined());
+        assert!(!trained.iter().any(|(n, t)| HyperVla::is_vision_variable(n) && t.grad().defined()));
+        // Decoded actions are in range, with the gripper at ±1.
+        for a in policy.decode_actions(&second.action).unwrap() {
+            assert!(a.iter().all(|x| (-1.0..=1.0).contains(x)) && a[6].abs() == 1.0, "{a:?}");
+        }
+        let v = policy.values(&images(2, 4), &instr[..2], &[2, 0]).unwrap();
+        assert_eq!(v.size(), [2]);
+    }
+}
