@@ -74,6 +74,8 @@ pub enum BenchCommand {
     /// The PPO update's scoring pass (teacher-forced log-probs + backward) per minibatch: from
     /// images with trainable vision, and from cached patch embeddings with frozen vision.
     Update(BenchCaseArgs),
+    /// OpenVLA vs HyperVLA per env step (latency, activated parameters), equal vision backbones.
+    Actor(crate::actor_bench::ActorBenchArgs),
 }
 
 /// What to measure, for every model benchmark.
@@ -466,10 +468,25 @@ fn default_python() -> PathBuf {
     }
 }
 
+/// `small`'s vision towers with an LLM ~22x the DINOv2 tower (hidden 1024, 6 layers, 75M), the
+/// proportion of OpenVLA-7B (Llama-2 6.7B : DINOv2 ViT-L 0.3B): `bench actor`'s equal-backbone
+/// comparison at the released model's shape, at a size a CPU can step.
+pub fn medium_config() -> OpenVlaConfig {
+    let mut c = small_config();
+    c.llm_backbone_id = "llama2-medium".into();
+    let t = &mut c.text_config;
+    t.hidden_size = 1024;
+    t.intermediate_size = 2752;
+    t.num_hidden_layers = 6;
+    t.num_attention_heads = 16;
+    c
+}
+
 pub fn bench(command: BenchCommand) -> Result<()> {
     match command {
         BenchCommand::Decode(args) => bench_decode(args),
         BenchCommand::Update(args) => bench_update(args),
+        BenchCommand::Actor(args) => crate::actor_bench::run(args),
     }
 }
 
