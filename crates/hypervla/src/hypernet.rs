@@ -162,10 +162,10 @@ fn head(p: &nn::Path, width: i64, spec: &TensorSpec, bias_hyper_init: bool, init
             let bias = lin.bias.as_ref().expect("heads have biases");
             let mut bias = bias.shallow_clone();
             if bias_hyper_init {
-                let _ = bias.copy_(&(Tensor::randn([n], (Kind::Float, bias.device())) * std + mean));
+                bias.copy_(&(Tensor::randn([n], (Kind::Float, bias.device())) * std + mean));
             } else {
                 let mut w = lin.weight.shallow_clone();
-                let _ = w.copy_(&(Tensor::randn([n, width], (Kind::Float, w.device())) * std));
+                w.copy_(&(Tensor::randn([n, width], (Kind::Float, w.device())) * std));
                 let _ = bias.fill_(mean);
             }
         });

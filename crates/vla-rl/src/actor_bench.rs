@@ -29,7 +29,7 @@ pub struct ActorBenchArgs {
     )]
     pub pairs: Vec<String>,
     /// Envs stepped together (1: latency of one env).
-    #[arg(long, default_value = "1,32", value_delimiter = ',')]
+    #[arg(long, default_value = "1,8", value_delimiter = ',')]
     pub batches: Vec<i64>,
     /// Intra-op threads (default: libtorch's default).
     #[arg(long)]
