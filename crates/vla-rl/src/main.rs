@@ -1,6 +1,7 @@
 //! `vla-rl`: online RL of vision-language-action policies.
 
 mod actor_bench;
+mod bench_cmd;
 mod envs_cmd;
 mod model_cmd;
 mod rprm_cmd;
