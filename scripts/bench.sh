@@ -53,7 +53,11 @@ else
 fi
 # HyperVLA vs OpenVLA: `vla-rl bench actor` (written separately); until it exists, a note.
 if "$bin" bench actor --help 2>/dev/null | grep -q -- '--out'; then
-  section actor "$bin" bench actor --threads "$threads"
+  if [ -n "${BENCH_QUICK:-}" ]; then
+    section actor "$bin" bench actor --pairs tiny:hypervla-tiny --batches 1 --reps 1 --threads "$threads"
+  else
+    section actor "$bin" bench actor --threads "$threads"
+  fi
 else
   echo "_Not measured yet: this section is written by \`vla-rl bench actor\`, which this build of \`vla-rl\` does not have._" >"$tmp/actor.md"
 fi
