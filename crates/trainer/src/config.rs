@@ -114,6 +114,9 @@ pub struct PpoSection {
     /// The actor's learning rate instead of `actor_lr` when `model.actor = "hypervla"`: the
     /// whole hypernetwork trains (no adapters), and 3e-4 moved its policy by KL ~7 in one update.
     pub hypervla_actor_lr: f64,
+    /// HyperVLA: log σ of the Gaussian over the normalised continuous actions when RL starts
+    /// (SFT does not train σ; a resumed run loads the trained one from its checkpoint).
+    pub hypervla_log_std: f64,
     pub critic_lr: f64,
     pub epochs: usize,
     pub minibatch_size: usize,

@@ -245,6 +245,7 @@ impl Actor for HyperPolicy {
     }
 
     fn prepare_for_rl(&mut self, ppo: &crate::config::PpoSection, _seed: u64) -> Result<()> {
+        let _ = tch::no_grad(|| self.checkpoint.model.log_std.shallow_clone().fill_(ppo.hypervla_log_std));
         if !ppo.train_vision {
             for (name, mut t) in self.checkpoint.vs.variables() {
                 if HyperVla::is_vision_variable(&name) {
