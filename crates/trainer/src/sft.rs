@@ -29,8 +29,7 @@ pub fn train(
     let tokens = demos.action_tokens(&policy.action_stats, &policy.action_tokenizer)?;
     let mut opt = AdamW::new(&policy.checkpoint.vs, config.lr, config.weight_decay);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let bar = progress(config.steps as u64, "SFT");
-    let mut recent = std::collections::VecDeque::new();
+    let mut tracker = LossTracker::new(config.steps);
     for step in 0..config.steps {
         let idx: Vec<i64> = sample(&mut rng, demos.len(), config.batch_size.min(demos.len()))
             .iter()
@@ -53,16 +52,10 @@ pub fn train(
             acted.out.log_probs.gt((0.5f64).ln()).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
         log.add_scalar("sft/loss", loss as f32, step as i64)?;
         log.add_scalar("sft/confident_token_fraction", confident as f32, step as i64)?;
-        recent.push_back(loss);
-        if recent.len() > 20 {
-            recent.pop_front();
-        }
-        bar.set_message(format!("loss {loss:.3}"));
-        bar.inc(1);
+        tracker.step(loss);
     }
-    bar.finish();
     log.flush()?;
-    Ok(recent.iter().sum::<f64>() / recent.len().max(1) as f64)
+    Ok(tracker.finish())
 }
 
 /// HyperVLA behaviour cloning; every variable trains (the frozen text table aside), the shared
@@ -93,8 +86,7 @@ pub fn train_hyper(
     let device = policy.device();
     let mut opt = AdamW::new(&policy.checkpoint.vs, config.lr, config.weight_decay);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let bar = progress(config.steps as u64, "SFT");
-    let mut recent = std::collections::VecDeque::new();
+    let mut tracker = LossTracker::new(config.steps);
     for step in 0..config.steps {
         let idx: Vec<usize> = sample(&mut rng, demos.len(), config.batch_size.min(demos.len())).into_vec();
         let b = idx.len() as i64;
@@ -134,16 +126,36 @@ pub fn train_hyper(
         log.add_scalar("sft/loss", loss as f32, step as i64)?;
         log.add_scalar("sft/action_mse", mse.double_value(&[]) as f32, step as i64)?;
         log.add_scalar("sft/gripper_bce", bce.double_value(&[]) as f32, step as i64)?;
-        recent.push_back(loss);
-        if recent.len() > 20 {
-            recent.pop_front();
-        }
-        bar.set_message(format!("loss {loss:.3}"));
-        bar.inc(1);
+        tracker.step(loss);
     }
-    bar.finish();
     log.flush()?;
-    Ok(recent.iter().sum::<f64>() / recent.len().max(1) as f64)
+    Ok(tracker.finish())
+}
+
+/// SFT's progress bar and its last 20 losses, whose mean is the reported final loss.
+struct LossTracker {
+    bar: ProgressBar,
+    recent: std::collections::VecDeque<f64>,
+}
+
+impl LossTracker {
+    fn new(steps: usize) -> Self {
+        Self { bar: progress(steps as u64, "SFT"), recent: Default::default() }
+    }
+
+    fn step(&mut self, loss: f64) {
+        self.recent.push_back(loss);
+        if self.recent.len() > 20 {
+            self.recent.pop_front();
+        }
+        self.bar.set_message(format!("loss {loss:.3}"));
+        self.bar.inc(1);
+    }
+
+    fn finish(self) -> f64 {
+        self.bar.finish();
+        self.recent.iter().sum::<f64>() / self.recent.len().max(1) as f64
+    }
 }
 
 pub fn progress(total: u64, stage: &str) -> ProgressBar {
