@@ -14,7 +14,6 @@ use std::time::Instant;
 use anyhow::{anyhow, bail, ensure, Context, Result};
 use clap::Args;
 use rollout::{tasks, EnvStep, OutOfRange, ResetSpec, VecEnv, VecEnvConfig};
-use serde_json::Value;
 use tch::{Device, Tensor};
 use trainer::policy::{ActTimings, Policy};
 
@@ -427,11 +426,8 @@ fn run_baseline(
         .stderr(Stdio::inherit())
         .output()
         .with_context(|| format!("running {} {}", python.display(), script.display()))?;
-    ensure!(out.status.success(), "{} failed ({})", script.display(), out.status);
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let line = stdout.lines().last().unwrap_or("");
-    let v: Value = serde_json::from_str(line)
-        .with_context(|| format!("parsing the JSON printed by {}: {line:?}", script.display()))?;
+    let v = crate::model_cmd::baseline_json(&out, &script)?;
+    let line = v.to_string();
     let num =
         |key: &str| v[key].as_f64().with_context(|| format!("baseline JSON: no number `{key}` in {line}"));
     let stages = v["stages"]

@@ -433,6 +433,15 @@ struct Case {
     hf: Option<(f64, Vec<i64>)>,
 }
 
+/// The JSON object a baseline script prints as its last stdout line (after it succeeded).
+pub fn baseline_json(out: &std::process::Output, script: &Path) -> Result<Value> {
+    ensure!(out.status.success(), "{} failed ({})", script.display(), out.status);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let line = stdout.lines().last().unwrap_or("");
+    serde_json::from_str(line)
+        .with_context(|| format!("parsing the JSON printed by {}: {line:?}", script.display()))
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     let n = v.len();
@@ -643,11 +652,7 @@ fn bench_decode(args: DecodeBenchArgs) -> Result<()> {
             .stderr(Stdio::inherit())
             .output()
             .with_context(|| format!("running {} {}", python.display(), script.display()))?;
-        ensure!(out.status.success(), "{} failed ({})", script.display(), out.status);
-        let stdout = String::from_utf8_lossy(&out.stdout);
-        let line = stdout.lines().last().unwrap_or("");
-        let v: Value = serde_json::from_str(line)
-            .with_context(|| format!("parsing the JSON printed by {}: {line:?}", script.display()))?;
+        let v = baseline_json(&out, &script)?;
         versions = Some(format!(
             "torch {}, transformers {}, timm {}, threads: {}",
             v["torch"].as_str().unwrap_or("?"),
