@@ -63,6 +63,40 @@ fn steps_a_batch_deterministically_and_resets_at_the_episode_limit() {
     assert_eq!(env.stats().lost_episodes, 0);
 }
 
+/// The split step (one worker's envs at a time, as the overlapped rollout does) gives what
+/// `step` gives, and misuse is an error naming the group.
+#[test]
+fn stepping_the_groups_one_at_a_time_matches_a_whole_step() {
+    let tasks = [LIFT, PLACE, LIFT, PLACE];
+    let (mut whole, mut split) =
+        (VecEnv::new(config(&tasks, 2)).unwrap(), VecEnv::new(config(&tasks, 2)).unwrap());
+    assert_eq!(split.groups(), [0..2, 2..4]);
+    let first = [spec(LIFT, 1), spec(PLACE, 2), spec(LIFT, 3), spec(PLACE, 4)];
+    whole.reset(&first).unwrap();
+    split.reset(&first).unwrap();
+    let next = [spec(LIFT, 5), spec(PLACE, 6), spec(LIFT, 7), spec(PLACE, 8)];
+    let act =
+        |k: usize| [0.3f32 * (k as f32 - 1.5), 0.2, -0.5, 0.0, 0.0, 0.1, if k % 2 == 0 { 1.0 } else { -1.0 }];
+    let actions: Vec<[f32; 7]> = (0..4).map(act).collect();
+    for step in 0..3 {
+        let want = whole.step(&actions, &next).unwrap();
+        split.send_step(1, &actions[2..], &next[2..]).unwrap();
+        split.send_step(0, &actions[..2], &next[..2]).unwrap();
+        let err = split.send_step(0, &actions[..2], &next[..2]).unwrap_err().to_string();
+        assert!(err.contains("group 0") && err.contains("in flight"), "{err}");
+        let mut got = split.recv_step(0).unwrap();
+        got.extend(split.recv_step(1).unwrap());
+        assert_eq!(got, want, "step {step}");
+        for i in 0..4 {
+            assert_eq!(split.obs(i).image, whole.obs(i).image, "env {i} after step {step}");
+        }
+    }
+    assert!(split.recv_step(1).unwrap_err().to_string().contains("no step in flight"));
+    assert!(split.send_step(2, &actions[..2], &next[..2]).unwrap_err().to_string().contains("2 groups"));
+    let err = split.send_step(0, &actions[..1], &next[..1]).unwrap_err().to_string();
+    assert!(err.contains("1 actions for the 2 environments of group 0"), "{err}");
+}
+
 #[test]
 fn a_worker_killed_mid_stepping_is_restarted_and_its_episodes_reported_lost() {
     let mut env = VecEnv::new(config(&[LIFT, LIFT, PLACE, PLACE], 2)).unwrap();

@@ -10,12 +10,18 @@ const EXE: &str = env!("CARGO_BIN_EXE_vla-rl");
 
 /// A run of a few seconds per stage: one task, 2 envs, 3 PPO iterations, a checkpoint each.
 fn tiny_args(runs: &Path, run_name: &str) -> Vec<String> {
+    tiny_args_with(runs, run_name, 2, 1)
+}
+
+/// `tiny_args` with `envs` envs in `workers` worker processes (with 2 workers the rollout
+/// overlaps: one worker's envs step while the other's actions are inferred).
+fn tiny_args_with(runs: &Path, run_name: &str, envs: usize, workers: usize) -> Vec<String> {
     let sets = [
         "tasks=\"tabletop_goal/lift_blue_can\"".to_string(),
         format!("runs_dir={:?}", runs.to_str().unwrap()),
         format!("run_name={run_name:?}"),
-        "env.num_envs=2".into(),
-        "env.workers=1".into(),
+        format!("env.num_envs={envs}"),
+        format!("env.workers={workers}"),
         "env.image_size=64".into(),
         "demos.episodes_per_task=2".into(),
         "sft.steps=4".into(),
@@ -45,9 +51,11 @@ fn read(path: PathBuf) -> String {
     std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()))
 }
 
+/// With 2 workers, so the overlapped rollout (two env blocks) is what resumes exactly.
 #[test]
 fn a_run_killed_mid_rl_resumes_to_the_same_numbers() {
     let runs = tempfile::tempdir().unwrap();
+    let tiny_args = |runs: &Path, name: &str| tiny_args_with(runs, name, 4, 2);
 
     let whole = vla_rl(&tiny_args(runs.path(), "whole"));
     assert!(whole.status.success(), "uninterrupted run failed:\n{}", text(&whole));
@@ -95,6 +103,38 @@ fn a_run_killed_mid_rl_resumes_to_the_same_numbers() {
     assert!(text(&resumed).contains("resuming from"), "{}", text(&resumed));
     assert_eq!(read(killed_dir.join("metrics.jsonl")), whole_metrics);
     assert_eq!(read(killed_dir.join("eval_after.json")), read(whole_dir.join("eval_after.json")));
+}
+
+/// The overlapped rollout does the same bookkeeping as the sequential one: greedy actions
+/// (temperature 0, so the two schedules' sampler batches cannot differ by random draws) give the
+/// same episodes, successes and env steps, iteration by iteration.
+#[test]
+fn overlapped_and_sequential_rollouts_record_the_same_episodes() {
+    let runs = tempfile::tempdir().unwrap();
+    let fields = |name: &str, overlap: bool| {
+        let mut args = tiny_args_with(runs.path(), name, 4, 2);
+        for set in ["ppo.temperature=0.0", "ppo.iterations=2", "eval.episodes_per_task=1"] {
+            args.extend(["--set".into(), set.into()]);
+        }
+        args.extend(["--set".into(), format!("env.overlap={overlap}")]);
+        let out = vla_rl(&args);
+        assert!(out.status.success(), "overlap={overlap} failed:\n{}", text(&out));
+        read(runs.path().join(name).join("metrics.jsonl"))
+            .lines()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).unwrap();
+                (
+                    v["iteration"].clone(),
+                    v["env_steps"].clone(),
+                    v["episodes"].clone(),
+                    v["success_rate"].clone(),
+                )
+            })
+            .collect::<Vec<_>>()
+    };
+    let overlapped = fields("overlapped", true);
+    assert_eq!(overlapped.len(), 2);
+    assert_eq!(overlapped, fields("sequential", false));
 }
 
 #[test]

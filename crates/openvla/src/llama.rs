@@ -109,6 +109,9 @@ struct Attention {
 }
 
 impl Attention {
+    /// Self-attention over `x` [B, T, H]. Keys and values come from every position (and join
+    /// the cache); queries only from the positions `rows` [B, K] when given, so the output is
+    /// [B, K, H] instead of [B, T, H].
     fn forward(
         &self,
         x: &Tensor,
@@ -116,13 +119,31 @@ impl Attention {
         sin: &Tensor,
         mask: &Tensor,
         cache: Option<(&mut Option<LayerCache>, i64)>,
+        rows: Option<&Tensor>,
     ) -> Tensor {
         let (b, t, _) = x.size3().unwrap();
-        let shape = |y: Tensor, h: i64| y.view([b, t, h, self.head_dim]).transpose(1, 2);
-        let q = shape(self.q_proj.forward(x), self.heads);
+        let shape = |y: Tensor, h: i64| {
+            let t = y.size()[1];
+            y.view([b, t, h, self.head_dim]).transpose(1, 2)
+        };
+        let (xq, cos_q, sin_q, mask) = match rows {
+            None => (x.shallow_clone(), cos.shallow_clone(), sin.shallow_clone(), mask.shallow_clone()),
+            Some(r) => {
+                let along_t = |m: &Tensor| {
+                    let s = m.size();
+                    m.expand([b, s[1], t, s[3]], false).gather(
+                        2,
+                        &r.view([b, 1, -1, 1]).expand([b, s[1], -1, s[3]], false),
+                        false,
+                    )
+                };
+                (gather_rows(x, r), along_t(cos), along_t(sin), along_t(mask))
+            }
+        };
+        let q = shape(self.q_proj.forward(&xq), self.heads);
         let k = shape(self.k_proj.forward(x), self.kv_heads);
         let v = shape(self.v_proj.forward(x), self.kv_heads);
-        let q = &q * cos + rotate_half(&q) * sin;
+        let q = &q * &cos_q + rotate_half(&q) * &sin_q;
         let k = &k * cos + rotate_half(&k) * sin;
         let (k, v) = match cache {
             None => (k, v),
@@ -138,9 +159,16 @@ impl Attention {
         // heads / kv_heads query heads without the repeat_interleave copies of K and V, the same
         // numbers and ~30% faster prefill attention on CPU (docs/BENCHMARKS.md, "Profiling notes").
         let gqa = self.heads != self.kv_heads;
-        let o = Tensor::scaled_dot_product_attention(&q, &k, &v, Some(mask), 0.0, false, None, gqa);
-        self.o_proj.forward(&o.transpose(1, 2).reshape([b, t, self.heads * self.head_dim]))
+        let o = Tensor::scaled_dot_product_attention(&q, &k, &v, Some(&mask), 0.0, false, None, gqa);
+        let tq = o.size()[2];
+        self.o_proj.forward(&o.transpose(1, 2).reshape([b, tq, self.heads * self.head_dim]))
     }
+}
+
+/// The rows `rows` [B, K] of `x` [B, T, H] -> [B, K, H].
+fn gather_rows(x: &Tensor, rows: &Tensor) -> Tensor {
+    let h = x.size()[2];
+    x.gather(1, &rows.unsqueeze(-1).expand([-1, -1, h], false), false)
 }
 
 #[derive(Debug)]
@@ -226,7 +254,23 @@ impl Llama {
         embeds: &Tensor,
         position_ids: &Tensor,
         key_mask: &Tensor,
+        cache: Option<&mut KvCache>,
+    ) -> Tensor {
+        self.forward_embeds_at(embeds, position_ids, key_mask, cache, None)
+    }
+
+    /// `forward_embeds` returning only the hidden states at `outputs` [B, K] (indices into T):
+    /// [B, K, H]. The last layer then computes queries, attention output and MLP for those K
+    /// positions alone (every position still gives its keys and values to the attention and the
+    /// cache): a prefill that needs one position's state skips most of its last layer, which for
+    /// `tiny`'s 2 layers is ~40% of the prefill (docs/BENCHMARKS.md, "Profiling notes").
+    pub fn forward_embeds_at(
+        &self,
+        embeds: &Tensor,
+        position_ids: &Tensor,
+        key_mask: &Tensor,
         mut cache: Option<&mut KvCache>,
+        outputs: Option<&Tensor>,
     ) -> Tensor {
         let (b, t, _) = embeds.size3().unwrap();
         let past = cache.as_ref().map_or(0, |c| c.len());
@@ -245,18 +289,28 @@ impl Llama {
             past + t,
         ])))
         .logical_or(&diag.view([1, 1, t, past + t]));
+        let n_layers = self.layers.len();
         let mut x = embeds.shallow_clone();
         for (li, layer) in self.layers.iter().enumerate() {
             let slot = cache.as_mut().map(|c| (&mut c.layers[li], c.reserve));
-            let h = layer.self_attn.forward(&layer.input_layernorm.forward(&x), &cos, &sin, &mask, slot);
+            let rows = if li + 1 == n_layers { outputs } else { None };
+            let h =
+                layer.self_attn.forward(&layer.input_layernorm.forward(&x), &cos, &sin, &mask, slot, rows);
             // Out of place on purpose: `+=` would overwrite a tensor autograd saved for backward.
-            x = &x + h;
+            x = match rows {
+                Some(r) => gather_rows(&x, r) + h,
+                None => &x + h,
+            };
             let y = layer.post_attention_layernorm.forward(&x);
             let m = &layer.mlp;
             let f = m.down_proj.forward(&(m.gate_proj.forward(&y).silu() * m.up_proj.forward(&y)));
             x = &x + f;
         }
-        self.norm.forward(&x)
+        match (outputs, n_layers) {
+            // No layers: the embeddings themselves.
+            (Some(r), 0) => self.norm.forward(&gather_rows(&x, r)),
+            _ => self.norm.forward(&x),
+        }
     }
 
     /// f32 logits of (already normed) hidden states [..., H] -> [..., vocab].
@@ -298,6 +352,57 @@ impl Llama {
 mod tests {
     use super::*;
     use tch::{nn, Device};
+
+    /// Asking for some positions only (the last layer then works on those rows alone) gives the
+    /// same hidden states as the full forward at those positions, for left-padded rows and
+    /// through the cache, and the cache holds every position's keys and values, so the decode
+    /// steps after such a prefill agree too.
+    #[test]
+    fn selected_outputs_match_the_full_forward_and_fill_the_whole_cache() {
+        tch::manual_seed(6);
+        let config = crate::config::OpenVlaConfig::builtin("tiny").unwrap().text_config;
+        let vs = nn::VarStore::new(Device::Cpu);
+        let llama = Llama::new(vs.root() / "language_model", &config, WeightInit::Random);
+        let (b, t) = (3, 9);
+        let embeds = Tensor::randn([b, t + 1, config.hidden_size], (Kind::Float, Device::Cpu));
+        // Row 1 left-padded by 3, row 2 by 1.
+        let mask = Tensor::ones([b, t + 1], (Kind::Bool, Device::Cpu));
+        let _ = mask.get(1).narrow(0, 0, 3).fill_(0);
+        let _ = mask.get(2).narrow(0, 0, 1).fill_(0);
+        let positions = crate::openvla::positions_from_mask(&mask);
+        let prompt = |x: &Tensor| x.narrow(1, 0, t);
+        let full = tch::no_grad(|| llama.forward_embeds(&embeds, &positions, &mask, None));
+        let rows = Tensor::from_slice(&[8i64, 2, 8, 0, 5, 7]).view([b, 2]);
+        let picked = full.gather(1, &rows.unsqueeze(-1).expand([-1, -1, config.hidden_size], false), false);
+        let at = tch::no_grad(|| llama.forward_embeds_at(&embeds, &positions, &mask, None, Some(&rows)));
+        assert_eq!(at.size(), [b, 2, config.hidden_size]);
+        let diff = (&at - &picked).abs().max().double_value(&[]);
+        assert!(diff < 1e-5, "selected rows differ from the full forward by {diff}");
+
+        // Prefill of the first t positions keeping only the last, then one cached step.
+        let mut cache = KvCache::with_reserve(llama.num_layers(), 1);
+        let last = Tensor::full([b, 1], t - 1, (Kind::Int64, Device::Cpu));
+        let pre = tch::no_grad(|| {
+            llama.forward_embeds_at(
+                &prompt(&embeds),
+                &prompt(&positions),
+                &prompt(&mask),
+                Some(&mut cache),
+                Some(&last),
+            )
+        });
+        assert_eq!(cache.len(), t);
+        let step = tch::no_grad(|| {
+            llama.forward_embeds(&embeds.narrow(1, t, 1), &positions.narrow(1, t, 1), &mask, Some(&mut cache))
+        });
+        let want = Tensor::cat(&[full.narrow(1, t - 1, 2)], 1);
+        let got = Tensor::cat(&[pre, step], 1);
+        let diff = (&got - &want).abs().max().double_value(&[]);
+        assert!(
+            diff < 1e-5,
+            "prefill at the last position + cached step differ from the full forward by {diff}"
+        );
+    }
 
     /// Decoding token by token through the cache gives the hidden states of one forward over the
     /// whole sequence, whether the new positions fit in the reserved room (written in place) or

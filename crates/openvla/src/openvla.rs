@@ -255,9 +255,10 @@ impl OpenVla {
             let mut cache = KvCache::with_reserve(self.language_model.num_layers(), opts.action_dim - 1);
             let last = last_real_index(&mm.mask);
             let first_hidden = time_stage(timings.as_deref_mut().map(|t| &mut t.prefill), dev, || {
-                let h =
-                    self.language_model.forward_embeds(&mm.embeds, &mm.positions, &mm.mask, Some(&mut cache));
-                h.gather(1, &last.view([-1, 1, 1]).expand([-1, 1, h.size()[2]], false), false).squeeze_dim(1)
+                let at = last.view([-1, 1]);
+                self.language_model
+                    .forward_embeds_at(&mm.embeds, &mm.positions, &mm.mask, Some(&mut cache), Some(&at))
+                    .squeeze_dim(1)
             });
             let mut pos = mm.positions.gather(1, &last.view([-1, 1]), false);
             let mut mask = mm.mask;
@@ -296,9 +297,9 @@ impl OpenVla {
     /// reward model's progress head) read.
     pub fn prompt_hidden_from_patches(&self, patches: &Tensor, prompts: &PromptBatch) -> Result<Tensor> {
         let mm = self.multimodal_inputs_from_patches(patches, &prompts.input_ids, &prompts.attention_mask)?;
-        let h = self.language_model.forward_embeds(&mm.embeds, &mm.positions, &mm.mask, None);
-        let last = last_real_index(&mm.mask);
-        Ok(h.gather(1, &last.view([-1, 1, 1]).expand([-1, 1, h.size()[2]], false), false).squeeze_dim(1))
+        let at = last_real_index(&mm.mask).view([-1, 1]);
+        let h = self.language_model.forward_embeds_at(&mm.embeds, &mm.positions, &mm.mask, None, Some(&at));
+        Ok(h.squeeze_dim(1))
     }
 
     /// Teacher-forced log-probs/entropy of given action tokens [B, action_dim] (with gradients).
@@ -345,12 +346,11 @@ impl OpenVla {
         let embeds = Tensor::cat(&[&mm.embeds, &self.language_model.embed(&prev)], 1);
         let mask = Tensor::cat(&[&mm.mask, &prev.ones_like().to_kind(Kind::Bool)], 1);
         let positions = positions_from_mask(&mask);
-        let h = self.language_model.forward_embeds(&embeds, &positions, &mask, None);
         // Predicting positions: last real prompt position, then each appended action token.
         let tail =
             Tensor::arange_start(l, l + a - 1, (Kind::Int64, dev)).view([1, -1]).expand([b, -1], false);
         let at = Tensor::cat(&[last.view([-1, 1]), tail], 1);
-        let hs = h.gather(1, &at.unsqueeze(-1).expand([-1, -1, h.size()[2]], false), false);
+        let hs = self.language_model.forward_embeds_at(&embeds, &positions, &mask, None, Some(&at));
         let logits = self.head_logits(&hs, opts);
         let (logp, ent) = log_softmax_entropy(&logits, opts.temperature);
         let log_probs = logp.gather(2, &idx.unsqueeze(-1), false).squeeze_dim(-1);

@@ -1,7 +1,9 @@
 //! `VecEnv`: N environments in K worker processes, stepped as one batch.
 //!
 //! Each worker serves a contiguous block of environments. A step sends every worker its actions,
-//! then collects the replies against a deadline. A worker that dies, hangs past the deadline, or
+//! then collects the replies against a deadline. A rollout may also step the workers' blocks one
+//! at a time (`groups`, `send_step`, `recv_step`): while one block steps, the caller infers the
+//! next actions of another, so env stepping hides behind inference. A worker that dies, hangs past the deadline, or
 //! breaks the protocol is killed and started again; the episodes it was running end as truncated
 //! with the reason in [`EnvStep::fault`], and the run goes on.
 
@@ -10,7 +12,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{anyhow, bail, ensure, Context, Result};
 use crossbeam_channel::{Receiver, RecvTimeoutError};
 use rayon::prelude::*;
 
@@ -95,6 +97,14 @@ struct WorkerProc {
     failed_restarts: usize,
 }
 
+/// A step sent to a worker and not yet collected: the specs its envs restart with, the
+/// deadline, and whether the request could be written.
+struct PendingStep {
+    next: Vec<ResetSpec>,
+    deadline: Instant,
+    sent: Result<(), String>,
+}
+
 pub struct VecEnv {
     config: VecEnvConfig,
     shm: SharedObs,
@@ -103,6 +113,8 @@ pub struct VecEnv {
     tasks: Vec<String>,
     infos: Vec<SlotInfo>,
     stats: FaultStats,
+    /// Per worker: its step in flight, if any.
+    pending: Vec<Option<PendingStep>>,
 }
 
 impl VecEnv {
@@ -126,6 +138,7 @@ impl VecEnv {
             workers: Vec::new(),
             shm,
             stats: FaultStats::default(),
+            pending: (0..workers).map(|_| None).collect(),
             config: VecEnvConfig { workers, ..config },
         };
         let per = n.div_ceil(workers);
@@ -171,14 +184,26 @@ impl VecEnv {
 
     /// Copies all current images into `dst` ([N, H, W, 3] uint8), environments in parallel.
     pub fn copy_images(&self, dst: &mut [u8]) {
+        self.copy_images_of(0..self.num_envs(), dst);
+    }
+
+    /// Copies the current images of envs `envs` into `dst` ([len, H, W, 3] uint8).
+    pub fn copy_images_of(&self, envs: std::ops::Range<usize>, dst: &mut [u8]) {
         let len = self.shm.layout().image_len();
-        assert_eq!(dst.len(), len * self.num_envs(), "destination is not [N, H, W, 3]");
-        dst.par_chunks_mut(len).enumerate().for_each(|(env, out)| out.copy_from_slice(self.obs(env).image));
+        assert!(envs.end <= self.num_envs(), "envs {envs:?} of {}", self.num_envs());
+        assert_eq!(dst.len(), len * envs.len(), "destination is not [{}, H, W, 3]", envs.len());
+        dst.par_chunks_mut(len)
+            .enumerate()
+            .for_each(|(k, out)| out.copy_from_slice(self.obs(envs.start + k).image));
     }
 
     /// Starts a new episode in every environment.
     pub fn reset(&mut self, specs: &[ResetSpec]) -> Result<()> {
         self.check_len(specs.len(), "reset specs")?;
+        ensure!(
+            self.pending.iter().all(Option::is_none),
+            "reset while a step is in flight (recv_step first)"
+        );
         for w in 0..self.workers.len() {
             let slots = self.workers[w].slots.clone();
             let resets: Vec<_> = slots.clone().map(|s| (s, specs[s].clone())).collect();
@@ -211,35 +236,80 @@ impl VecEnv {
     pub fn step(&mut self, actions: &[[f32; 7]], next: &[ResetSpec]) -> Result<Vec<EnvStep>> {
         self.check_len(actions.len(), "actions")?;
         self.check_len(next.len(), "next-episode specs")?;
-        let actions = self.checked_actions(actions)?;
+        // Every action checked before any worker gets one.
+        let actions = self.checked_actions(0, actions)?;
+        let groups = self.groups();
         // Send to all workers first, so they step in parallel, then collect.
-        let deadline = Instant::now() + self.config.step_timeout;
-        let mut sent: Vec<Result<(), String>> = Vec::with_capacity(self.workers.len());
-        for w in 0..self.workers.len() {
-            let batch = self.workers[w].slots.clone().map(|s| (s, actions[s], next[s].clone())).collect();
-            sent.push(self.send(w, &Request::Step { actions: batch }));
+        for (g, r) in groups.iter().enumerate() {
+            self.send_step(g, &actions[r.clone()], &next[r.clone()])?;
         }
-        let mut out = vec![EnvStep::default(); self.num_envs()];
-        for (w, sent) in sent.into_iter().enumerate() {
-            let reply = sent.and_then(|()| self.receive(w, deadline));
-            match reply {
-                Ok(Response::Step { steps }) => {
-                    for s in steps {
-                        if s.reset {
-                            self.tasks[s.slot] = next[s.slot].task.clone();
-                        }
-                        if s.error.is_some() {
-                            self.stats.lost_episodes += 1;
-                        }
-                        let slot = s.slot;
-                        out[slot] = from_slot_step(s);
-                    }
-                }
-                Ok(other) => self.fault(w, &format!("answered {other:?} to Step"), next, &mut out)?,
-                Err(reason) => self.fault(w, &reason, next, &mut out)?,
-            }
+        let mut out = Vec::with_capacity(self.num_envs());
+        for g in 0..groups.len() {
+            out.extend(self.recv_step(g)?);
         }
         Ok(out)
+    }
+
+    /// The env index ranges that step together: one per worker, in order, covering 0..N.
+    pub fn groups(&self) -> Vec<std::ops::Range<usize>> {
+        self.workers.iter().map(|w| w.slots.clone()).collect()
+    }
+
+    /// Sends the envs of group `g` (`groups()[g]`) their actions and returns at once; the
+    /// worker steps them while the caller goes on. `actions` and `next` have one entry per env
+    /// of the group. Collect the result with [`VecEnv::recv_step`] before the group's next
+    /// step, reset or observation.
+    pub fn send_step(&mut self, g: usize, actions: &[[f32; 7]], next: &[ResetSpec]) -> Result<()> {
+        let slots = self.group_slots(g)?;
+        ensure!(self.pending[g].is_none(), "group {g} (envs {slots:?}) already has a step in flight");
+        for (what, len) in [("actions", actions.len()), ("next-episode specs", next.len())] {
+            ensure!(len == slots.len(), "{len} {what} for the {} environments of group {g}", slots.len());
+        }
+        let actions = self.checked_actions(slots.start, actions)?;
+        let batch = slots.clone().zip(actions).zip(next).map(|((s, a), n)| (s, a, n.clone())).collect();
+        let sent = self.send(g, &Request::Step { actions: batch });
+        let deadline = Instant::now() + self.config.step_timeout;
+        self.pending[g] = Some(PendingStep { next: next.to_vec(), deadline, sent });
+        Ok(())
+    }
+
+    /// Waits for group `g`'s step sent by [`VecEnv::send_step`]: one [`EnvStep`] per env of the
+    /// group, in order. A worker that died, hung or broke the protocol is restarted and its
+    /// episodes end as truncated faults.
+    pub fn recv_step(&mut self, g: usize) -> Result<Vec<EnvStep>> {
+        let slots = self.group_slots(g)?;
+        let pending = self.pending[g].take().with_context(|| format!("group {g}: no step in flight"))?;
+        let mut out = vec![EnvStep::default(); slots.len()];
+        let reply = pending.sent.and_then(|()| self.receive(g, pending.deadline));
+        match reply {
+            Ok(Response::Step { steps }) => {
+                for s in steps {
+                    ensure!(
+                        slots.contains(&s.slot),
+                        "worker {g} answered for env {} outside {slots:?}",
+                        s.slot
+                    );
+                    if s.reset {
+                        self.tasks[s.slot] = pending.next[s.slot - slots.start].task.clone();
+                    }
+                    if s.error.is_some() {
+                        self.stats.lost_episodes += 1;
+                    }
+                    let k = s.slot - slots.start;
+                    out[k] = from_slot_step(s);
+                }
+            }
+            Ok(other) => self.fault(g, &format!("answered {other:?} to Step"), &pending.next, &mut out)?,
+            Err(reason) => self.fault(g, &reason, &pending.next, &mut out)?,
+        }
+        Ok(out)
+    }
+
+    fn group_slots(&self, g: usize) -> Result<std::ops::Range<usize>> {
+        self.workers
+            .get(g)
+            .map(|w| w.slots.clone())
+            .with_context(|| format!("group {g}: the engine has {} groups (workers)", self.workers.len()))
     }
 
     fn check_len(&self, len: usize, what: &str) -> Result<()> {
@@ -249,9 +319,11 @@ impl VecEnv {
         Ok(())
     }
 
-    fn checked_actions(&self, actions: &[[f32; 7]]) -> Result<Vec<[f32; 7]>> {
+    /// `actions` of envs `first..`, checked (and clipped if so configured).
+    fn checked_actions(&self, first: usize, actions: &[[f32; 7]]) -> Result<Vec<[f32; 7]>> {
         let mut checked = actions.to_vec();
-        for (env, action) in checked.iter_mut().enumerate() {
+        for (k, action) in checked.iter_mut().enumerate() {
+            let env = first + k;
             for (i, a) in action.iter_mut().enumerate() {
                 if !a.is_finite() {
                     bail!("env {env} ({}): action[{i}] is {a}", self.tasks[env]);
@@ -270,11 +342,12 @@ impl VecEnv {
         Ok(checked)
     }
 
-    /// A worker failed mid-step: restart it and end its episodes as truncated faults.
+    /// A worker failed mid-step: restart it and end its episodes as truncated faults. `next` and
+    /// `out` hold the worker's envs only.
     fn fault(&mut self, w: usize, reason: &str, next: &[ResetSpec], out: &mut [EnvStep]) -> Result<()> {
         let slots = self.workers[w].slots.clone();
         self.restart(w, reason)?;
-        let resets: Vec<_> = slots.clone().map(|s| (s, next[s].clone())).collect();
+        let resets: Vec<_> = slots.clone().map(|s| (s, next[s - slots.start].clone())).collect();
         match self.request(w, Request::Reset { resets }, self.config.start_timeout) {
             Ok(Response::Reset { infos }) => {
                 for info in infos {
@@ -286,10 +359,10 @@ impl VecEnv {
         }
         let message = format!("worker {w} {reason}; restarted");
         eprintln!("[rollout] {message} (envs {slots:?}: episodes truncated)");
-        for s in slots {
-            self.tasks[s] = next[s].task.clone();
+        for s in slots.clone() {
+            self.tasks[s] = next[s - slots.start].task.clone();
             self.stats.lost_episodes += 1;
-            out[s] =
+            out[s - slots.start] =
                 EnvStep { truncated: true, reset: true, fault: Some(message.clone()), ..EnvStep::default() };
         }
         Ok(())

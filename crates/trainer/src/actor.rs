@@ -32,12 +32,14 @@ pub trait Actor {
 
     fn device(&self) -> Device;
 
-    /// Samples an action for every env (`temperature` 0: deterministic). `new_episode[i]`:
-    /// env i's image is the first of an episode (HyperVLA generates env i's policy from it).
+    /// Samples an action for each row (`temperature` 0: deterministic). Row b is env
+    /// `envs[b]`; `new_episode[b]`: its image is the first of an episode (HyperVLA generates
+    /// that env's policy from it and keeps it for the episode's later rows).
     fn act(
         &mut self,
         images: &Tensor,
         instructions: &[&str],
+        envs: &[usize],
         new_episode: &[bool],
         temperature: f64,
     ) -> Result<Acted>;

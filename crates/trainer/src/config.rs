@@ -62,6 +62,10 @@ pub struct EnvConfig {
     pub image_size: u32,
     /// Seconds a worker may take for one step before it is declared hung and restarted.
     pub step_timeout_s: f64,
+    /// RL rollouts: each worker's block of envs steps while the policy infers the next block's
+    /// actions, so env stepping hides behind inference (needs workers ≥ 2; the same data per
+    /// env, sampled in one batch per block). false: all envs act, then all step.
+    pub overlap: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

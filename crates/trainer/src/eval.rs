@@ -72,6 +72,7 @@ pub fn evaluate(
     let mut recording = true;
     let mut done = 0;
     let mut new_episode = vec![true; n];
+    let all_envs: Vec<usize> = (0..n).collect();
     while done < total {
         let mut images = vec![0u8; n * image_len];
         env.copy_images(&mut images);
@@ -84,7 +85,7 @@ pub fn evaluate(
             (0..n).filter(|&i| current[i].is_some()).for_each(|i| r.observe(env, i));
         }
         let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
-        let acted = policy.act(&batch, &instr, &new_episode, temperature)?;
+        let acted = policy.act(&batch, &instr, &all_envs, &new_episode, temperature)?;
         let actions = policy.decode_actions(&acted.action)?;
         let next: Vec<ResetSpec> =
             (0..n).map(|i| upcoming[i].clone().unwrap_or_else(|| filler(env, i))).collect();

@@ -27,9 +27,11 @@ pub struct HyperPolicy {
     vision_trains: bool,
 }
 
+/// Row e: env e's episode policy and first-image token (`filled[e]`: generated at least once).
 struct EpisodeCache {
     weights: Vec<Tensor>,
     image_tokens: Tensor,
+    filled: Vec<bool>,
 }
 
 impl HyperPolicy {
@@ -112,31 +114,70 @@ impl HyperPolicy {
         self.checkpoint.model.device()
     }
 
-    /// Regenerates the cached policies of the envs that start an episode (all of them when the
-    /// batch changes size), from their instruction and this first frame.
-    fn refresh(&mut self, instructions: &[&str], new_episode: &[bool], class: &Tensor) -> Result<()> {
-        let n = instructions.len() as i64;
-        let stale = self.cache.as_ref().is_none_or(|c| c.image_tokens.size()[0] != n);
-        let envs: Vec<i64> = (0..n).filter(|&i| stale || new_episode[i as usize]).collect();
-        if envs.is_empty() {
-            return Ok(());
+    /// Regenerates the cached policies of the rows' envs that start an episode (or have no
+    /// policy yet), from their instruction and this first frame; returns the rows' cache
+    /// indices.
+    fn refresh(
+        &mut self,
+        instructions: &[&str],
+        envs: &[usize],
+        new_episode: &[bool],
+        class: &Tensor,
+    ) -> Result<Tensor> {
+        ensure!(
+            envs.len() == instructions.len(),
+            "{} env ids for {} instructions",
+            envs.len(),
+            instructions.len()
+        );
+        let need = envs.iter().max().map_or(0, |&m| m + 1);
+        let filled = self.cache.as_ref().map_or(0, |c| c.filled.len());
+        let stale: Vec<i64> = (0..envs.len() as i64)
+            .filter(|&b| {
+                let e = envs[b as usize];
+                new_episode[b as usize] || e >= filled || !self.cache.as_ref().is_some_and(|c| c.filled[e])
+            })
+            .collect();
+        let ids =
+            Tensor::from_slice(&envs.iter().map(|&e| e as i64).collect::<Vec<_>>()).to_device(self.device());
+        if stale.is_empty() {
+            return Ok(ids);
         }
-        let rows = Tensor::from_slice(&envs).to_device(self.device());
+        let rows = Tensor::from_slice(&stale).to_device(self.device());
         let tokens = class.index_select(0, &rows);
-        let instr: Vec<&str> = envs.iter().map(|&i| instructions[i as usize]).collect();
+        let instr: Vec<&str> = stale.iter().map(|&b| instructions[b as usize]).collect();
         let fresh = tch::no_grad(|| self.generate(&instr, &tokens))?;
-        if stale {
-            self.cache = Some(EpisodeCache { weights: fresh, image_tokens: tokens });
-        } else {
-            let cache = self.cache.as_mut().expect("not stale");
-            tch::no_grad(|| {
-                for (w, f) in cache.weights.iter_mut().zip(&fresh) {
-                    let _ = w.index_copy_(0, &rows, f);
+        if need > filled {
+            // Room for envs not seen yet: grown with zero rows, marked unfilled.
+            let grow = |t: &Tensor, old: Option<&Tensor>| {
+                let mut shape = t.size();
+                shape[0] = need as i64;
+                let out = t.new_zeros(shape.as_slice(), (t.kind(), t.device()));
+                if let Some(o) = old {
+                    out.narrow(0, 0, o.size()[0]).copy_(o);
                 }
-                let _ = cache.image_tokens.index_copy_(0, &rows, &tokens);
-            });
+                out
+            };
+            let old = self.cache.take();
+            let weights =
+                fresh.iter().enumerate().map(|(k, f)| grow(f, old.as_ref().map(|c| &c.weights[k]))).collect();
+            let image_tokens = grow(&tokens, old.as_ref().map(|c| &c.image_tokens));
+            let mut marks = old.map_or_else(Vec::new, |c| c.filled);
+            marks.resize(need, false);
+            self.cache = Some(EpisodeCache { weights, image_tokens, filled: marks });
         }
-        Ok(())
+        let cache = self.cache.as_mut().expect("allocated");
+        let at = ids.index_select(0, &rows);
+        tch::no_grad(|| {
+            for (w, f) in cache.weights.iter_mut().zip(&fresh) {
+                let _ = w.index_copy_(0, &at, f);
+            }
+            let _ = cache.image_tokens.index_copy_(0, &at, &tokens);
+        });
+        for &b in &stale {
+            cache.filled[envs[b as usize]] = true;
+        }
+        Ok(ids)
     }
 }
 
@@ -153,19 +194,22 @@ impl Actor for HyperPolicy {
         &mut self,
         images: &Tensor,
         instructions: &[&str],
+        envs: &[usize],
         new_episode: &[bool],
         temperature: f64,
     ) -> Result<actor::Acted> {
-        ensure!(new_episode.len() == instructions.len(), "one new_episode flag per env");
+        ensure!(new_episode.len() == instructions.len(), "one new_episode flag per row");
         tch::no_grad(|| {
             let (class, patches) = self.frames(images)?;
-            self.refresh(instructions, new_episode, &class)?;
+            let ids = self.refresh(instructions, envs, new_episode, &class)?;
             let cache = self.cache.as_ref().expect("refreshed");
-            let out = self.model().step(&cache.weights, &patches);
+            let weights: Vec<Tensor> = cache.weights.iter().map(|w| w.index_select(0, &ids)).collect();
+            let out = self.model().step(&weights, &patches);
             let dist = ActionDistribution::new(&out.head, &self.model().log_std, temperature);
             let action = dist.sample();
-            // A copy: the cache is updated in place when episodes start, the buffer must not be.
-            let tokens = cache.image_tokens.copy();
+            // A copy (index_select): the cache is updated in place when episodes start, the
+            // buffer must not be.
+            let tokens = cache.image_tokens.index_select(0, &ids);
             let observation = if self.vision_frozen() {
                 vec![patches, tokens]
             } else {
@@ -312,9 +356,9 @@ mod tests {
         policy.prepare_for_rl(&ppo, 0).unwrap();
         assert!(policy.vision_frozen());
         let instr = ["pick up the blue can", "open the top drawer", "pick up the blue can"];
-        let first = policy.act(&images(3, 2), &instr, &[true; 3], 1.0).unwrap();
+        let first = policy.act(&images(3, 2), &instr, &[0, 1, 2], &[true; 3], 1.0).unwrap();
         // Step 2: env 1 starts a new episode; envs 0 and 2 keep their first-frame context.
-        let second = policy.act(&images(3, 3), &instr, &[false, true, false], 1.0).unwrap();
+        let second = policy.act(&images(3, 3), &instr, &[0, 1, 2], &[false, true, false], 1.0).unwrap();
         assert!(second.observation[1].get(0).equal(&first.observation[1].get(0)));
         assert!(!second.observation[1].get(1).equal(&first.observation[1].get(1)));
         let scored = policy.score(&second.observation, &instr, &second.action, 1.0).unwrap();

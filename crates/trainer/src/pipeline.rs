@@ -138,6 +138,7 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
         candidates,
         config.seed,
     )?;
+    trainer.overlap = config.env.overlap;
     if let Some(dir) = rprm_dir {
         let rprm = reward_model::Rprm::load(&dir, device)?;
         trainer.shaper = Some(crate::rl::RewardShaper::new(config.reward.clone(), rprm, &*policy)?);

@@ -314,6 +314,7 @@ impl crate::actor::Actor for Policy {
         &mut self,
         images: &Tensor,
         instructions: &[&str],
+        _envs: &[usize],
         _new_episode: &[bool],
         temperature: f64,
     ) -> Result<actor::Acted> {

@@ -53,6 +53,41 @@ struct Buffer {
     ends: Vec<StepEnd>,
 }
 
+/// A rollout's running state between blocks and steps.
+struct RolloutState {
+    buffer: Buffer,
+    episodes: Vec<(String, bool, f32, u32)>,
+    faults: u64,
+    /// λ at this iteration and the γ of the shaping.
+    coef: f64,
+    gamma: f64,
+    /// Per env: φ of its current observation, and the buffer row whose shaping waits for φ of
+    /// the next one.
+    phi: Vec<f32>,
+    pending: Vec<Option<usize>>,
+    rprm_secs: f64,
+    /// Per env: its current frame is an episode's first.
+    new_episode: Vec<bool>,
+    side: i64,
+}
+
+/// A block's env step in flight: the rollout step, its envs and their instructions when acted.
+struct Sent {
+    t: usize,
+    envs: std::ops::Range<usize>,
+    instructions: Vec<String>,
+}
+
+/// The current frames [B, H, W, 3] and instructions of envs `envs`.
+fn observe(env: &VecEnv, envs: std::ops::Range<usize>) -> Result<(Tensor, Vec<String>)> {
+    let len = env.layout().image_len();
+    let side = env.layout().image_size as i64;
+    let mut images = vec![0u8; envs.len() * len];
+    env.copy_images_of(envs.clone(), &mut images);
+    let batch = Tensor::from_slice(&images).view([envs.len() as i64, side, side, 3]);
+    Ok((batch, envs.map(|i| env.instruction(i).to_string()).collect()))
+}
+
 /// The dense reward's parts: the RPRM and how its progress enters the reward.
 pub struct RewardShaper {
     pub config: RewardConfig,
@@ -121,6 +156,8 @@ pub struct PpoTrainer {
     seed: u64,
     pub iteration: usize,
     pub env_steps: u64,
+    /// `env.overlap`: step each worker's envs while the next block's actions are inferred.
+    pub overlap: bool,
 }
 
 pub struct IterationSummary {
@@ -158,6 +195,7 @@ impl PpoTrainer {
             shaper: None,
             iteration: 0,
             env_steps: 0,
+            overlap: false,
         })
     }
 
@@ -328,6 +366,12 @@ impl PpoTrainer {
 
     /// Returns the buffer, finished episodes (task, success, return, length), V(s_T) and the
     /// seconds spent in the reward model.
+    ///
+    /// The envs act and step in blocks (`blocks`): one block of all envs, or with `env.overlap`
+    /// one per worker. Each step, block by block: collect the block's previous env step and
+    /// record it, act on its new frames, send its next env step, and go on to the next block
+    /// while the worker steps. Everything per env (rewards, episode ends, curriculum draws)
+    /// happens in env order either way; only the sampler's batches differ.
     #[allow(clippy::type_complexity)]
     fn rollout(
         &mut self,
@@ -337,136 +381,79 @@ impl PpoTrainer {
     ) -> Result<(Buffer, Vec<(String, bool, f32, u32)>, Vec<f32>, f64)> {
         let n = env.num_envs();
         let t_len = self.config.rollout_steps;
-        let image_len = env.layout().image_len();
-        let side = env.layout().image_size as i64;
-        let mut images = vec![0u8; n * image_len];
-        let mut buffer = Buffer {
-            observations: Vec::with_capacity(t_len),
-            instructions: Vec::with_capacity(t_len * n),
-            actions: Vec::with_capacity(t_len),
-            logp: Vec::with_capacity(t_len * n),
-            values: Vec::with_capacity(t_len * n),
-            rewards: Vec::with_capacity(t_len * n),
-            shaping: Vec::with_capacity(t_len * n),
-            ends: Vec::with_capacity(t_len * n),
+        let groups = env.groups();
+        // Each block: the engine's groups (workers) it is made of.
+        let blocks: Vec<Vec<usize>> = if self.overlap {
+            (0..groups.len()).map(|g| vec![g]).collect()
+        } else {
+            vec![(0..groups.len()).collect()]
         };
-        let mut episodes = Vec::new();
-        let mut faults = 0u64;
-        // Dense reward: step t's shaping needs φ(s_{t+1}), known when the next observation is
-        // scored (next step), or at once from the final observation when the episode ends.
-        let coef = match &self.shaper {
-            Some(s) => s.config.coef_at(self.iteration, self.config.iterations)?,
-            None => 0.0,
+        let block_envs = |b: &[usize]| groups[b[0]].start..groups[*b.last().unwrap()].end;
+        let mut r = RolloutState {
+            buffer: Buffer {
+                observations: Vec::with_capacity(t_len),
+                instructions: Vec::with_capacity(t_len * n),
+                actions: Vec::with_capacity(t_len),
+                logp: Vec::with_capacity(t_len * n),
+                values: Vec::with_capacity(t_len * n),
+                rewards: Vec::with_capacity(t_len * n),
+                shaping: Vec::with_capacity(t_len * n),
+                ends: Vec::with_capacity(t_len * n),
+            },
+            episodes: Vec::new(),
+            faults: 0,
+            // Dense reward: step t's shaping needs φ(s_{t+1}), known when the next observation is
+            // scored (next step), or at once from the final observation when the episode ends.
+            coef: match &self.shaper {
+                Some(s) => s.config.coef_at(self.iteration, self.config.iterations)?,
+                None => 0.0,
+            },
+            // Group advantages compare undiscounted episode returns: with γ = 1 potential shaping
+            // sums to φ(s_T) − φ(s_0) over an episode (φ(s_0) is the group's common start), i.e.
+            // partial credit for how far a failed episode got; γ < 1 would also tax time spent in
+            // high-progress states.
+            gamma: if self.config.advantage == "group" { 1.0 } else { self.config.gamma },
+            phi: vec![0.0f32; n],
+            pending: vec![None; n],
+            rprm_secs: 0.0,
+            // Every env starts an episode at t = 0 (`start`); later, those that reset last step.
+            new_episode: vec![true; n],
+            side: env.layout().image_size as i64,
         };
-        // Group advantages compare undiscounted episode returns: with γ = 1 potential shaping
-        // sums to φ(s_T) − φ(s_0) over an episode (φ(s_0) is the group's common start), i.e.
-        // partial credit for how far a failed episode got; γ < 1 would also tax time spent in
-        // high-progress states.
-        let gamma = if self.config.advantage == "group" { 1.0 } else { self.config.gamma };
-        let mut phi = vec![0.0f32; n];
-        let mut pending: Vec<Option<usize>> = vec![None; n];
-        let mut rprm_secs = 0.0;
-        // Every env starts an episode at t = 0 (`start`); later, those that reset last step.
-        let mut new_episode = vec![true; n];
+        let mut in_flight: Vec<Option<Sent>> = blocks.iter().map(|_| None).collect();
         for t in 0..t_len {
-            env.copy_images(&mut images);
-            let batch = Tensor::from_slice(&images).view([n as i64, side, side, 3]);
-            let instructions: Vec<String> = (0..n).map(|i| env.instruction(i).to_string()).collect();
-            let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
-            let acted = policy.act(&batch, &instr, &new_episode, self.config.temperature)?;
-            if let Some(shaper) = self.shaper.as_mut() {
-                let timer = Instant::now();
-                let now = shaper.progress(&batch, acted.observation.first(), &instr)?;
-                for i in 0..n {
-                    if let Some(j) = pending[i].take() {
-                        let r = shaping(shaper.kind, coef, gamma, phi[i], Next::State(now[i]));
-                        buffer.rewards[j] += r;
-                        buffer.shaping[j] += r;
-                        self.episode_return[i] += r;
-                    }
+            let mut acted_blocks = Vec::with_capacity(blocks.len());
+            for (k, block) in blocks.iter().enumerate() {
+                if let Some(sent) = in_flight[k].take() {
+                    self.collect(policy, env, block, sent, &mut r)?;
                 }
-                phi = now;
-                rprm_secs += timer.elapsed().as_secs_f64();
+                let envs = block_envs(block);
+                let (acted, sent) = self.act_and_send(policy, env, block, envs, t, &mut r)?;
+                acted_blocks.push(acted);
+                in_flight[k] = Some(sent);
             }
-            let actions = policy.decode_actions(&acted.action)?;
-            let next: Vec<ResetSpec> = self.upcoming.iter().map(|p| self.spec(p)).collect();
-            let steps = env.step(&actions, &next)?;
-            self.env_steps += n as u64;
-            new_episode = steps.iter().map(|s| s.reset).collect();
-            buffer.logp.extend(Vec::<f32>::try_from(&acted.logp)?);
-            buffer.values.extend(Vec::<f32>::try_from(&acted.values)?);
-            // Bootstrap values of truncated episodes from their final observations, batched.
-            let truncated: Vec<usize> =
-                (0..n).filter(|&i| steps[i].truncated && steps[i].fault.is_none()).collect();
-            let mut bootstrap = BTreeMap::new();
-            if !truncated.is_empty() {
-                let finals: Vec<u8> =
-                    truncated.iter().flat_map(|&i| env.final_obs(i).image.to_vec()).collect();
-                let finals = Tensor::from_slice(&finals).view([truncated.len() as i64, side, side, 3]);
-                let instr: Vec<&str> = truncated.iter().map(|&i| instructions[i].as_str()).collect();
-                let v = Vec::<f32>::try_from(policy.values(&finals, &instr, &truncated)?)?;
-                bootstrap.extend(truncated.iter().copied().zip(v));
-            }
-            // Shaping of the steps that ended an episode, from φ of its final observation.
-            let mut final_shaping = vec![0.0f32; n];
-            if let Some(shaper) = self.shaper.as_mut() {
-                let timer = Instant::now();
-                let ended: Vec<usize> =
-                    (0..n).filter(|&i| steps[i].reset && steps[i].fault.is_none()).collect();
-                if !ended.is_empty() {
-                    let finals: Vec<u8> =
-                        ended.iter().flat_map(|&i| env.final_obs(i).image.to_vec()).collect();
-                    let finals = Tensor::from_slice(&finals).view([ended.len() as i64, side, side, 3]);
-                    let instr: Vec<&str> = ended.iter().map(|&i| instructions[i].as_str()).collect();
-                    let p = shaper.progress(&finals, None, &instr)?;
-                    for (k, &i) in ended.iter().enumerate() {
-                        let next = if steps[i].terminated { Next::Terminal(p[k]) } else { Next::State(p[k]) };
-                        final_shaping[i] = shaping(shaper.kind, coef, gamma, phi[i], next);
-                    }
-                }
-                for (i, s) in steps.iter().enumerate() {
-                    if !s.reset {
-                        pending[i] = Some(t * n + i);
-                    }
-                }
-                rprm_secs += timer.elapsed().as_secs_f64();
-            }
-            for (i, s) in steps.iter().enumerate() {
-                buffer.rewards.push(s.reward + final_shaping[i]);
-                buffer.shaping.push(final_shaping[i]);
-                self.episode_return[i] += s.reward + final_shaping[i];
-                buffer.ends.push(if s.terminated {
-                    StepEnd::Terminated
-                } else if s.truncated {
-                    // A fault leaves no valid final observation: bootstrap from V(s_t).
-                    let v = bootstrap.get(&i).copied().unwrap_or(buffer.values[t * n + i]);
-                    StepEnd::Truncated { bootstrap_value: v }
-                } else {
-                    StepEnd::Continue
-                });
-                if s.reset {
-                    let (task, init_state) = self.current[i].clone();
-                    if s.fault.is_some() {
-                        faults += 1;
-                    } else {
-                        self.curriculum.record(&task, init_state, s.success);
-                        episodes.push((task, s.success, self.episode_return[i], s.episode_step));
-                    }
-                    self.episode_return[i] = 0.0;
-                    let drawn = self.draw();
-                    self.current[i] = std::mem::replace(&mut self.upcoming[i], drawn);
-                }
-            }
-            buffer.observations.push(acted.observation);
-            buffer.actions.push(acted.action);
-            buffer.instructions.extend(instructions);
+            // The step's rows of all blocks, in env order.
+            let parts = acted_blocks[0].observation.len();
+            r.buffer.observations.push(
+                (0..parts)
+                    .map(|p| {
+                        Tensor::cat(&acted_blocks.iter().map(|a| &a.observation[p]).collect::<Vec<_>>(), 0)
+                    })
+                    .collect(),
+            );
+            r.buffer
+                .actions
+                .push(Tensor::cat(&acted_blocks.iter().map(|a| &a.action).collect::<Vec<_>>(), 0));
         }
-        if faults > 0 {
-            log.add_scalar("rollout/lost_episodes", faults as f32, self.env_steps as i64)?;
+        for (k, block) in blocks.iter().enumerate() {
+            if let Some(sent) = in_flight[k].take() {
+                self.collect(policy, env, block, sent, &mut r)?;
+            }
         }
-        env.copy_images(&mut images);
-        let batch = Tensor::from_slice(&images).view([n as i64, side, side, 3]);
-        let instructions: Vec<String> = (0..n).map(|i| env.instruction(i).to_string()).collect();
+        if r.faults > 0 {
+            log.add_scalar("rollout/lost_episodes", r.faults as f32, self.env_steps as i64)?;
+        }
+        let (batch, instructions) = observe(env, 0..n)?;
         let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
         // Envs whose episode ended at the last step now show a new episode's first frame; their
         // value is never used (the ended episode bootstrapped from its final observation).
@@ -475,16 +462,149 @@ impl PpoTrainer {
         if let Some(shaper) = self.shaper.as_mut() {
             let timer = Instant::now();
             let last = shaper.progress(&batch, None, &instr)?;
-            for i in 0..n {
-                if let Some(j) = pending[i].take() {
-                    let r = shaping(shaper.kind, coef, gamma, phi[i], Next::State(last[i]));
-                    buffer.rewards[j] += r;
-                    buffer.shaping[j] += r;
+            for (i, &phi_last) in last.iter().enumerate() {
+                if let Some(j) = r.pending[i].take() {
+                    let reward = shaping(shaper.kind, r.coef, r.gamma, r.phi[i], Next::State(phi_last));
+                    r.buffer.rewards[j] += reward;
+                    r.buffer.shaping[j] += reward;
                 }
             }
-            rprm_secs += timer.elapsed().as_secs_f64();
+            r.rprm_secs += timer.elapsed().as_secs_f64();
         }
-        Ok((buffer, episodes, last_values, rprm_secs))
+        Ok((r.buffer, r.episodes, last_values, r.rprm_secs))
+    }
+
+    /// Step `t` of the envs `envs` (a block): act on their frames, score them with the RPRM
+    /// (completing the previous step's shaping), store what the update needs and send the
+    /// actions to the block's workers.
+    fn act_and_send(
+        &mut self,
+        policy: &mut dyn Actor,
+        env: &mut VecEnv,
+        block: &[usize],
+        envs: std::ops::Range<usize>,
+        t: usize,
+        r: &mut RolloutState,
+    ) -> Result<(crate::actor::Acted, Sent)> {
+        let (batch, instructions) = observe(env, envs.clone())?;
+        let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
+        let ids: Vec<usize> = envs.clone().collect();
+        let acted =
+            policy.act(&batch, &instr, &ids, &r.new_episode[envs.clone()], self.config.temperature)?;
+        if let Some(shaper) = self.shaper.as_mut() {
+            let timer = Instant::now();
+            let now = shaper.progress(&batch, acted.observation.first(), &instr)?;
+            for (k, i) in envs.clone().enumerate() {
+                if let Some(j) = r.pending[i].take() {
+                    let reward = shaping(shaper.kind, r.coef, r.gamma, r.phi[i], Next::State(now[k]));
+                    r.buffer.rewards[j] += reward;
+                    r.buffer.shaping[j] += reward;
+                    self.episode_return[i] += reward;
+                }
+                r.phi[i] = now[k];
+            }
+            r.rprm_secs += timer.elapsed().as_secs_f64();
+        }
+        let actions = policy.decode_actions(&acted.action)?;
+        r.buffer.logp.extend(Vec::<f32>::try_from(&acted.logp)?);
+        r.buffer.values.extend(Vec::<f32>::try_from(&acted.values)?);
+        for &g in block {
+            let slots = env.groups()[g].clone();
+            let next: Vec<ResetSpec> = slots.clone().map(|i| self.spec(&self.upcoming[i])).collect();
+            let local = (slots.start - envs.start)..(slots.end - envs.start);
+            env.send_step(g, &actions[local], &next)?;
+        }
+        Ok((acted, Sent { t, envs, instructions }))
+    }
+
+    /// Collects the block's env step sent by `act_and_send` and records it: rewards (and the
+    /// shaping of ended episodes), episode ends with their bootstrap values, finished episodes
+    /// and the curriculum's statistics and next draws.
+    fn collect(
+        &mut self,
+        policy: &mut dyn Actor,
+        env: &mut VecEnv,
+        block: &[usize],
+        sent: Sent,
+        r: &mut RolloutState,
+    ) -> Result<()> {
+        let Sent { t, envs, instructions } = sent;
+        let n = env.num_envs();
+        let side = r.side;
+        let mut steps = Vec::with_capacity(envs.len());
+        for &g in block {
+            steps.extend(env.recv_step(g)?);
+        }
+        self.env_steps += envs.len() as u64;
+        for (k, s) in steps.iter().enumerate() {
+            r.new_episode[envs.start + k] = s.reset;
+        }
+        // Bootstrap values of truncated episodes from their final observations, batched.
+        let truncated: Vec<usize> =
+            (0..steps.len()).filter(|&k| steps[k].truncated && steps[k].fault.is_none()).collect();
+        let mut bootstrap = BTreeMap::new();
+        if !truncated.is_empty() {
+            let finals: Vec<u8> =
+                truncated.iter().flat_map(|&k| env.final_obs(envs.start + k).image.to_vec()).collect();
+            let finals = Tensor::from_slice(&finals).view([truncated.len() as i64, side, side, 3]);
+            let instr: Vec<&str> = truncated.iter().map(|&k| instructions[k].as_str()).collect();
+            let ids: Vec<usize> = truncated.iter().map(|&k| envs.start + k).collect();
+            let v = Vec::<f32>::try_from(policy.values(&finals, &instr, &ids)?)?;
+            bootstrap.extend(truncated.iter().copied().zip(v));
+        }
+        // Shaping of the steps that ended an episode, from φ of its final observation.
+        let mut final_shaping = vec![0.0f32; steps.len()];
+        if let Some(shaper) = self.shaper.as_mut() {
+            let timer = Instant::now();
+            let ended: Vec<usize> =
+                (0..steps.len()).filter(|&k| steps[k].reset && steps[k].fault.is_none()).collect();
+            if !ended.is_empty() {
+                let finals: Vec<u8> =
+                    ended.iter().flat_map(|&k| env.final_obs(envs.start + k).image.to_vec()).collect();
+                let finals = Tensor::from_slice(&finals).view([ended.len() as i64, side, side, 3]);
+                let instr: Vec<&str> = ended.iter().map(|&k| instructions[k].as_str()).collect();
+                let p = shaper.progress(&finals, None, &instr)?;
+                for (e, &k) in ended.iter().enumerate() {
+                    let next = if steps[k].terminated { Next::Terminal(p[e]) } else { Next::State(p[e]) };
+                    final_shaping[k] = shaping(shaper.kind, r.coef, r.gamma, r.phi[envs.start + k], next);
+                }
+            }
+            for (k, s) in steps.iter().enumerate() {
+                if !s.reset {
+                    r.pending[envs.start + k] = Some(t * n + envs.start + k);
+                }
+            }
+            r.rprm_secs += timer.elapsed().as_secs_f64();
+        }
+        for (k, s) in steps.iter().enumerate() {
+            let i = envs.start + k;
+            r.buffer.rewards.push(s.reward + final_shaping[k]);
+            r.buffer.shaping.push(final_shaping[k]);
+            self.episode_return[i] += s.reward + final_shaping[k];
+            r.buffer.ends.push(if s.terminated {
+                StepEnd::Terminated
+            } else if s.truncated {
+                // A fault leaves no valid final observation: bootstrap from V(s_t).
+                let v = bootstrap.get(&k).copied().unwrap_or(r.buffer.values[t * n + i]);
+                StepEnd::Truncated { bootstrap_value: v }
+            } else {
+                StepEnd::Continue
+            });
+            if s.reset {
+                let (task, init_state) = self.current[i].clone();
+                if s.fault.is_some() {
+                    r.faults += 1;
+                } else {
+                    self.curriculum.record(&task, init_state, s.success);
+                    r.episodes.push((task, s.success, self.episode_return[i], s.episode_step));
+                }
+                self.episode_return[i] = 0.0;
+                let drawn = self.draw();
+                self.current[i] = std::mem::replace(&mut self.upcoming[i], drawn);
+            }
+        }
+        r.buffer.instructions.extend(instructions);
+        Ok(())
     }
 
     fn update(

@@ -108,10 +108,14 @@ pub fn run(args: ActorBenchArgs) -> Result<()> {
             let images = Tensor::randint(256, [b, side, side, 3], (Kind::Uint8, Device::Cpu));
             let instr = vec![INSTRUCTION; b as usize];
             let (fresh, warm) = (vec![true; b as usize], vec![false; b as usize]);
-            let openvla_ms =
-                median_ms(args.reps, || Actor::act(&mut openvla, &images, &instr, &warm, 1.0).map(drop))?;
-            let hypervla_ms = median_ms(args.reps, || hyper.act(&images, &instr, &warm, 1.0).map(drop))?;
-            let with_generation = median_ms(args.reps, || hyper.act(&images, &instr, &fresh, 1.0).map(drop))?;
+            let envs: Vec<usize> = (0..b as usize).collect();
+            let openvla_ms = median_ms(args.reps, || {
+                Actor::act(&mut openvla, &images, &instr, &envs, &warm, 1.0).map(drop)
+            })?;
+            let hypervla_ms =
+                median_ms(args.reps, || hyper.act(&images, &instr, &envs, &warm, 1.0).map(drop))?;
+            let with_generation =
+                median_ms(args.reps, || hyper.act(&images, &instr, &envs, &fresh, 1.0).map(drop))?;
             rows.push(Row {
                 pair: pair.clone(),
                 batch: b,

@@ -8,7 +8,6 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
-use std::thread::JoinHandle;
 use std::time::Instant;
 
 use anyhow::{anyhow, bail, ensure, Context, Result};
@@ -158,7 +157,9 @@ struct Buffer {
 }
 
 /// `step` of one group in flight on its own thread: the engine, the outcome and its seconds.
-type InFlight = JoinHandle<(VecEnv, Result<Vec<EnvStep>>, f64)>;
+/// A group's step in flight (`VecEnv::send_step`, as the trainer's overlapped rollout): when it
+/// was sent.
+type InFlight = Instant;
 
 /// A block of environments with its own engine (and workers).
 struct Group {
@@ -321,19 +322,15 @@ fn run_rust(policy: &mut Policy, args: &RolloutBenchArgs, names: &[String], over
                 let env = g.env()?;
                 (0..env.num_envs()).map(|i| specs.next(env.task(i))).collect()
             };
-            let mut env = g.env.take().ok_or_else(|| anyhow!("the group's engine is missing"))?;
+            let env = g.env.as_mut().ok_or_else(|| anyhow!("the group's engine is missing"))?;
             if overlapped {
-                g.pending = Some(std::thread::spawn(move || {
-                    let timer = Instant::now();
-                    let steps = env.step(&actions, &next);
-                    let secs = timer.elapsed().as_secs_f64();
-                    (env, steps, secs)
-                }));
+                // The trainer's overlapped rollout: send, infer the other group, collect.
+                env.send_step(0, &actions, &next)?;
+                g.pending = Some(Instant::now());
             } else {
                 let timer = Instant::now();
                 let steps = env.step(&actions, &next);
                 stages.env_step += timer.elapsed().as_secs_f64();
-                g.env = Some(env);
                 episodes += finish_step(g, &steps?, policy, &mut stages)?;
             }
         }
@@ -372,12 +369,13 @@ fn run_rust(policy: &mut Policy, args: &RolloutBenchArgs, names: &[String], over
 }
 
 /// Waits for a group's step in flight and takes its engine back.
-fn join_step(g: &mut Group, h: InFlight, policy: &mut Policy, stages: &mut Stages) -> Result<usize> {
+fn join_step(g: &mut Group, sent: InFlight, policy: &mut Policy, stages: &mut Stages) -> Result<usize> {
     let timer = Instant::now();
-    let (env, steps, secs) = h.join().map_err(|_| anyhow!("an env stepping thread panicked"))?;
+    let steps = g.env.as_mut().ok_or_else(|| anyhow!("the group's engine is missing"))?.recv_step(0);
     stages.env_step += timer.elapsed().as_secs_f64();
-    stages.env_hidden += secs;
-    g.env = Some(env);
+    // Send to reply: the stepping plus whatever the worker idled before the collect (an upper
+    // bound on the stepping that ran hidden).
+    stages.env_hidden += sent.elapsed().as_secs_f64();
     finish_step(g, &steps?, policy, stages)
 }
 
