@@ -48,7 +48,8 @@ fn positive(x: f64, what: &str) {
     assert!(x.is_finite() && x > 0.0, "{what} = {x}");
 }
 
-/// Both Rust loops and the Python baseline on 2 envs for 3 steps: the runner table with rates and
+/// The Rust loops (f32 and the bf16 sampler) and the Python baseline (f32 and bf16) on 2 envs for
+/// 3 steps: the runner table with rates and
 /// ratios, the breakdown with every stage for every runner (all finite, the policy's stages and
 /// the wall time positive), the written file equal to what was printed.
 #[test]
@@ -77,7 +78,13 @@ fn rollout_bench_reports_every_runner_and_stage() {
     let printed = ok(vla_rl(&args), "bench rollout");
     let written = std::fs::read_to_string(&md).expect("bench rollout wrote no --out file");
     assert_eq!(printed, written, "--out differs from what was printed");
-    let runners = ["vla-rl, sequential", "vla-rl, overlapped", "baseline:"];
+    let runners = [
+        "vla-rl, sequential",
+        "vla-rl, overlapped (the trainer's default; 2 env groups of 1, 1 worker(s) each)",
+        "vla-rl, overlapped (the trainer's default; 2 env groups of 1, 1 worker(s) each; bf16 sampler)",
+        "baseline: PyTorch + HF transformers/timm, AsyncVectorEnv (2 processes) ",
+        "baseline: PyTorch + HF transformers/timm, AsyncVectorEnv (2 processes), model in bf16",
+    ];
     for r in runners {
         let cells = row(&printed, r);
         positive(number(cells[1]), &format!("{r} env-steps/s"));
@@ -87,7 +94,9 @@ fn rollout_bench_reports_every_runner_and_stage() {
     }
     assert!(printed.contains("Per env step, µs"), "{printed}");
     let header = row(&printed, "stage");
-    assert_eq!(&header[1..], ["vla-rl sequential", "vla-rl overlapped", "baseline"], "{header:?}");
+    let columns =
+        ["vla-rl sequential", "vla-rl overlapped", "vla-rl overlapped bf16", "baseline", "baseline bf16"];
+    assert_eq!(&header[1..], columns, "{header:?}");
     let stages = [
         "env step",
         "gather images",
@@ -106,7 +115,7 @@ fn rollout_bench_reports_every_runner_and_stage() {
     ];
     for stage in stages {
         let cells = row(&printed, stage);
-        assert_eq!(cells.len(), 4, "{stage}: {cells:?}");
+        assert_eq!(cells.len(), 1 + columns.len(), "{stage}: {cells:?}");
         for c in &cells[1..] {
             let us = number(c);
             assert!(us.is_finite() && us >= 0.0, "{stage}: {c}");
@@ -120,12 +129,15 @@ fn rollout_bench_reports_every_runner_and_stage() {
     }
     let env = row(&printed, "env step");
     positive(number(env[1]), "sequential env step");
-    positive(number(env[3]), "baseline env step");
+    positive(number(env[4]), "baseline env step");
+    positive(number(env[5]), "bf16 baseline env step");
     assert!(printed.contains("ran while the main process computed (hidden)"), "{printed}");
     for c in &row(&printed, "**wall**")[1..] {
         positive(number(c), "wall per env step");
     }
     assert!(printed.contains("Overlapping env stepping with inference"), "{printed}");
+    assert!(printed.contains("The bf16 sampler, overlapped"), "{printed}");
+    assert!(printed.contains("bf16 on both sides"), "{printed}");
     assert!(printed.contains("Baseline: torch "), "versions of the baseline's stack missing:\n{printed}");
 }
 

@@ -77,8 +77,11 @@ class Timer:
 
 
 class Actor:
-    def __init__(self, ckpt, value_mlp_dim, temperature):
+    def __init__(self, ckpt, value_mlp_dim, temperature, dtype=torch.float32):
         self.model, cfg = decode_hf.load(ckpt)
+        # bf16: the whole model (weights and activations) in bf16, logits and sampling in f32.
+        self.dtype = dtype
+        self.model.to(dtype)
         self.lm = self.model.language_model
         self.size = cfg["image_sizes"][0]
         self.fused = cfg.get("use_fused_vision_backbone", True)
@@ -86,7 +89,7 @@ class Actor:
         # The critic the trainer puts on the hidden state: fc1 -> GELU -> fc2 (its weights do not
         # matter for speed).
         self.value_head = (nn.Sequential(nn.Linear(hidden, value_mlp_dim), nn.GELU(), nn.Linear(value_mlp_dim, 1))
-                           if value_mlp_dim > 0 else nn.Linear(hidden, 1)).eval()
+                           if value_mlp_dim > 0 else nn.Linear(hidden, 1)).eval().to(dtype)
         self.tok = PreTrainedTokenizerFast(tokenizer_file=os.path.join(ckpt, "tokenizer.json"))
         self.pad_id = cfg.get("pad_token_id", 32000)
         bins = cfg.get("n_action_bins", 256)
@@ -115,7 +118,7 @@ class Actor:
         if x.shape[-1] != self.size:
             x = F.interpolate(x.float(), size=(self.size, self.size), mode="bicubic", antialias=True).round().clamp(0, 255)
         x = x.float() / 255.0
-        return torch.cat([(x - m) / s for m, s in self.norms], 1)
+        return torch.cat([(x - m) / s for m, s in self.norms], 1).to(self.dtype)
 
     def prompts(self, instructions):
         text = [f"In: What action should the robot take to {i.lower()}?\nOut:" for i in instructions]
@@ -180,7 +183,7 @@ class Actor:
                                     use_cache=True)
                 h = out.last_hidden_state[:, -1]
         with timer("value"):
-            values = self.value_head(first_hidden).squeeze(-1)
+            values = self.value_head(first_hidden).squeeze(-1).float()
         tokens = torch.stack(toks, 1)
         return tokens, torch.stack(lps, 1).sum(1), values, patches
 
@@ -193,7 +196,7 @@ class Actor:
         patches = decode_hf.patch_embeddings(self.model, self.pixel_values(images))
         ids, mask = self.prompts(instructions)
         h, _, _, _ = self.prefill(*decode_hf.multimodal_inputs(self.model, patches, ids, mask))
-        return self.value_head(h).squeeze(-1)
+        return self.value_head(h).squeeze(-1).float()
 
     def env_actions(self, tokens):
         """Action tokens [B, 7] -> env actions in [-1, 1] (bin centres, un-normalised)."""
@@ -215,6 +218,8 @@ def main():
     p.add_argument("--value-mlp-dim", type=int, default=128)
     p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0 = torch default)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--dtype", choices=["f32", "bf16"], default="f32",
+                   help="bf16: the model's weights and activations in bf16 (logits and sampling f32)")
     p.add_argument("--greedy-tokens", nargs=2, metavar=("IMAGE", "INSTRUCTION"),
                    help="print the actor's 7 greedy tokens for one RGB image file as JSON and exit (a parity "
                         "check with `vla-rl predict --actions-only`)")
@@ -231,7 +236,8 @@ def main():
         print(json.dumps({"tokens": tokens[0].tolist()}))
         return
     t0 = time.perf_counter()
-    actor = Actor(a.checkpoint, a.value_mlp_dim, a.temperature)
+    actor = Actor(a.checkpoint, a.value_mlp_dim, a.temperature,
+                  {"f32": torch.float32, "bf16": torch.bfloat16}[a.dtype])
     suites = vla_rl_envs.suites()
     names = suites[a.tasks] if a.tasks in suites else a.tasks.split(",")
     tasks = [names[i % len(names)] for i in range(a.envs)]
@@ -280,7 +286,7 @@ def main():
         "env_steps": a.envs * a.steps, "wall_s": wall, "setup_s": setup, "episodes": episodes,
         "env_steps_per_s": a.envs * a.steps / wall, "stages": timer.seconds,
         "torch": torch.__version__, "transformers": transformers.__version__, "timm": timm.__version__,
-        "gymnasium": gym.__version__, "threads": torch.get_num_threads(),
+        "gymnasium": gym.__version__, "threads": torch.get_num_threads(), "dtype": a.dtype,
     }))
 
 

@@ -83,6 +83,10 @@ pub trait Actor {
         log: &mut crate::tensorboard::EventWriter,
     ) -> Result<f64>;
 
+    /// An RL rollout starts (`true`) or ends: an actor may act with a rollout-only sampler
+    /// (`ppo.rollout_dtype`); evaluation acts outside rollouts.
+    fn set_in_rollout(&mut self, _on: bool) {}
+
     /// The OpenVLA policy, for what only it has (the RPRM shares its patch embeddings).
     fn openvla(&self) -> Option<&crate::policy::Policy> {
         None

@@ -139,6 +139,10 @@ pub struct PpoSection {
     pub advantage: String,
     /// Envs per layout with `advantage = "group"` (must divide `env.num_envs`).
     pub group_size: usize,
+    /// `group`: leave out of the update the episodes whose advantage is 0 (their group all
+    /// succeeded or all failed), as DAPO's dynamic sampling: they carry no policy gradient, yet
+    /// they dilute each minibatch's mean and cost scoring time.
+    pub skip_zero_advantage: bool,
     /// 0: RL episodes start from the fixed init states 0..demos.train_init_states. N > 0: from
     /// N random layouts instead, those of seeds `seed * 1e6 + k` (k < N), the same seeds the
     /// random-layout demos use, so RL sees the demos' layouts and more, never the evaluation's.
@@ -147,6 +151,11 @@ pub struct PpoSection {
     /// only): they stay as SFT left them, and the update starts from the patch embeddings the
     /// rollout computed, with no vision forward or backward.
     pub train_vision: bool,
+    /// Arithmetic of the OpenVLA actor's rollout sampler: `f32`, or `bf16` (a bf16 copy of the
+    /// merged weights, synced once per iteration; on CPUs with AMX ~2x faster inference). The
+    /// stored log-probs are the bf16 sampler's, the behaviour policy's; the update and the
+    /// evaluation stay f32.
+    pub rollout_dtype: String,
     /// LoRA rank of the actor in RL (0: the LLM's weights themselves are trained). With LoRA,
     /// adapters on every LLM linear and the LM head train, the base stays as SFT left it, and
     /// rollouts sample on the LoRA-merged weights.
@@ -208,6 +217,14 @@ impl TrainConfig {
         let checks = [
             (self.env.num_envs == 0, "env.num_envs must be ≥ 1"),
             (self.env.workers == 0, "env.workers must be ≥ 1"),
+            (
+                !matches!(p.rollout_dtype.as_str(), "f32" | "bf16"),
+                "ppo.rollout_dtype must be \"f32\" or \"bf16\"",
+            ),
+            (
+                p.rollout_dtype == "bf16" && self.model.actor != "openvla",
+                "ppo.rollout_dtype = \"bf16\" is for the OpenVLA actor (model.actor = \"openvla\")",
+            ),
             (
                 !["fixed", "random"].contains(&self.demos.init_states.as_str()),
                 "demos.init_states must be \"fixed\" or \"random\"",

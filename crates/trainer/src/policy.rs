@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use openvla::config::ActionStats;
 use openvla::{
     time_stage, ActionOutput, ActionTokenizer, Checkpoint, LoadOptions, OpenVla, OpenVlaConfig, PromptBatch,
@@ -23,6 +23,18 @@ pub struct Policy {
     prompt_cache: openvla::preprocess::PromptCache,
     /// RL's LoRA adapters (their own VarStore: the actor's trained variables), if any.
     lora: Option<(nn::VarStore, openvla::Lora)>,
+    /// `ppo.rollout_dtype = "bf16"`: the RL rollout samples with a bf16 copy of the (merged)
+    /// weights, synced from the f32 ones at the first act after they changed.
+    sampler: Option<Sampler>,
+    /// `act` and `values` use the sampler (RL rollouts only: evaluation stays f32).
+    in_rollout: bool,
+}
+
+/// A reduced-precision copy of the model for sampling.
+struct Sampler {
+    vs: nn::VarStore,
+    model: OpenVla,
+    synced: bool,
 }
 
 /// Wall seconds of each stage of `Policy::act_timed`, added up over calls.
@@ -97,6 +109,8 @@ impl Policy {
             action_tokenizer: ActionTokenizer::openvla(),
             prompt_cache: Default::default(),
             lora: None,
+            sampler: None,
+            in_rollout: false,
         })
     }
 
@@ -125,7 +139,53 @@ impl Policy {
             let lora = self.checkpoint.model.add_lora(&vs, &config)?;
             self.lora = Some((vs, lora));
         }
+        match ppo.rollout_dtype.as_str() {
+            "f32" => self.sampler = None,
+            "bf16" if self.sampler.is_none() => {
+                let mut vs = nn::VarStore::new(self.device());
+                let model = OpenVla::new(
+                    &vs.root(),
+                    &self.checkpoint.model.config,
+                    openvla::layers::WeightInit::Zeros,
+                )?;
+                vs.bfloat16();
+                let ours = self.checkpoint.vs.variables();
+                for name in vs.variables().keys() {
+                    ensure!(ours.contains_key(name), "the bf16 sampler has {name}, which the policy lacks");
+                }
+                self.sampler = Some(Sampler { vs, model, synced: false });
+            }
+            "bf16" => {}
+            other => bail!("ppo.rollout_dtype = {other:?}: expected f32 or bf16"),
+        }
         Ok(())
+    }
+
+    /// Rollouts on (`true`) or off: with `ppo.rollout_dtype = "bf16"`, `act` and `values` then
+    /// run the bf16 sampler.
+    pub fn set_in_rollout(&mut self, on: bool) {
+        self.in_rollout = on;
+    }
+
+    /// The model `act` and `values` run: the f32 policy (merged), or in a rollout the bf16
+    /// sampler, first synced from the merged f32 weights if they changed since.
+    fn acting_model(&mut self) -> &OpenVla {
+        self.set_merged(true);
+        match self.sampler.as_mut() {
+            Some(sampler) if self.in_rollout => {
+                if !sampler.synced {
+                    let ours = self.checkpoint.vs.variables();
+                    tch::no_grad(|| {
+                        for (name, mut t) in sampler.vs.variables() {
+                            t.copy_(&ours[&name]);
+                        }
+                    });
+                    sampler.synced = true;
+                }
+                &sampler.model
+            }
+            _ => &self.checkpoint.model,
+        }
     }
 
     /// The actor's trained variables: the LoRA adapters, or the model's own.
@@ -149,6 +209,12 @@ impl Policy {
     fn set_merged(&mut self, merged: bool) {
         if self.lora.is_some() {
             self.checkpoint.model.set_lora_merged(merged);
+        }
+        if !merged {
+            // The weights may change from here on (an update): the sampler re-syncs.
+            if let Some(sampler) = self.sampler.as_mut() {
+                sampler.synced = false;
+            }
         }
     }
 
@@ -222,16 +288,16 @@ impl Policy {
         temperature: f64,
         mut timings: Option<&mut ActTimings>,
     ) -> Result<Acted> {
-        self.set_merged(true);
         let dev = self.device();
         let pixels =
             time_stage(timings.as_deref_mut().map(|t| &mut t.preprocess), dev, || self.pixel_values(images))?;
-        let patches = time_stage(timings.as_deref_mut().map(|t| &mut t.vision), dev, || {
-            tch::no_grad(|| self.checkpoint.model.patch_embeddings(&pixels))
-        })?;
         let prompts =
             time_stage(timings.as_deref_mut().map(|t| &mut t.prompts), dev, || self.prompts(instructions))?;
-        let out = self.checkpoint.model.sample_from_patches_timed(
+        let model = self.acting_model();
+        let patches = time_stage(timings.as_deref_mut().map(|t| &mut t.vision), dev, || {
+            tch::no_grad(|| model.patch_embeddings(&pixels))
+        })?;
+        let out = model.sample_from_patches_timed(
             &patches,
             &prompts,
             &Self::options(temperature),
@@ -285,7 +351,7 @@ impl Policy {
         let pixels = self.pixel_values(images)?;
         let prompts = self.prompts(instructions)?;
         let opts = SampleOptions { temperature: 0.0, action_dim: 1, ..SampleOptions::default() };
-        let out = self.checkpoint.model.sample(&pixels, &prompts, &opts)?;
+        let out = self.acting_model().sample(&pixels, &prompts, &opts)?;
         Ok(tch::no_grad(|| self.value_head.forward(&out.hidden)))
     }
 
@@ -374,6 +440,10 @@ impl crate::actor::Actor for Policy {
 
     fn load_rl_checkpoint(&mut self, dir: &Path) -> Result<crate::checkpoint::Loaded> {
         Policy::load_rl_checkpoint(self, dir)
+    }
+
+    fn set_in_rollout(&mut self, on: bool) {
+        Policy::set_in_rollout(self, on)
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
@@ -482,6 +552,44 @@ mod tests {
         assert!(policy.checkpoint.vs.variables()[q].equal(&base), "unmerge restores the base exactly");
         let diff = (&acted.logp - &scored.logp).abs().max().double_value(&[]);
         assert!(diff < 1e-4, "merged sampler and adapter scorer differ by {diff}");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    /// `ppo.rollout_dtype = "bf16"`: inside rollouts the policy acts through a bf16 copy of the
+    /// merged weights (its patch embeddings are bf16), close to the f32 scorer; outside them it
+    /// acts in f32 as before; after the weights change, the copy follows them.
+    #[test]
+    fn the_bf16_sampler_acts_in_rollouts_only_and_follows_the_weights() {
+        let (mut policy, dir) = tiny_policy("bf16");
+        let mut ppo = crate::config::TrainConfig::load(None, &[]).unwrap().ppo;
+        ppo.lora_rank = 4;
+        ppo.rollout_dtype = "bf16".into();
+        policy.prepare_for_rl(&ppo, 0).unwrap();
+        let (obs, instr) = (images(4), ["pick up the blue can and lift it"; 4]);
+        let f32_act = policy.act(&obs, &instr, 0.0).unwrap();
+        assert_eq!(f32_act.patches.kind(), Kind::Float, "outside rollouts the f32 policy acts");
+        policy.set_in_rollout(true);
+        let bf16_act = policy.act(&obs, &instr, 1.0).unwrap();
+        assert_eq!(bf16_act.patches.kind(), Kind::BFloat16, "inside rollouts the bf16 sampler acts");
+        let scored = policy.score_patches(&bf16_act.patches, &instr, &bf16_act.out.tokens, 1.0).unwrap();
+        let gap = (&bf16_act.logp - &scored.logp).abs().max().double_value(&[]);
+        assert!(gap > 0.0 && gap < 0.5, "bf16 sampler vs f32 scorer: |Δ log π| = {gap}");
+        // Move the adapters: the next rollout action must come from the new weights.
+        tch::no_grad(|| {
+            for (_, mut v) in policy.actor_vs().variables() {
+                let _ = v.g_add_(&(v.randn_like() * 0.05));
+            }
+        });
+        let moved = policy.act(&obs, &instr, 1.0).unwrap();
+        let rescored = policy.score_patches(&moved.patches, &instr, &moved.out.tokens, 1.0).unwrap();
+        let gap = (&moved.logp - &rescored.logp).abs().max().double_value(&[]);
+        assert!(gap < 0.5, "after the change, bf16 sampler vs f32 scorer: |Δ log π| = {gap}");
+        // The change matters: a sampler left on the old weights would be far off.
+        let old = policy.score_patches(&bf16_act.patches, &instr, &bf16_act.out.tokens, 1.0).unwrap();
+        let moved_by = (&bf16_act.logp - &old.logp).abs().max().double_value(&[]);
+        assert!(moved_by > 0.5, "the adapters' change moved log π by only {moved_by}");
+        policy.set_in_rollout(false);
+        assert_eq!(policy.act(&obs, &instr, 0.0).unwrap().patches.kind(), Kind::Float);
         std::fs::remove_dir_all(dir).unwrap();
     }
 }

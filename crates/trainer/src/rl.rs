@@ -273,7 +273,10 @@ impl PpoTrainer {
         self.rng = ChaCha8Rng::seed_from_u64(iteration_seed);
         tch::manual_seed(iteration_seed as i64);
         self.start(env)?;
-        let (buffer, episodes, last_values, rprm_secs) = self.rollout(policy, env, log)?;
+        policy.set_in_rollout(true);
+        let rolled = self.rollout(policy, env, log);
+        policy.set_in_rollout(false);
+        let (buffer, episodes, last_values, rprm_secs) = rolled?;
         let rollout_secs = started.elapsed().as_secs_f64();
         let cfg = self.config.clone();
         let mut adv = gae(
@@ -290,7 +293,8 @@ impl PpoTrainer {
         let sample_ids: Vec<usize> = if cfg.advantage == "group" {
             let (a, valid) = group_advantages(&buffer.rewards, &buffer.ends, env.num_envs(), cfg.group_size);
             adv.advantages = a;
-            (0..valid.len()).filter(|&i| valid[i]).collect()
+            let informative = |i: usize| !cfg.skip_zero_advantage || adv.advantages[i] != 0.0;
+            (0..valid.len()).filter(|&i| valid[i] && informative(i)).collect()
         } else {
             if cfg.normalize_advantages {
                 normalize(&mut adv.advantages);

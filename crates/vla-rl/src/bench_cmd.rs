@@ -53,13 +53,19 @@ pub struct RolloutBenchArgs {
     pub threads: Option<i32>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Rust loops to run: `sequential` (the trainer's: infer all N, then step all N) and/or
-    /// `overlapped` (two env groups: one steps while the other's actions are inferred).
-    #[arg(long, value_delimiter = ',', default_value = "sequential,overlapped")]
+    /// Rust loops to run: `sequential` (`env.overlap = false`: infer all N, then step all N),
+    /// `overlapped` (the trainer's default, `env.overlap = true`: two env groups, one steps
+    /// while the other's actions are inferred), and either with `-bf16` (`ppo.rollout_dtype =
+    /// "bf16"`: the sampler runs a bf16 copy of the weights).
+    #[arg(long, value_delimiter = ',', default_value = "sequential,overlapped,overlapped-bf16")]
     pub modes: Vec<String>,
     /// Also run the Python baseline (benches/baseline/rollout_torch.py) and report the ratio.
     #[arg(long)]
     pub baseline: bool,
+    /// The baseline's arithmetic, one run each (`f32`: what the ratios compare with; `bf16`: the
+    /// model cast to bf16).
+    #[arg(long, value_delimiter = ',', default_value = "f32,bf16")]
+    pub baseline_dtypes: Vec<String>,
     /// Python with torch/transformers/timm/gymnasium (default: $VLA_RL_VENV/bin/python, else the
     /// workspace .venv).
     #[arg(long)]
@@ -190,9 +196,13 @@ pub fn rollout(args: RolloutBenchArgs) -> Result<()> {
     ensure!(args.envs >= 1 && args.steps >= 1, "--envs and --steps must be >= 1");
     for m in &args.modes {
         ensure!(
-            m == "sequential" || m == "overlapped",
-            "--modes {m:?}: expected sequential and/or overlapped"
+            MODES.iter().any(|(name, ..)| name == m),
+            "--modes {m:?}: expected some of {}",
+            MODES.iter().map(|(name, ..)| *name).collect::<Vec<_>>().join(", ")
         );
+    }
+    for d in &args.baseline_dtypes {
+        ensure!(d == "f32" || d == "bf16", "--baseline-dtypes {d:?}: expected f32 and/or bf16");
     }
     if let Some(n) = args.threads {
         tch::set_num_threads(n);
@@ -208,7 +218,10 @@ pub fn rollout(args: RolloutBenchArgs) -> Result<()> {
     let mut policy = Policy::create(&init, scratch.path(), args.value_mlp_dim, Device::Cpu, args.seed)?;
     // As the trainer's RL stage at its defaults: vision frozen (patch embeddings stored), LoRA
     // adapters on the LLM, merged for sampling (the same matmuls as the base weights).
-    let ppo = trainer::config::TrainConfig::load(None, &[])?.ppo;
+    let mut ppo = trainer::config::TrainConfig::load(None, &[])?.ppo;
+    if args.modes.iter().any(|m| m.ends_with("-bf16")) {
+        ppo.rollout_dtype = "bf16".into();
+    }
     policy.prepare_for_rl(&ppo, args.seed)?;
     let checkpoint_dir = match &args.checkpoint {
         Some(dir) => dir.clone(),
@@ -218,13 +231,20 @@ pub fn rollout(args: RolloutBenchArgs) -> Result<()> {
     let mut runs = Vec::new();
     for mode in &args.modes {
         eprintln!("bench rollout: vla-rl, {mode}");
-        runs.push(run_rust(&mut policy, &args, &names, mode == "overlapped")?);
+        let &(_, column, overlapped, bf16) = MODES.iter().find(|(name, ..)| name == mode).expect("checked");
+        // The sampler (bf16 or not) is what rollouts use; outside them the f32 policy acts.
+        policy.set_in_rollout(bf16);
+        let run = run_rust(&mut policy, &args, &names, overlapped, column);
+        policy.set_in_rollout(false);
+        runs.push(run?);
     }
     let mut versions = None;
     if args.baseline {
-        let (run, v) = run_baseline(&args, &checkpoint_dir, threads)?;
-        runs.push(run);
-        versions = Some(v);
+        for dtype in &args.baseline_dtypes {
+            let (run, v) = run_baseline(&args, &checkpoint_dir, threads, dtype)?;
+            runs.push(run);
+            versions = Some(v);
+        }
     }
     let load_after = load_average();
     let report =
@@ -260,7 +280,21 @@ impl Specs {
     }
 }
 
-fn run_rust(policy: &mut Policy, args: &RolloutBenchArgs, names: &[String], overlapped: bool) -> Result<Run> {
+/// The Rust loops: (mode name, breakdown column, overlapped, bf16 sampler).
+const MODES: [(&str, &str, bool, bool); 4] = [
+    ("sequential", "vla-rl sequential", false, false),
+    ("overlapped", "vla-rl overlapped", true, false),
+    ("sequential-bf16", "vla-rl sequential bf16", false, true),
+    ("overlapped-bf16", "vla-rl overlapped bf16", true, true),
+];
+
+fn run_rust(
+    policy: &mut Policy,
+    args: &RolloutBenchArgs,
+    names: &[String],
+    overlapped: bool,
+    column: &'static str,
+) -> Result<Run> {
     let n = args.envs;
     let count = if overlapped { 2 } else { 1 };
     ensure!(n >= count, "the overlapped loop needs at least 2 environments");
@@ -350,14 +384,18 @@ fn run_rust(policy: &mut Policy, args: &RolloutBenchArgs, names: &[String], over
     let stored: usize = groups.iter().map(|g| g.buffer.logp.len()).sum();
     ensure!(stored == n * args.steps, "the buffer holds {stored} steps, expected {}", n * args.steps);
     Ok(Run {
-        column: if overlapped { "vla-rl overlapped" } else { "vla-rl sequential" },
-        label: if overlapped {
-            format!(
-                "vla-rl, overlapped (2 env groups of {per}, {} worker(s) each)",
-                (args.workers / 2).max(1)
-            )
-        } else {
-            format!("vla-rl, sequential (the trainer's loop; {} workers)", args.workers.min(n))
+        column,
+        label: {
+            let schedule = if overlapped {
+                format!(
+                    "vla-rl, overlapped (the trainer's default; 2 env groups of {per}, {} worker(s) each",
+                    (args.workers / 2).max(1)
+                )
+            } else {
+                format!("vla-rl, sequential (env.overlap = false; {} workers", args.workers.min(n))
+            };
+            let sampler = if column.ends_with("bf16") { "; bf16 sampler" } else { "" };
+            format!("{schedule}{sampler})")
         },
         env_steps: n * args.steps,
         wall,
@@ -405,6 +443,7 @@ fn run_baseline(
     args: &RolloutBenchArgs,
     checkpoint: &std::path::Path,
     threads: i32,
+    dtype: &str,
 ) -> Result<(Run, String)> {
     let python = args.python.clone().unwrap_or_else(default_python);
     let script = workspace_path("benches/baseline/rollout_torch.py");
@@ -421,6 +460,7 @@ fn run_baseline(
         .args(["--value-mlp-dim", &args.value_mlp_dim.to_string()])
         .args(["--threads", &threads.to_string()])
         .args(["--seed", &args.seed.to_string()])
+        .args(["--dtype", dtype])
         .stderr(Stdio::inherit())
         .output()
         .with_context(|| format!("running {} {}", python.display(), script.display()))?;
@@ -445,8 +485,12 @@ fn run_baseline(
         v["threads"]
     );
     let run = Run {
-        column: "baseline",
-        label: format!("baseline: PyTorch + HF transformers/timm, AsyncVectorEnv ({} processes)", args.envs),
+        column: if dtype == "bf16" { "baseline bf16" } else { "baseline" },
+        label: format!(
+            "baseline: PyTorch + HF transformers/timm, AsyncVectorEnv ({} processes){}",
+            args.envs,
+            if dtype == "bf16" { ", model in bf16" } else { "" }
+        ),
         env_steps: num("env_steps")? as usize,
         wall: num("wall_s")?,
         setup: num("setup_s")?,
@@ -571,6 +615,20 @@ fn where_the_time_goes(runs: &[Run]) -> String {
             s,
             "- Overlapping env stepping with inference: {seq:.1} -> {ovl:.1} env-steps/s ({:.2}x).",
             ovl / seq
+        );
+    }
+    if let (Some(f32_), Some(bf16)) = (rate("vla-rl overlapped"), rate("vla-rl overlapped bf16")) {
+        let _ = writeln!(
+            s,
+            "- The bf16 sampler, overlapped: {f32_:.1} -> {bf16:.1} env-steps/s ({:.2}x).",
+            bf16 / f32_
+        );
+    }
+    if let (Some(ours), Some(theirs)) = (rate("vla-rl overlapped bf16"), rate("baseline bf16")) {
+        let _ = writeln!(
+            s,
+            "- bf16 on both sides: vla-rl overlapped {ours:.1} vs baseline {theirs:.1} env-steps/s ({:.2}x).",
+            ours / theirs
         );
     }
     s
