@@ -75,8 +75,9 @@ fn stepping_the_groups_one_at_a_time_matches_a_whole_step() {
     whole.reset(&first).unwrap();
     split.reset(&first).unwrap();
     let next = [spec(LIFT, 5), spec(PLACE, 6), spec(LIFT, 7), spec(PLACE, 8)];
-    let act =
-        |k: usize| [0.3f32 * (k as f32 - 1.5), 0.2, -0.5, 0.0, 0.0, 0.1, if k % 2 == 0 { 1.0 } else { -1.0 }];
+    let act = |k: usize| {
+        [0.3f32 * (k as f32 - 1.5), 0.2, -0.5, 0.0, 0.0, 0.1, if k.is_multiple_of(2) { 1.0 } else { -1.0 }]
+    };
     let actions: Vec<[f32; 7]> = (0..4).map(act).collect();
     for step in 0..3 {
         let want = whole.step(&actions, &next).unwrap();
