@@ -143,6 +143,10 @@ pub struct PpoSection {
     /// succeeded or all failed), as DAPO's dynamic sampling: they carry no policy gradient, yet
     /// they dilute each minibatch's mean and cost scoring time.
     pub skip_zero_advantage: bool,
+    /// `group`: how the policy loss weighs samples. `step`: every step the same (a failed
+    /// episode that runs to the time limit outweighs a short success). `episode`: every episode
+    /// the same (each step's advantage x mean length / its episode's length; GRPO's 1/|o|).
+    pub episode_weighting: String,
     /// 0: RL episodes start from the fixed init states 0..demos.train_init_states. N > 0: from
     /// N random layouts instead, those of seeds `seed * 1e6 + k` (k < N), the same seeds the
     /// random-layout demos use, so RL sees the demos' layouts and more, never the evaluation's.
@@ -217,6 +221,10 @@ impl TrainConfig {
         let checks = [
             (self.env.num_envs == 0, "env.num_envs must be ≥ 1"),
             (self.env.workers == 0, "env.workers must be ≥ 1"),
+            (
+                !matches!(p.episode_weighting.as_str(), "step" | "episode"),
+                "ppo.episode_weighting must be \"step\" or \"episode\"",
+            ),
             (
                 !matches!(p.rollout_dtype.as_str(), "f32" | "bf16"),
                 "ppo.rollout_dtype must be \"f32\" or \"bf16\"",

@@ -110,6 +110,33 @@ pub fn group_advantages(
     (advantages, valid)
 }
 
+/// The samples a group-advantage update uses: the steps of first episodes (`valid`), without
+/// those whose advantage is 0 when `skip_zero` (their group agreed: no policy gradient).
+pub fn update_samples(valid: &[bool], advantages: &[f32], skip_zero: bool) -> Vec<usize> {
+    (0..valid.len()).filter(|&i| valid[i] && !(skip_zero && advantages[i] == 0.0)).collect()
+}
+
+/// Scales each first episode's advantages by L̄ / L (L its length in steps, L̄ the mean length
+/// of the rollout's first episodes; `valid` [T][n] marks their steps), so that every episode
+/// weighs the same in the policy loss's per-step mean (GRPO's 1/|o| per sequence). Per step,
+/// a failed episode that runs to the time limit would otherwise outweigh a success that ended
+/// early, and the update would mostly push probability off failed actions.
+pub fn weight_by_episode(advantages: &mut [f32], valid: &[bool], n: usize) {
+    assert!(n > 0 && valid.len() == advantages.len() && valid.len().is_multiple_of(n), "not [T][{n}]");
+    let lengths: Vec<usize> =
+        (0..n).map(|e| valid.iter().skip(e).step_by(n).filter(|&&v| v).count()).collect();
+    let episodes = lengths.iter().filter(|&&l| l > 0).count();
+    if episodes == 0 {
+        return;
+    }
+    let mean = lengths.iter().sum::<usize>() as f32 / episodes as f32;
+    for (i, a) in advantages.iter_mut().enumerate() {
+        if valid[i] {
+            *a *= mean / lengths[i % n] as f32;
+        }
+    }
+}
+
 /// Normalises advantages to zero mean and unit std (an option of the PPO update).
 pub fn normalize(advantages: &mut [f32]) {
     let n = advantages.len() as f64;
@@ -126,6 +153,41 @@ pub fn normalize(advantages: &mut [f32]) {
 
 #[cfg(test)]
 mod tests {
+    /// Two groups of 2 envs over 2 steps: one group split (A = ±1), one that agreed (A = 0).
+    #[test]
+    fn skipping_zero_advantages_keeps_only_groups_that_disagreed() {
+        use super::*;
+        let (n, group) = (4, 2);
+        // Step 0: env 0 succeeds, env 1 fails (group 0 split); envs 2, 3 both fail (group 1 agreed).
+        let rewards = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        let t = StepEnd::Terminated;
+        let c = StepEnd::Truncated { bootstrap_value: 0.0 };
+        let ends = [t, c, c, c, StepEnd::Continue, StepEnd::Continue, StepEnd::Continue, StepEnd::Continue];
+        let (adv, valid) = group_advantages(&rewards, &ends, n, group);
+        assert_eq!(update_samples(&valid, &adv, false), [0, 1, 2, 3]);
+        assert_eq!(update_samples(&valid, &adv, true), [0, 1]);
+        assert!(adv[0] > 0.0 && adv[1] < 0.0 && adv[2] == 0.0 && adv[3] == 0.0, "{adv:?}");
+    }
+
+    /// A 1-step success and a 3-step failure in one group: per step the failure had 3x the
+    /// weight; scaled by L̄ / L both episodes sum to the same magnitude.
+    #[test]
+    fn weighting_by_episode_gives_every_episode_the_same_total_weight() {
+        use super::*;
+        let n = 2;
+        let c = StepEnd::Continue;
+        let rewards = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        let ends = [StepEnd::Terminated, c, c, c, c, StepEnd::Truncated { bootstrap_value: 0.0 }];
+        let (mut adv, valid) = group_advantages(&rewards, &ends, n, 2);
+        let total = |adv: &[f32], e: usize| (0..3).map(|t| adv[t * n + e]).sum::<f32>();
+        assert!((total(&adv, 0) - 1.0).abs() < 1e-6 && (total(&adv, 1) + 3.0).abs() < 1e-6, "{adv:?}");
+        weight_by_episode(&mut adv, &valid, n);
+        // L̄ = 2: the success's step x2, the failure's steps x2/3.
+        assert!((total(&adv, 0) - 2.0).abs() < 1e-5, "{adv:?}");
+        assert!((total(&adv, 1) + 2.0).abs() < 1e-5, "{adv:?}");
+        assert!(valid.iter().zip(&adv).all(|(v, a)| *v || *a == 0.0));
+    }
+
     use super::*;
 
     /// The textbook definition, one environment, written as sums of discounted deltas.

@@ -293,8 +293,10 @@ impl PpoTrainer {
         let sample_ids: Vec<usize> = if cfg.advantage == "group" {
             let (a, valid) = group_advantages(&buffer.rewards, &buffer.ends, env.num_envs(), cfg.group_size);
             adv.advantages = a;
-            let informative = |i: usize| !cfg.skip_zero_advantage || adv.advantages[i] != 0.0;
-            (0..valid.len()).filter(|&i| valid[i] && informative(i)).collect()
+            if cfg.episode_weighting == "episode" {
+                crate::gae::weight_by_episode(&mut adv.advantages, &valid, env.num_envs());
+            }
+            crate::gae::update_samples(&valid, &adv.advantages, cfg.skip_zero_advantage)
         } else {
             if cfg.normalize_advantages {
                 normalize(&mut adv.advantages);
