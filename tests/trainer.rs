@@ -202,12 +202,14 @@ fn the_dense_reward_trains_an_rprm_and_shapes_the_rewards() {
 
 /// `--actor hypervla`: the same main job (SFT, evaluation, PPO with checkpoints) with the
 /// HyperVLA actor; a run stopped after 2 iterations and resumed to 3 repeats the 3-iteration
-/// run exactly (the per-episode policy cache holds nothing a checkpoint would miss).
+/// run exactly (the per-episode policy cache holds nothing a checkpoint would miss). With 2
+/// workers, so the overlapped rollout acts on two env blocks, each reading its own envs' cached
+/// policies.
 #[test]
 fn the_hypervla_actor_trains_end_to_end_and_resumes_exactly() {
     let runs = tempfile::tempdir().unwrap();
     let hyper = |name: &str, extra: &[&str]| {
-        let mut args = tiny_args(runs.path(), name);
+        let mut args = tiny_args_with(runs.path(), name, 4, 2);
         args.extend(["--actor".into(), "hypervla".into()]);
         for set in extra {
             args.extend(["--set".into(), set.to_string()]);

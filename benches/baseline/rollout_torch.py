@@ -77,9 +77,10 @@ class Timer:
 
 
 class Actor:
-    def __init__(self, ckpt, value_mlp_dim, temperature, dtype=torch.float32):
+    def __init__(self, ckpt, value_mlp_dim, temperature, dtype=None):
         self.model, cfg = decode_hf.load(ckpt)
         # bf16: the whole model (weights and activations) in bf16, logits and sampling in f32.
+        dtype = dtype or torch.float32
         self.dtype = dtype
         self.model.to(dtype)
         self.lm = self.model.language_model
