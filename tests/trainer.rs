@@ -107,7 +107,9 @@ fn a_run_killed_mid_rl_resumes_to_the_same_numbers() {
 
 /// The overlapped rollout does the same bookkeeping as the sequential one: greedy actions
 /// (temperature 0, so the two schedules' sampler batches cannot differ by random draws) give the
-/// same episodes, successes and env steps, iteration by iteration.
+/// same episodes, successes and env steps, iteration by iteration, and the same value loss up to
+/// float rounding. (With the tiny run's near-constant critic, the value loss would not notice
+/// values swapped between envs of a block; the episode bookkeeping is what this pins down.)
 #[test]
 fn overlapped_and_sequential_rollouts_record_the_same_episodes() {
     let runs = tempfile::tempdir().unwrap();
@@ -123,18 +125,24 @@ fn overlapped_and_sequential_rollouts_record_the_same_episodes() {
             .lines()
             .map(|l| {
                 let v: serde_json::Value = serde_json::from_str(l).unwrap();
-                (
+                let same = (
                     v["iteration"].clone(),
                     v["env_steps"].clone(),
                     v["episodes"].clone(),
                     v["success_rate"].clone(),
-                )
+                );
+                (same, v["value_loss"].as_f64().unwrap())
             })
             .collect::<Vec<_>>()
     };
     let overlapped = fields("overlapped", true);
+    let sequential = fields("sequential", false);
     assert_eq!(overlapped.len(), 2);
-    assert_eq!(overlapped, fields("sequential", false));
+    for ((o, o_value), (s, s_value)) in overlapped.iter().zip(&sequential) {
+        assert_eq!(o, s);
+        let tolerance = 1e-3 * s_value.abs().max(1e-6);
+        assert!((o_value - s_value).abs() <= tolerance, "value loss {o_value} vs {s_value}");
+    }
 }
 
 #[test]

@@ -156,7 +156,8 @@ pub struct PpoSection {
     /// rollout computed, with no vision forward or backward.
     pub train_vision: bool,
     /// Arithmetic of the OpenVLA actor's rollout sampler: `f32`, or `bf16` (a bf16 copy of the
-    /// merged weights, synced once per iteration; on CPUs with AMX ~2x faster inference). The
+    /// merged weights, filled at each rollout's start; on this AMX CPU 1.4-1.8x faster overlapped
+    /// rollouts, docs/BENCHMARKS.md). The
     /// stored log-probs are the bf16 sampler's, the behaviour policy's; the update and the
     /// evaluation stay f32.
     pub rollout_dtype: String,

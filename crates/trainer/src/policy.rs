@@ -24,17 +24,10 @@ pub struct Policy {
     /// RL's LoRA adapters (their own VarStore: the actor's trained variables), if any.
     lora: Option<(nn::VarStore, openvla::Lora)>,
     /// `ppo.rollout_dtype = "bf16"`: the RL rollout samples with a bf16 copy of the (merged)
-    /// weights, synced from the f32 ones at the first act after they changed.
-    sampler: Option<Sampler>,
+    /// weights, copied from the f32 ones when each rollout starts.
+    sampler: Option<(nn::VarStore, OpenVla)>,
     /// `act` and `values` use the sampler (RL rollouts only: evaluation stays f32).
     in_rollout: bool,
-}
-
-/// A reduced-precision copy of the model for sampling.
-struct Sampler {
-    vs: nn::VarStore,
-    model: OpenVla,
-    synced: bool,
 }
 
 /// Wall seconds of each stage of `Policy::act_timed`, added up over calls.
@@ -153,7 +146,7 @@ impl Policy {
                 for name in vs.variables().keys() {
                     ensure!(ours.contains_key(name), "the bf16 sampler has {name}, which the policy lacks");
                 }
-                self.sampler = Some(Sampler { vs, model, synced: false });
+                self.sampler = Some((vs, model));
             }
             "bf16" => {}
             other => bail!("ppo.rollout_dtype = {other:?}: expected f32 or bf16"),
@@ -162,28 +155,28 @@ impl Policy {
     }
 
     /// Rollouts on (`true`) or off: with `ppo.rollout_dtype = "bf16"`, `act` and `values` then
-    /// run the bf16 sampler.
+    /// run the bf16 sampler, which a rollout's start fills with the merged f32 weights (they do
+    /// not change within a rollout; the update runs between rollouts).
     pub fn set_in_rollout(&mut self, on: bool) {
         self.in_rollout = on;
+        if on && self.sampler.is_some() {
+            self.set_merged(true);
+            let ours = self.checkpoint.vs.variables();
+            let (vs, _) = self.sampler.as_ref().expect("checked");
+            tch::no_grad(|| {
+                for (name, mut t) in vs.variables() {
+                    t.copy_(&ours[&name]);
+                }
+            });
+        }
     }
 
     /// The model `act` and `values` run: the f32 policy (merged), or in a rollout the bf16
-    /// sampler, first synced from the merged f32 weights if they changed since.
+    /// sampler.
     fn acting_model(&mut self) -> &OpenVla {
         self.set_merged(true);
-        match self.sampler.as_mut() {
-            Some(sampler) if self.in_rollout => {
-                if !sampler.synced {
-                    let ours = self.checkpoint.vs.variables();
-                    tch::no_grad(|| {
-                        for (name, mut t) in sampler.vs.variables() {
-                            t.copy_(&ours[&name]);
-                        }
-                    });
-                    sampler.synced = true;
-                }
-                &sampler.model
-            }
+        match &self.sampler {
+            Some((_, model)) if self.in_rollout => model,
             _ => &self.checkpoint.model,
         }
     }
@@ -209,12 +202,6 @@ impl Policy {
     fn set_merged(&mut self, merged: bool) {
         if self.lora.is_some() {
             self.checkpoint.model.set_lora_merged(merged);
-        }
-        if !merged {
-            // The weights may change from here on (an update): the sampler re-syncs.
-            if let Some(sampler) = self.sampler.as_mut() {
-                sampler.synced = false;
-            }
         }
     }
 
@@ -557,7 +544,7 @@ mod tests {
 
     /// `ppo.rollout_dtype = "bf16"`: inside rollouts the policy acts through a bf16 copy of the
     /// merged weights (its patch embeddings are bf16), close to the f32 scorer; outside them it
-    /// acts in f32 as before; after the weights change, the copy follows them.
+    /// acts in f32 as before; after the weights change, the next rollout's copy follows them.
     #[test]
     fn the_bf16_sampler_acts_in_rollouts_only_and_follows_the_weights() {
         let (mut policy, dir) = tiny_policy("bf16");
@@ -580,6 +567,8 @@ mod tests {
                 let _ = v.g_add_(&(v.randn_like() * 0.05));
             }
         });
+        // The next rollout starts from the new weights.
+        policy.set_in_rollout(true);
         let moved = policy.act(&obs, &instr, 1.0).unwrap();
         let rescored = policy.score_patches(&moved.patches, &instr, &moved.out.tokens, 1.0).unwrap();
         let gap = (&moved.logp - &rescored.logp).abs().max().double_value(&[]);

@@ -514,8 +514,9 @@ impl PpoTrainer {
         let actions = policy.decode_actions(&acted.action)?;
         r.buffer.logp.extend(Vec::<f32>::try_from(&acted.logp)?);
         r.buffer.values.extend(Vec::<f32>::try_from(&acted.values)?);
+        let groups = env.groups();
         for &g in block {
-            let slots = env.groups()[g].clone();
+            let slots = groups[g].clone();
             let next: Vec<ResetSpec> = slots.clone().map(|i| self.spec(&self.upcoming[i])).collect();
             let local = (slots.start - envs.start)..(slots.end - envs.start);
             env.send_step(g, &actions[local], &next)?;

@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::Instant;
 
-use anyhow::{anyhow, bail, ensure, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use clap::Args;
 use rollout::{tasks, EnvStep, OutOfRange, ResetSpec, VecEnv, VecEnvConfig};
 use tch::{Device, Tensor};
@@ -169,7 +169,7 @@ type InFlight = Instant;
 
 /// A block of environments with its own engine (and workers).
 struct Group {
-    env: Option<VecEnv>,
+    env: VecEnv,
     images: Vec<u8>,
     side: i64,
     pending: Option<InFlight>,
@@ -177,14 +177,10 @@ struct Group {
 }
 
 impl Group {
-    fn env(&self) -> Result<&VecEnv> {
-        self.env.as_ref().ok_or_else(|| anyhow!("the group's engine is still stepping"))
-    }
-
     /// The current images as a uint8 [B, H, W, 3] tensor and the instructions, as the trainer
     /// gathers them.
     fn observe(&mut self) -> Result<(Tensor, Vec<String>)> {
-        let env = self.env.as_ref().ok_or_else(|| anyhow!("the group's engine is still stepping"))?;
+        let env = &self.env;
         let b = env.num_envs();
         env.copy_images(&mut self.images);
         let batch = Tensor::from_slice(&self.images).view([b as i64, self.side, self.side, 3]);
@@ -315,7 +311,7 @@ fn run_rust(
         groups.push(Group {
             images: vec![0u8; env.num_envs() * layout.image_len()],
             side: layout.image_size as i64,
-            env: Some(env),
+            env,
             pending: None,
             buffer: Buffer::default(),
         });
@@ -353,10 +349,10 @@ fn run_rust(
             buf.instructions.extend(instructions);
             stages.store += timer.elapsed().as_secs_f64();
             let next: Vec<ResetSpec> = {
-                let env = g.env()?;
+                let env = &g.env;
                 (0..env.num_envs()).map(|i| specs.next(env.task(i))).collect()
             };
-            let env = g.env.as_mut().ok_or_else(|| anyhow!("the group's engine is missing"))?;
+            let env = &mut g.env;
             if overlapped {
                 // The trainer's overlapped rollout: send, infer the other group, collect.
                 env.send_step(0, &actions, &next)?;
@@ -409,7 +405,7 @@ fn run_rust(
 /// Waits for a group's step in flight and takes its engine back.
 fn join_step(g: &mut Group, sent: InFlight, policy: &mut Policy, stages: &mut Stages) -> Result<usize> {
     let timer = Instant::now();
-    let steps = g.env.as_mut().ok_or_else(|| anyhow!("the group's engine is missing"))?.recv_step(0);
+    let steps = g.env.recv_step(0);
     stages.env_step += timer.elapsed().as_secs_f64();
     // Send to reply: the stepping plus whatever the worker idled before the collect (an upper
     // bound on the stepping that ran hidden).
@@ -421,7 +417,7 @@ fn join_step(g: &mut Group, sent: InFlight, policy: &mut Policy, stages: &mut St
 /// bootstraps them) and the rewards into the buffer; returns the episodes that ended.
 fn finish_step(g: &mut Group, steps: &[EnvStep], policy: &mut Policy, stages: &mut Stages) -> Result<usize> {
     let timer = Instant::now();
-    let env = g.env()?;
+    let env = &g.env;
     let truncated: Vec<usize> =
         (0..steps.len()).filter(|&i| steps[i].truncated && steps[i].fault.is_none()).collect();
     if !truncated.is_empty() {
