@@ -95,7 +95,39 @@ fn stepping_the_groups_one_at_a_time_matches_a_whole_step() {
     assert!(split.recv_step(1).unwrap_err().to_string().contains("no step in flight"));
     assert!(split.send_step(2, &actions[..2], &next[..2]).unwrap_err().to_string().contains("2 groups"));
     let err = split.send_step(0, &actions[..1], &next[..1]).unwrap_err().to_string();
-    assert!(err.contains("1 actions for the 2 environments of group 0"), "{err}");
+    assert!(err.contains("1 actions for the 2 environments stepped in group 0"), "{err}");
+}
+
+/// Stepping some envs of a group (a rollout whose envs idle after their first episode) steps
+/// exactly those, as a whole step would, and leaves the others where they were.
+#[test]
+fn stepping_some_envs_of_a_group_leaves_the_others_alone() {
+    let tasks = [LIFT, PLACE, LIFT, PLACE];
+    let (mut whole, mut some) =
+        (VecEnv::new(config(&tasks, 2)).unwrap(), VecEnv::new(config(&tasks, 2)).unwrap());
+    let first = [spec(LIFT, 1), spec(PLACE, 2), spec(LIFT, 3), spec(PLACE, 4)];
+    whole.reset(&first).unwrap();
+    some.reset(&first).unwrap();
+    let next = [spec(LIFT, 5), spec(PLACE, 6), spec(LIFT, 7), spec(PLACE, 8)];
+    let actions: Vec<[f32; 7]> = (0..4).map(|k| [0.4, -0.2 * k as f32, 0.3, 0.0, 0.0, 0.0, 1.0]).collect();
+    let before: Vec<Vec<u8>> = (0..4).map(|i| some.obs(i).image.to_vec()).collect();
+    for step in 0..3 {
+        let want = whole.step(&actions, &next).unwrap();
+        some.send_step_of(0, &[1], &actions[1..2], &next[1..2]).unwrap();
+        some.send_step_of(1, &[2, 3], &actions[2..], &next[2..]).unwrap();
+        assert_eq!(some.recv_step(0).unwrap(), want[1..2], "step {step}");
+        assert_eq!(some.recv_step(1).unwrap(), want[2..], "step {step}");
+        assert_eq!(some.obs(0).image, &before[0][..], "env 0 was not stepped, yet changed");
+        for i in 1..4 {
+            assert_eq!(some.obs(i).image, whole.obs(i).image, "env {i} after step {step}");
+        }
+    }
+    some.send_step_of(0, &[], &[], &[]).unwrap();
+    assert_eq!(some.recv_step(0).unwrap(), vec![]);
+    for bad in [&[1usize, 0][..], &[2], &[0, 0]] {
+        let err = some.send_step_of(0, bad, &actions[..bad.len()], &next[..bad.len()]).unwrap_err();
+        assert!(err.to_string().contains("not ascending envs of group 0"), "{bad:?}: {err}");
+    }
 }
 
 #[test]

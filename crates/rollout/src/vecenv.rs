@@ -97,9 +97,10 @@ struct WorkerProc {
     failed_restarts: usize,
 }
 
-/// A step sent to a worker and not yet collected: the specs its envs restart with, the
-/// deadline, and whether the request could be written.
+/// A step sent to a worker and not yet collected: the envs stepped and the specs they restart
+/// with, the deadline, and whether the request could be written.
 struct PendingStep {
+    envs: Vec<usize>,
     next: Vec<ResetSpec>,
     deadline: Instant,
     sent: Result<(), String>,
@@ -260,47 +261,71 @@ impl VecEnv {
     /// of the group. Collect the result with [`VecEnv::recv_step`] before the group's next
     /// step, reset or observation.
     pub fn send_step(&mut self, g: usize, actions: &[[f32; 7]], next: &[ResetSpec]) -> Result<()> {
+        let envs: Vec<usize> = self.group_slots(g)?.collect();
+        self.send_step_of(g, &envs, actions, next)
+    }
+
+    /// As [`VecEnv::send_step`], for some envs of group `g` only (`envs`, ascending): the others
+    /// are not stepped and keep their observation. `actions` and `next` have one entry per env
+    /// of `envs`, and so will the result of [`VecEnv::recv_step`]. Should the worker fault, it
+    /// restarts all its envs: the stepped ones as usual, the others on a fresh episode of their
+    /// task (random layout, seed 0).
+    pub fn send_step_of(
+        &mut self,
+        g: usize,
+        envs: &[usize],
+        actions: &[[f32; 7]],
+        next: &[ResetSpec],
+    ) -> Result<()> {
         let slots = self.group_slots(g)?;
         ensure!(self.pending[g].is_none(), "group {g} (envs {slots:?}) already has a step in flight");
+        ensure!(
+            envs.iter().all(|e| slots.contains(e)) && envs.windows(2).all(|w| w[0] < w[1]),
+            "envs {envs:?} are not ascending envs of group {g} ({slots:?})"
+        );
         for (what, len) in [("actions", actions.len()), ("next-episode specs", next.len())] {
-            ensure!(len == slots.len(), "{len} {what} for the {} environments of group {g}", slots.len());
+            ensure!(
+                len == envs.len(),
+                "{len} {what} for the {} environments stepped in group {g}",
+                envs.len()
+            );
         }
-        let actions = self.checked_actions(slots.start, actions)?;
-        let batch = slots.clone().zip(actions).zip(next).map(|((s, a), n)| (s, a, n.clone())).collect();
+        let mut checked = Vec::with_capacity(envs.len());
+        for (&e, a) in envs.iter().zip(actions) {
+            checked.extend(self.checked_actions(e, std::slice::from_ref(a))?);
+        }
+        let batch = envs.iter().zip(checked).zip(next).map(|((&s, a), n)| (s, a, n.clone())).collect();
         let sent = self.send(g, &Request::Step { actions: batch });
         let deadline = Instant::now() + self.config.step_timeout;
-        self.pending[g] = Some(PendingStep { next: next.to_vec(), deadline, sent });
+        self.pending[g] = Some(PendingStep { envs: envs.to_vec(), next: next.to_vec(), deadline, sent });
         Ok(())
     }
 
-    /// Waits for group `g`'s step sent by [`VecEnv::send_step`]: one [`EnvStep`] per env of the
-    /// group, in order. A worker that died, hung or broke the protocol is restarted and its
-    /// episodes end as truncated faults.
+    /// Waits for group `g`'s step sent by [`VecEnv::send_step`] (or `send_step_of`): one
+    /// [`EnvStep`] per env stepped, in order. A worker that died, hung or broke the protocol is
+    /// restarted and its episodes end as truncated faults.
     pub fn recv_step(&mut self, g: usize) -> Result<Vec<EnvStep>> {
         let slots = self.group_slots(g)?;
         let pending = self.pending[g].take().with_context(|| format!("group {g}: no step in flight"))?;
-        let mut out = vec![EnvStep::default(); slots.len()];
-        let reply = pending.sent.and_then(|()| self.receive(g, pending.deadline));
+        let mut out = vec![EnvStep::default(); pending.envs.len()];
+        let reply = pending.sent.clone().and_then(|()| self.receive(g, pending.deadline));
         match reply {
             Ok(Response::Step { steps }) => {
                 for s in steps {
-                    ensure!(
-                        slots.contains(&s.slot),
-                        "worker {g} answered for env {} outside {slots:?}",
-                        s.slot
-                    );
+                    let k = pending.envs.iter().position(|&e| e == s.slot).with_context(|| {
+                        format!("worker {g} answered for env {}, which was not stepped ({slots:?})", s.slot)
+                    })?;
                     if s.reset {
-                        self.tasks[s.slot] = pending.next[s.slot - slots.start].task.clone();
+                        self.tasks[s.slot] = pending.next[k].task.clone();
                     }
                     if s.error.is_some() {
                         self.stats.lost_episodes += 1;
                     }
-                    let k = s.slot - slots.start;
                     out[k] = from_slot_step(s);
                 }
             }
-            Ok(other) => self.fault(g, &format!("answered {other:?} to Step"), &pending.next, &mut out)?,
-            Err(reason) => self.fault(g, &reason, &pending.next, &mut out)?,
+            Ok(other) => self.fault(g, &format!("answered {other:?} to Step"), &pending, &mut out)?,
+            Err(reason) => self.fault(g, &reason, &pending, &mut out)?,
         }
         Ok(out)
     }
@@ -342,12 +367,17 @@ impl VecEnv {
         Ok(checked)
     }
 
-    /// A worker failed mid-step: restart it and end its episodes as truncated faults. `next` and
-    /// `out` hold the worker's envs only.
-    fn fault(&mut self, w: usize, reason: &str, next: &[ResetSpec], out: &mut [EnvStep]) -> Result<()> {
+    /// A worker failed mid-step: restart it and end the stepped episodes as truncated faults
+    /// (`out` holds the stepped envs). Envs of the worker that were not stepped restart on a
+    /// fresh episode of their task.
+    fn fault(&mut self, w: usize, reason: &str, pending: &PendingStep, out: &mut [EnvStep]) -> Result<()> {
         let slots = self.workers[w].slots.clone();
         self.restart(w, reason)?;
-        let resets: Vec<_> = slots.clone().map(|s| (s, next[s - slots.start].clone())).collect();
+        let spec = |s: usize| match pending.envs.iter().position(|&e| e == s) {
+            Some(k) => pending.next[k].clone(),
+            None => ResetSpec { task: self.tasks[s].clone(), init_state: None, seed: 0 },
+        };
+        let resets: Vec<_> = slots.clone().map(|s| (s, spec(s))).collect();
         match self.request(w, Request::Reset { resets }, self.config.start_timeout) {
             Ok(Response::Reset { infos }) => {
                 for info in infos {
@@ -358,11 +388,11 @@ impl VecEnv {
             other => bail!("worker {w} could not reset envs {slots:?} after a restart: {other:?}"),
         }
         let message = format!("worker {w} {reason}; restarted");
-        eprintln!("[rollout] {message} (envs {slots:?}: episodes truncated)");
-        for s in slots.clone() {
-            self.tasks[s] = next[s - slots.start].task.clone();
+        eprintln!("[rollout] {message} (envs {:?}: episodes truncated)", pending.envs);
+        for (k, &s) in pending.envs.iter().enumerate() {
+            self.tasks[s] = pending.next[k].task.clone();
             self.stats.lost_episodes += 1;
-            out[s - slots.start] =
+            out[k] =
                 EnvStep { truncated: true, reset: true, fault: Some(message.clone()), ..EnvStep::default() };
         }
         Ok(())

@@ -101,7 +101,8 @@ pub struct SftConfig {
 pub struct PpoSection {
     /// PPO iterations (0: no RL).
     pub iterations: usize,
-    /// Environment steps per env per iteration (the rollout length T).
+    /// Environment steps per env per iteration (the rollout length T). With group advantages,
+    /// at most: an env idles once its first episode ends.
     pub rollout_steps: usize,
     /// Sampling temperature of the rollout policy (VLA-RL uses 1.5-1.6 on LIBERO).
     pub temperature: f64,

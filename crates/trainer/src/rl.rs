@@ -18,7 +18,7 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -36,14 +36,20 @@ use crate::tensorboard::EventWriter;
 use reward_model::shaping::{shaping, Kind as RewardKind, Next};
 use reward_model::{RewardConfig, Rprm};
 
-/// Everything a rollout stores per (step, env), row-major [T][N].
+/// Everything a rollout stores per (step, env), row-major [T][N]. An env that idles (with
+/// group advantages, once its first episode is over) has placeholder rows: no stored
+/// observation, zero reward and value, `Continue`; no update sample is ever one of them.
 struct Buffer {
-    /// What the update's scoring pass starts from, per step the actor's parts [N, ...]
-    /// (`actor::Acted::observation`: e.g. cached patch embeddings, no vision pass in the update).
+    /// What the update's scoring pass starts from, the actor's parts [B, ...] of each acted
+    /// batch in acting order (`actor::Acted::observation`: e.g. cached patch embeddings, no
+    /// vision pass in the update).
     observations: Vec<Vec<Tensor>>,
-    instructions: Vec<String>,
-    /// The sampled actions in the actor's terms, one [N, ...] tensor per step.
+    /// The sampled actions in the actor's terms, [B, ...] per acted batch.
     actions: Vec<Tensor>,
+    /// Per (step, env): its row in the concatenated `observations` and `actions`, if it acted.
+    stored_row: Vec<Option<usize>>,
+    stored: usize,
+    instructions: Vec<String>,
     logp: Vec<f32>,
     values: Vec<f32>,
     /// Success reward + λ · shaping (what advantages see).
@@ -68,24 +74,32 @@ struct RolloutState {
     rprm_secs: f64,
     /// Per env: its current frame is an episode's first.
     new_episode: Vec<bool>,
+    /// Per env: it still acts and steps. With group advantages only first episodes are
+    /// scored, so an env idles once its first one ends, and the rollout does no work for it.
+    active: Vec<bool>,
+    first_episode_only: bool,
     side: i64,
 }
 
-/// A block's env step in flight: the rollout step, its envs and their instructions when acted.
+/// A block's env step in flight: the rollout step, the block's envs, the active ones that were
+/// stepped and their instructions when acted.
 struct Sent {
     t: usize,
     envs: std::ops::Range<usize>,
+    stepped: Vec<usize>,
     instructions: Vec<String>,
 }
 
-/// The current frames [B, H, W, 3] and instructions of envs `envs`.
-fn observe(env: &VecEnv, envs: std::ops::Range<usize>) -> Result<(Tensor, Vec<String>)> {
+/// The current frames [B, H, W, 3] and instructions of envs `ids`.
+fn observe(env: &VecEnv, ids: &[usize]) -> (Tensor, Vec<String>) {
     let len = env.layout().image_len();
     let side = env.layout().image_size as i64;
-    let mut images = vec![0u8; envs.len() * len];
-    env.copy_images_of(envs.clone(), &mut images);
-    let batch = Tensor::from_slice(&images).view([envs.len() as i64, side, side, 3]);
-    Ok((batch, envs.map(|i| env.instruction(i).to_string()).collect()))
+    let mut images = vec![0u8; ids.len() * len];
+    for (out, &i) in images.chunks_mut(len).zip(ids) {
+        out.copy_from_slice(env.obs(i).image);
+    }
+    let batch = Tensor::from_slice(&images).view([ids.len() as i64, side, side, 3]);
+    (batch, ids.iter().map(|&i| env.instruction(i).to_string()).collect())
 }
 
 /// The dense reward's parts: the RPRM and how its progress enters the reward.
@@ -377,7 +391,8 @@ impl PpoTrainer {
     /// one per worker. Each step, block by block: collect the block's previous env step and
     /// record it, act on its new frames, send its next env step, and go on to the next block
     /// while the worker steps. Everything per env (rewards, episode ends, curriculum draws)
-    /// happens in env order either way; only the sampler's batches differ.
+    /// happens in env order either way; only the sampler's batches differ. With group
+    /// advantages an env idles after its first episode: it is neither acted for nor stepped.
     #[allow(clippy::type_complexity)]
     fn rollout(
         &mut self,
@@ -397,9 +412,11 @@ impl PpoTrainer {
         let block_envs = |b: &[usize]| groups[b[0]].start..groups[*b.last().unwrap()].end;
         let mut r = RolloutState {
             buffer: Buffer {
-                observations: Vec::with_capacity(t_len),
+                observations: Vec::with_capacity(t_len * blocks.len()),
+                actions: Vec::with_capacity(t_len * blocks.len()),
+                stored_row: Vec::with_capacity(t_len * n),
+                stored: 0,
                 instructions: Vec::with_capacity(t_len * n),
-                actions: Vec::with_capacity(t_len),
                 logp: Vec::with_capacity(t_len * n),
                 values: Vec::with_capacity(t_len * n),
                 rewards: Vec::with_capacity(t_len * n),
@@ -424,32 +441,24 @@ impl PpoTrainer {
             rprm_secs: 0.0,
             // Every env starts an episode at t = 0 (`start`); later, those that reset last step.
             new_episode: vec![true; n],
+            active: vec![true; n],
+            first_episode_only: self.config.advantage == "group",
             side: env.layout().image_size as i64,
         };
         let mut in_flight: Vec<Option<Sent>> = blocks.iter().map(|_| None).collect();
         for t in 0..t_len {
-            let mut acted_blocks = Vec::with_capacity(blocks.len());
             for (k, block) in blocks.iter().enumerate() {
                 if let Some(sent) = in_flight[k].take() {
                     self.collect(policy, env, block, sent, &mut r)?;
                 }
                 let envs = block_envs(block);
                 let (acted, sent) = self.act_and_send(policy, env, block, envs, t, &mut r)?;
-                acted_blocks.push(acted);
+                if let Some(acted) = acted {
+                    r.buffer.observations.push(acted.observation);
+                    r.buffer.actions.push(acted.action);
+                }
                 in_flight[k] = Some(sent);
             }
-            // The step's rows of all blocks, in env order.
-            let parts = acted_blocks[0].observation.len();
-            r.buffer.observations.push(
-                (0..parts)
-                    .map(|p| {
-                        Tensor::cat(&acted_blocks.iter().map(|a| &a.observation[p]).collect::<Vec<_>>(), 0)
-                    })
-                    .collect(),
-            );
-            r.buffer
-                .actions
-                .push(Tensor::cat(&acted_blocks.iter().map(|a| &a.action).collect::<Vec<_>>(), 0));
         }
         for (k, block) in blocks.iter().enumerate() {
             if let Some(sent) = in_flight[k].take() {
@@ -459,11 +468,12 @@ impl PpoTrainer {
         if r.faults > 0 {
             log.add_scalar("rollout/lost_episodes", r.faults as f32, self.env_steps as i64)?;
         }
-        let (batch, instructions) = observe(env, 0..n)?;
-        let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
-        // Envs whose episode ended at the last step now show a new episode's first frame; their
-        // value is never used (the ended episode bootstrapped from its final observation).
         let all: Vec<usize> = (0..n).collect();
+        let (batch, instructions) = observe(env, &all);
+        let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
+        // Envs whose episode ended at the last step (or that idle) now show a new episode's
+        // first frame; their value is never used (the ended episode bootstrapped from its final
+        // observation).
         let last_values = Vec::<f32>::try_from(policy.values(&batch, &instr, &all)?)?;
         if let Some(shaper) = self.shaper.as_mut() {
             let timer = Instant::now();
@@ -480,9 +490,10 @@ impl PpoTrainer {
         Ok((r.buffer, r.episodes, last_values, r.rprm_secs))
     }
 
-    /// Step `t` of the envs `envs` (a block): act on their frames, score them with the RPRM
-    /// (completing the previous step's shaping), store what the update needs and send the
-    /// actions to the block's workers.
+    /// Step `t` of the envs `envs` (a block): act on the frames of its active envs, score them
+    /// with the RPRM (completing the previous step's shaping), store what the update needs and
+    /// send the actions to the block's workers. Returns what was acted (none if every env of
+    /// the block idles).
     fn act_and_send(
         &mut self,
         policy: &mut dyn Actor,
@@ -491,16 +502,23 @@ impl PpoTrainer {
         envs: std::ops::Range<usize>,
         t: usize,
         r: &mut RolloutState,
-    ) -> Result<(crate::actor::Acted, Sent)> {
-        let (batch, instructions) = observe(env, envs.clone())?;
+    ) -> Result<(Option<crate::actor::Acted>, Sent)> {
+        let ids: Vec<usize> = envs.clone().filter(|&i| r.active[i]).collect();
+        if ids.is_empty() {
+            let rows = envs.len();
+            r.buffer.logp.extend(std::iter::repeat_n(0.0, rows));
+            r.buffer.values.extend(std::iter::repeat_n(0.0, rows));
+            r.buffer.stored_row.extend(std::iter::repeat_n(None, rows));
+            return Ok((None, Sent { t, envs, stepped: ids, instructions: Vec::new() }));
+        }
+        let (batch, instructions) = observe(env, &ids);
         let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
-        let ids: Vec<usize> = envs.clone().collect();
-        let acted =
-            policy.act(&batch, &instr, &ids, &r.new_episode[envs.clone()], self.config.temperature)?;
+        let new_episode: Vec<bool> = ids.iter().map(|&i| r.new_episode[i]).collect();
+        let acted = policy.act(&batch, &instr, &ids, &new_episode, self.config.temperature)?;
         if let Some(shaper) = self.shaper.as_mut() {
             let timer = Instant::now();
             let now = shaper.progress(&batch, acted.observation.first(), &instr)?;
-            for (k, i) in envs.clone().enumerate() {
+            for (k, &i) in ids.iter().enumerate() {
                 if let Some(j) = r.pending[i].take() {
                     let reward = shaping(shaper.kind, r.coef, r.gamma, r.phi[i], Next::State(now[k]));
                     r.buffer.rewards[j] += reward;
@@ -512,21 +530,38 @@ impl PpoTrainer {
             r.rprm_secs += timer.elapsed().as_secs_f64();
         }
         let actions = policy.decode_actions(&acted.action)?;
-        r.buffer.logp.extend(Vec::<f32>::try_from(&acted.logp)?);
-        r.buffer.values.extend(Vec::<f32>::try_from(&acted.values)?);
+        let (logp, values) = (Vec::<f32>::try_from(&acted.logp)?, Vec::<f32>::try_from(&acted.values)?);
+        let mut k = 0;
+        for i in envs.clone() {
+            if r.active[i] {
+                r.buffer.logp.push(logp[k]);
+                r.buffer.values.push(values[k]);
+                r.buffer.stored_row.push(Some(r.buffer.stored + k));
+                k += 1;
+            } else {
+                r.buffer.logp.push(0.0);
+                r.buffer.values.push(0.0);
+                r.buffer.stored_row.push(None);
+            }
+        }
+        r.buffer.stored += ids.len();
         let groups = env.groups();
         for &g in block {
-            let slots = groups[g].clone();
-            let next: Vec<ResetSpec> = slots.clone().map(|i| self.spec(&self.upcoming[i])).collect();
-            let local = (slots.start - envs.start)..(slots.end - envs.start);
-            env.send_step(g, &actions[local], &next)?;
+            let of_group: Vec<usize> = (0..ids.len()).filter(|&k| groups[g].contains(&ids[k])).collect();
+            if of_group.is_empty() {
+                continue;
+            }
+            let stepped: Vec<usize> = of_group.iter().map(|&k| ids[k]).collect();
+            let group_actions: Vec<[f32; 7]> = of_group.iter().map(|&k| actions[k]).collect();
+            let next: Vec<ResetSpec> = stepped.iter().map(|&i| self.spec(&self.upcoming[i])).collect();
+            env.send_step_of(g, &stepped, &group_actions, &next)?;
         }
-        Ok((acted, Sent { t, envs, instructions }))
+        Ok((Some(acted), Sent { t, envs, stepped: ids, instructions }))
     }
 
     /// Collects the block's env step sent by `act_and_send` and records it: rewards (and the
     /// shaping of ended episodes), episode ends with their bootstrap values, finished episodes
-    /// and the curriculum's statistics and next draws.
+    /// and the curriculum's statistics and next draws; idle envs get placeholder rows.
     fn collect(
         &mut self,
         policy: &mut dyn Actor,
@@ -535,16 +570,19 @@ impl PpoTrainer {
         sent: Sent,
         r: &mut RolloutState,
     ) -> Result<()> {
-        let Sent { t, envs, instructions } = sent;
+        let Sent { t, envs, stepped, instructions } = sent;
         let n = env.num_envs();
         let side = r.side;
-        let mut steps = Vec::with_capacity(envs.len());
+        let groups = env.groups();
+        let mut steps = Vec::with_capacity(stepped.len());
         for &g in block {
-            steps.extend(env.recv_step(g)?);
+            if stepped.iter().any(|i| groups[g].contains(i)) {
+                steps.extend(env.recv_step(g)?);
+            }
         }
-        self.env_steps += envs.len() as u64;
+        self.env_steps += stepped.len() as u64;
         for (k, s) in steps.iter().enumerate() {
-            r.new_episode[envs.start + k] = s.reset;
+            r.new_episode[stepped[k]] = s.reset;
         }
         // Bootstrap values of truncated episodes from their final observations, batched.
         let truncated: Vec<usize> =
@@ -552,10 +590,10 @@ impl PpoTrainer {
         let mut bootstrap = BTreeMap::new();
         if !truncated.is_empty() {
             let finals: Vec<u8> =
-                truncated.iter().flat_map(|&k| env.final_obs(envs.start + k).image.to_vec()).collect();
+                truncated.iter().flat_map(|&k| env.final_obs(stepped[k]).image.to_vec()).collect();
             let finals = Tensor::from_slice(&finals).view([truncated.len() as i64, side, side, 3]);
             let instr: Vec<&str> = truncated.iter().map(|&k| instructions[k].as_str()).collect();
-            let ids: Vec<usize> = truncated.iter().map(|&k| envs.start + k).collect();
+            let ids: Vec<usize> = truncated.iter().map(|&k| stepped[k]).collect();
             let v = Vec::<f32>::try_from(policy.values(&finals, &instr, &ids)?)?;
             bootstrap.extend(truncated.iter().copied().zip(v));
         }
@@ -567,26 +605,35 @@ impl PpoTrainer {
                 (0..steps.len()).filter(|&k| steps[k].reset && steps[k].fault.is_none()).collect();
             if !ended.is_empty() {
                 let finals: Vec<u8> =
-                    ended.iter().flat_map(|&k| env.final_obs(envs.start + k).image.to_vec()).collect();
+                    ended.iter().flat_map(|&k| env.final_obs(stepped[k]).image.to_vec()).collect();
                 let finals = Tensor::from_slice(&finals).view([ended.len() as i64, side, side, 3]);
                 let instr: Vec<&str> = ended.iter().map(|&k| instructions[k].as_str()).collect();
                 let p = shaper.progress(&finals, None, &instr)?;
                 for (e, &k) in ended.iter().enumerate() {
                     let next = if steps[k].terminated { Next::Terminal(p[e]) } else { Next::State(p[e]) };
-                    final_shaping[k] = shaping(shaper.kind, r.coef, r.gamma, r.phi[envs.start + k], next);
+                    final_shaping[k] = shaping(shaper.kind, r.coef, r.gamma, r.phi[stepped[k]], next);
                 }
             }
             for (k, s) in steps.iter().enumerate() {
                 if !s.reset {
-                    r.pending[envs.start + k] = Some(t * n + envs.start + k);
+                    r.pending[stepped[k]] = Some(t * n + stepped[k]);
                 }
             }
             r.rprm_secs += timer.elapsed().as_secs_f64();
         }
-        for (k, s) in steps.iter().enumerate() {
-            let i = envs.start + k;
+        let mut stepped_steps = stepped.iter().zip(steps.iter().zip(instructions)).enumerate().peekable();
+        for i in envs {
+            let Some((k, (_, (s, instruction)))) = stepped_steps.next_if(|(_, (&e, _))| e == i) else {
+                // An idle env's placeholder row.
+                r.buffer.rewards.push(0.0);
+                r.buffer.shaping.push(0.0);
+                r.buffer.ends.push(StepEnd::Continue);
+                r.buffer.instructions.push(String::new());
+                continue;
+            };
             r.buffer.rewards.push(s.reward + final_shaping[k]);
             r.buffer.shaping.push(final_shaping[k]);
+            r.buffer.instructions.push(instruction);
             self.episode_return[i] += s.reward + final_shaping[k];
             r.buffer.ends.push(if s.terminated {
                 StepEnd::Terminated
@@ -608,9 +655,11 @@ impl PpoTrainer {
                 self.episode_return[i] = 0.0;
                 let drawn = self.draw();
                 self.current[i] = std::mem::replace(&mut self.upcoming[i], drawn);
+                if r.first_episode_only {
+                    r.active[i] = false;
+                }
             }
         }
-        r.buffer.instructions.extend(instructions);
         Ok(())
     }
 
@@ -626,12 +675,12 @@ impl PpoTrainer {
         let started = Instant::now();
         let samples = sample_ids.len();
         let device = policy.device();
-        // Each observation part over all steps, [T * N, ...] (row i is sample i).
+        // Each observation part over all acted rows (`buffer.stored_row` maps samples to rows).
         let parts = buffer.observations.first().map_or(0, Vec::len);
         let observations: Vec<Tensor> = (0..parts)
             .map(|k| {
-                let steps: Vec<&Tensor> = buffer.observations.iter().map(|o| &o[k]).collect();
-                Tensor::cat(&steps, 0).to_device(device)
+                let batches: Vec<&Tensor> = buffer.observations.iter().map(|o| &o[k]).collect();
+                Tensor::cat(&batches, 0).to_device(device)
             })
             .collect();
         let actions = Tensor::cat(&buffer.actions, 0).to_device(device);
@@ -651,8 +700,12 @@ impl PpoTrainer {
             let mut epoch_kl = Vec::new();
             for (m, chunk) in order.chunks(cfg.minibatch_size).enumerate() {
                 let idx = chunk;
-                let rows = Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<i64>>())
-                    .to_device(device);
+                let stored: Vec<i64> = idx
+                    .iter()
+                    .map(|&i| buffer.stored_row[i].map(|row| row as i64))
+                    .collect::<Option<_>>()
+                    .context("an update sample is an idle env's placeholder row")?;
+                let rows = Tensor::from_slice(&stored).to_device(device);
                 let obs: Vec<Tensor> = observations.iter().map(|o| o.index_select(0, &rows)).collect();
                 let instructions: Vec<&str> = idx.iter().map(|&i| buffer.instructions[i].as_str()).collect();
                 let taken = actions.index_select(0, &rows);

@@ -1,0 +1,218 @@
+//! The PPO rollout's bookkeeping, with a fake actor whose every output names the (env, step) it
+//! was made for. A real policy's outputs are nearly the same for every row, so a row of one env
+//! stored under another's index would go unnoticed; here it cannot. Checked, overlapped (one
+//! env block per worker) and sequential, with envs idling after their first episode at
+//! different steps (group advantages):
+//! - the update scores each acted (env, step) exactly once per epoch, with its own stored
+//!   observation, action and instruction, and never a placeholder row of an idle env;
+//! - its new log-probs equal the stored ones row for row (approx KL exactly 0);
+//! - an env acts for its first episode only, and the env-step count says so.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{bail, Result};
+use rollout::{VecEnv, VecEnvConfig};
+use tch::{nn, Device, Kind, Tensor};
+use trainer::actor::{Acted, Actor};
+use trainer::config::{PpoSection, TrainConfig};
+use trainer::curriculum::{Curriculum, CurriculumConfig, Rule};
+use trainer::rl::PpoTrainer;
+use trainer::tensorboard::EventWriter;
+
+const LIFT: &str = "tabletop_goal/lift_blue_can"; // 36 steps at most
+const PUT: &str = "tabletop_goal/put_red_cube_on_plate"; // 64 steps at most
+
+/// (env, its k-th act of the rollout) as one number.
+fn tag(env: usize, k: usize) -> i64 {
+    (env * 1000 + k) as i64
+}
+
+fn logp_of(tags: &Tensor) -> Tensor {
+    tags.to_kind(Kind::Float) / -1e4
+}
+
+#[derive(Default)]
+struct Record {
+    /// Per env: how many times it acted in this rollout.
+    acts: BTreeMap<usize, usize>,
+    /// tag -> the instruction it acted on.
+    instruction: BTreeMap<i64, String>,
+    /// tag -> how many times the update scored it.
+    scored: BTreeMap<i64, usize>,
+    /// Scored rows whose stored action or instruction is another row's.
+    mismatched: Vec<String>,
+}
+
+struct Tagged {
+    actor: nn::VarStore,
+    critic: nn::VarStore,
+    w: Tensor,
+    c: Tensor,
+    record: Record,
+}
+
+impl Tagged {
+    fn new() -> Self {
+        let actor = nn::VarStore::new(Device::Cpu);
+        let critic = nn::VarStore::new(Device::Cpu);
+        let w = actor.root().zeros("w", &[1]);
+        let c = critic.root().zeros("c", &[1]);
+        Self { actor, critic, w, c, record: Record::default() }
+    }
+}
+
+impl Actor for Tagged {
+    fn kind(&self) -> &'static str {
+        "tagged"
+    }
+    fn device(&self) -> Device {
+        Device::Cpu
+    }
+    fn act(
+        &mut self,
+        images: &Tensor,
+        instructions: &[&str],
+        envs: &[usize],
+        _new_episode: &[bool],
+        _temperature: f64,
+    ) -> Result<Acted> {
+        assert_eq!(images.size()[0], envs.len() as i64);
+        let tags: Vec<i64> = envs
+            .iter()
+            .zip(instructions)
+            .map(|(&e, i)| {
+                let k = self.record.acts.entry(e).or_default();
+                let t = tag(e, *k);
+                *k += 1;
+                self.record.instruction.insert(t, i.to_string());
+                t
+            })
+            .collect();
+        let tags = Tensor::from_slice(&tags);
+        Ok(Acted {
+            logp: logp_of(&tags),
+            entropy: Tensor::zeros([envs.len() as i64], (Kind::Float, Device::Cpu)),
+            values: Tensor::zeros([envs.len() as i64], (Kind::Float, Device::Cpu)),
+            action: tags.unsqueeze(1).repeat([1, 7]),
+            observation: vec![tags.to_kind(Kind::Float).unsqueeze(1)],
+        })
+    }
+    fn score(
+        &mut self,
+        observation: &[Tensor],
+        instructions: &[&str],
+        actions: &Tensor,
+        _temperature: f64,
+    ) -> Result<Acted> {
+        let from_obs = observation[0].squeeze_dim(1).to_kind(Kind::Int64);
+        let obs_tags = Vec::<i64>::try_from(&from_obs)?;
+        let action_tags = Vec::<i64>::try_from(actions.select(1, 0))?;
+        for ((t, a), i) in obs_tags.iter().zip(&action_tags).zip(instructions) {
+            *self.record.scored.entry(*t).or_default() += 1;
+            if t != a || self.record.instruction.get(t).map(String::as_str) != Some(*i) {
+                self.record.mismatched.push(format!("row {t}: action {a}, instruction {i:?}"));
+            }
+        }
+        let b = obs_tags.len() as i64;
+        let zeros = Tensor::zeros([b], (Kind::Float, Device::Cpu));
+        Ok(Acted {
+            // Through the variables, so that the optimisers have gradients to step.
+            logp: logp_of(&from_obs) + 0.0 * self.w.sum(Kind::Float),
+            entropy: &zeros + 0.0 * self.w.sum(Kind::Float),
+            values: &zeros + 0.0 * self.c.sum(Kind::Float),
+            action: actions.shallow_clone(),
+            observation: observation.iter().map(Tensor::shallow_clone).collect(),
+        })
+    }
+    fn values(&mut self, images: &Tensor, _instructions: &[&str], _envs: &[usize]) -> Result<Tensor> {
+        Ok(Tensor::zeros([images.size()[0]], (Kind::Float, Device::Cpu)))
+    }
+    fn decode_actions(&self, actions: &Tensor) -> Result<Vec<[f32; 7]>> {
+        Ok(vec![[0.0; 7]; actions.size()[0] as usize])
+    }
+    fn prepare_for_rl(&mut self, _ppo: &PpoSection, _seed: u64) -> Result<()> {
+        Ok(())
+    }
+    fn actor_vs(&self) -> &nn::VarStore {
+        &self.actor
+    }
+    fn critic_vs(&self) -> &nn::VarStore {
+        &self.critic
+    }
+    fn load_rl_checkpoint(&mut self, _dir: &Path) -> Result<trainer::checkpoint::Loaded> {
+        bail!("not needed")
+    }
+    fn save(&self, _dir: &Path) -> Result<()> {
+        bail!("not needed")
+    }
+    fn behaviour_cloning(
+        &mut self,
+        _demos: &trainer::demos::DemoSet,
+        _config: &trainer::config::SftConfig,
+        _seed: u64,
+        _log: &mut EventWriter,
+    ) -> Result<f64> {
+        bail!("not needed")
+    }
+    fn set_in_rollout(&mut self, on: bool) {
+        if on {
+            self.record = Record::default();
+        }
+    }
+}
+
+fn check(overlap: bool) {
+    const ENVS: usize = 8;
+    let config = TrainConfig::load(
+        None,
+        &[
+            "ppo.group_size=2".into(),
+            "ppo.rollout_steps=70".into(),
+            "ppo.minibatch_size=16".into(),
+            "ppo.epochs=2".into(),
+            "ppo.critic_warmup_iterations=0".into(),
+            "ppo.target_kl=0.0".into(),
+            "ppo.random_init_states=0".into(),
+        ],
+    )
+    .unwrap();
+    let ppo = config.ppo.clone();
+    let mut env_config = VecEnvConfig::new(vec![LIFT.to_string(); ENVS], 32, 2);
+    // Test binaries cannot serve as workers: use the real program.
+    env_config.worker_exe = Some(env!("CARGO_BIN_EXE_vla-rl").into());
+    let mut env = VecEnv::new(env_config).unwrap();
+    let mut actor = Tagged::new();
+    let curriculum = Curriculum::new(CurriculumConfig { rule: Rule::Uniform, ..CurriculumConfig::default() });
+    let candidates = vec![(LIFT.to_string(), 0), (PUT.to_string(), 0)];
+    let mut trainer = PpoTrainer::new(&actor, ppo.clone(), curriculum, candidates, 3).unwrap();
+    trainer.overlap = overlap;
+    let logs = tempfile::tempdir().unwrap();
+    let mut log = EventWriter::create(logs.path()).unwrap();
+    let summary = trainer.iterate(&mut actor, &mut env, &mut log).unwrap();
+
+    let r = &actor.record;
+    let lengths: Vec<usize> = (0..ENVS).map(|e| r.acts[&e]).collect();
+    // What this test needs: envs that idle from different steps on (a 36-step and a 64-step task).
+    assert!(lengths.contains(&36) && lengths.contains(&64), "first-episode lengths {lengths:?}");
+    assert_eq!(trainer.env_steps, lengths.iter().sum::<usize>() as u64, "env steps beyond first episodes");
+    assert_eq!(summary.episodes, ENVS, "episodes after the first were run");
+    assert!(r.mismatched.is_empty(), "overlap {overlap}: {:?}", &r.mismatched[..r.mismatched.len().min(5)]);
+    for (e, &len) in lengths.iter().enumerate() {
+        for k in 0..len {
+            assert_eq!(r.scored.get(&tag(e, k)), Some(&ppo.epochs), "env {e} step {k}: scored times");
+        }
+    }
+    assert_eq!(r.scored.len(), lengths.iter().sum::<usize>(), "rows scored that never acted");
+    assert_eq!(summary.approx_kl, 0.0, "new and stored log-probs differ: rows out of place");
+}
+
+#[test]
+fn overlapped_rollout_rows_stay_with_their_env_and_step() {
+    check(true);
+}
+
+#[test]
+fn sequential_rollout_rows_stay_with_their_env_and_step() {
+    check(false);
+}
