@@ -128,11 +128,18 @@ fn a_killed_sweep_reruns_only_what_is_unfinished_and_reports() {
     assert!(sweep.join("summary.md").is_file() && sweep.join("success.png").is_file());
 
     // On demand, with every iteration a window and a threshold every run reaches at once: the
-    // first iteration's env steps (2 envs x 37 steps).
+    // first iteration's env steps (its 2 envs' first episodes, as its metrics.jsonl says).
     let report = vla_rl(&["sweep", "report", file_arg, "--threshold", "0", "--window", "1"]);
     assert!(report.status.success(), "{}", text(&report));
     let csv = read(sweep.join("summary.csv"));
-    assert!(csv.lines().skip(1).all(|l| l.contains(",0,74,")), "{csv}");
+    for (row, run) in csv.lines().skip(1).zip([&first, &second]) {
+        let metrics = read(run.join("metrics.jsonl"));
+        let first_iteration: serde_json::Value =
+            serde_json::from_str(metrics.lines().next().unwrap()).unwrap();
+        let steps = first_iteration["env_steps"].as_u64().unwrap();
+        assert!((2..=2 * 37).contains(&steps), "{steps} env steps in the first iteration");
+        assert!(row.contains(&format!(",0,{steps},")), "{csv}");
+    }
     assert!(text(&report).contains("| env steps to 0% |"), "{}", text(&report));
 }
 
