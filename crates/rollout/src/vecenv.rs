@@ -238,7 +238,7 @@ impl VecEnv {
         self.check_len(actions.len(), "actions")?;
         self.check_len(next.len(), "next-episode specs")?;
         // Every action checked before any worker gets one.
-        let actions = self.checked_actions(0, actions)?;
+        let actions = self.checked_actions(0..self.num_envs(), actions)?;
         let groups = self.groups();
         // Send to all workers first, so they step in parallel, then collect.
         for (g, r) in groups.iter().enumerate() {
@@ -290,10 +290,7 @@ impl VecEnv {
                 envs.len()
             );
         }
-        let mut checked = Vec::with_capacity(envs.len());
-        for (&e, a) in envs.iter().zip(actions) {
-            checked.extend(self.checked_actions(e, std::slice::from_ref(a))?);
-        }
+        let checked = self.checked_actions(envs.iter().copied(), actions)?;
         let batch = envs.iter().zip(checked).zip(next).map(|((&s, a), n)| (s, a, n.clone())).collect();
         let sent = self.send(g, &Request::Step { actions: batch });
         let deadline = Instant::now() + self.config.step_timeout;
@@ -344,11 +341,14 @@ impl VecEnv {
         Ok(())
     }
 
-    /// `actions` of envs `first..`, checked (and clipped if so configured).
-    fn checked_actions(&self, first: usize, actions: &[[f32; 7]]) -> Result<Vec<[f32; 7]>> {
+    /// `actions` of envs `envs` (one each, in order), checked (and clipped if so configured).
+    fn checked_actions(
+        &self,
+        envs: impl IntoIterator<Item = usize>,
+        actions: &[[f32; 7]],
+    ) -> Result<Vec<[f32; 7]>> {
         let mut checked = actions.to_vec();
-        for (k, action) in checked.iter_mut().enumerate() {
-            let env = first + k;
+        for (env, action) in envs.into_iter().zip(checked.iter_mut()) {
             for (i, a) in action.iter_mut().enumerate() {
                 if !a.is_finite() {
                     bail!("env {env} ({}): action[{i}] is {a}", self.tasks[env]);

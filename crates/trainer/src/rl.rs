@@ -78,6 +78,8 @@ struct RolloutState {
     /// scored, so an env idles once its first one ends, and the rollout does no work for it.
     active: Vec<bool>,
     first_episode_only: bool,
+    /// The engine's groups (one per worker), fixed for the rollout.
+    groups: Vec<std::ops::Range<usize>>,
     side: i64,
 }
 
@@ -443,6 +445,7 @@ impl PpoTrainer {
             new_episode: vec![true; n],
             active: vec![true; n],
             first_episode_only: self.config.advantage == "group",
+            groups: groups.clone(),
             side: env.layout().image_size as i64,
         };
         let mut in_flight: Vec<Option<Sent>> = blocks.iter().map(|_| None).collect();
@@ -545,9 +548,8 @@ impl PpoTrainer {
             }
         }
         r.buffer.stored += ids.len();
-        let groups = env.groups();
         for &g in block {
-            let of_group: Vec<usize> = (0..ids.len()).filter(|&k| groups[g].contains(&ids[k])).collect();
+            let of_group: Vec<usize> = (0..ids.len()).filter(|&k| r.groups[g].contains(&ids[k])).collect();
             if of_group.is_empty() {
                 continue;
             }
@@ -573,10 +575,9 @@ impl PpoTrainer {
         let Sent { t, envs, stepped, instructions } = sent;
         let n = env.num_envs();
         let side = r.side;
-        let groups = env.groups();
         let mut steps = Vec::with_capacity(stepped.len());
         for &g in block {
-            if stepped.iter().any(|i| groups[g].contains(i)) {
+            if stepped.iter().any(|i| r.groups[g].contains(i)) {
                 steps.extend(env.recv_step(g)?);
             }
         }
