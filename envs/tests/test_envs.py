@@ -66,6 +66,28 @@ def test_create_reset_deterministic_step(name):
     env.close()
 
 
+def test_render_quality_matches_the_default(monkeypatch):
+    """The coarser built-in meshes (scene.RENDER_STACKS, for speed) render what MuJoCo's default
+    quality renders, up to a few edge pixels, on every task."""
+    from vla_rl_envs import scene as S
+    ours = [V.make(name, image_size=64) for name in ALL]
+    monkeypatch.setattr(S, "RENDER_STACKS", 16)  # MuJoCo's default numstacks
+    reference = [V.make(name, image_size=64) for name in ALL]
+    changed, total, diff = 0, 0, 0.0
+    for k, (a, b) in enumerate(zip(ours, reference)):
+        for init_state in (k % NUM_FIXED_INIT_STATES, (k + 17) % NUM_FIXED_INIT_STATES):
+            x = a.reset(init_state=init_state)["image"].astype(np.int32)
+            y = b.reset(init_state=init_state)["image"].astype(np.int32)
+            d = np.abs(x - y)
+            changed += int((d.max(axis=2) > 8).sum())
+            total += d.shape[0] * d.shape[1]
+            diff += float(d.mean())
+        a.close()
+        b.close()
+    assert changed / total < 2e-3, f"{changed} of {total} pixels differ by more than 8 grey levels"
+    assert diff / (2 * len(ALL)) < 0.05, f"mean |difference| {diff / (2 * len(ALL)):.3f} grey levels"
+
+
 def test_random_init_states_seeded():
     env = V.make("tabletop_goal/put_red_cube_on_plate", image_size=64)
     a = env.reset(init_state=None, seed=123)["image"].tobytes()

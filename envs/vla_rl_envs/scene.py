@@ -44,6 +44,11 @@ FINGER_HALF = (0.01, 0.006, 0.03)          # finger box half sizes (x, y thickne
 GRIP_TIP = 0.012                           # fingertip distance below the grip point
 TIMESTEP = 0.004
 WELD_SOLREF = 0.008                        # weld time constant (>= 2 timesteps)
+# Stacks of MuJoCo's built-in cylinder/sphere meshes (default 16). llvmpipe rasterises on the
+# CPU, so vertex count is most of a 64 px frame's cost: 4 stacks halve the render time of the
+# 40 tasks (0.66 -> 0.34 ms) while the images stay within a few pixels of the default's
+# (envs/tests/test_envs.py::test_render_quality_matches_the_default).
+RENDER_STACKS = 4
 MOCAP_INTERP = 5                           # substeps over which the mocap target moves to its new pose
 SUBSTEPS = 10                              # physics steps per control step (control at 25 Hz)
 
@@ -156,7 +161,7 @@ def build_mjcf(objects: list[ObjSpec], fixtures: list[str], image_size: int, wri
   <size memory="4M"/>
   <visual>
     <global offwidth="{size}" offheight="{size}"/>
-    <quality offsamples="0" shadowsize="0"/>
+    <quality offsamples="0" shadowsize="0" numstacks="{RENDER_STACKS}"/>
     <headlight ambient="0.45 0.45 0.45" diffuse="0.55 0.55 0.55" specular="0.05 0.05 0.05"/>
   </visual>
   <default><geom solref="0.005 1"/></default>
