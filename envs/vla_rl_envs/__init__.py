@@ -14,6 +14,10 @@ import os as _os
 
 _os.environ.setdefault("MUJOCO_GL", "egl")
 _os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+# Mesa's llvmpipe (the software EGL renderer here) rasterises in one extra thread per core by
+# default. A 64-128 px frame gains nothing from them, and they preempt whatever else runs on
+# those cores (the policy, in a vectorised rollout): 0 rasterises in the rendering thread.
+_os.environ.setdefault("LP_NUM_THREADS", "0")
 
 from .tasks import get_task as _get_task, suites as _tabletop_suites  # noqa: E402
 from .env import NUM_FIXED_INIT_STATES, PROPRIO_DIM, TabletopEnv  # noqa: E402
