@@ -14,7 +14,6 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, ensure, Context, Result};
 use crossbeam_channel::{Receiver, RecvTimeoutError};
-use rayon::prelude::*;
 
 use crate::protocol::{
     read_message, write_message, Request, ResetSpec, Response, SlotInfo, SlotLayout, SlotStep,
@@ -193,9 +192,11 @@ impl VecEnv {
         let len = self.shm.layout().image_len();
         assert!(envs.end <= self.num_envs(), "envs {envs:?} of {}", self.num_envs());
         assert_eq!(dst.len(), len * envs.len(), "destination is not [{}, H, W, 3]", envs.len());
-        dst.par_chunks_mut(len)
-            .enumerate()
-            .for_each(|(k, out)| out.copy_from_slice(self.obs(envs.start + k).image));
+        // One thread: a frame is a few kB, and waking a thread pool per call (rayon's, which then
+        // spins) cost more than the copies and took CPU from the env workers (docs/BENCHMARKS.md).
+        for (k, out) in dst.chunks_mut(len).enumerate() {
+            out.copy_from_slice(self.obs(envs.start + k).image);
+        }
     }
 
     /// Starts a new episode in every environment.
