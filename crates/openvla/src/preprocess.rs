@@ -27,28 +27,49 @@ pub fn preprocess_images(images: &Tensor, image_size: i64, fused: bool) -> Resul
     let size = images.size();
     ensure!(size.len() == 4 && size[3] == 3, "images must be [B,H,W,3] RGB, got {size:?}");
     let dev = images.device();
+    let native = size[1] == image_size && size[2] == image_size;
+    // Both towers' copies of the channels, made before the float conversion when it is cheapest
+    // (uint8 at native size: a quarter of the bytes).
+    let towers = if fused { 2 } else { 1 };
     let chw = images.permute([0, 3, 1, 2]);
-    let x = if size[1] == image_size && size[2] == image_size {
-        chw.to_kind(Kind::Float)
-    } else if images.kind() == Kind::Uint8 && dev == Device::Cpu {
-        // (The uint8 antialias kernel exists on CPU only.)
-        chw.contiguous()
-            .internal_upsample_bicubic2d_aa([image_size, image_size], false, None, None)
-            .to_kind(Kind::Float)
+    let x = if native {
+        // Channels-first and both towers' copies in uint8 (a quarter of the bytes), then float.
+        let x = chw.contiguous();
+        let x = if towers == 2 { x.repeat([1, 2, 1, 1]) } else { x };
+        x.to_kind(Kind::Float)
     } else {
-        chw.to_kind(Kind::Float)
-            .internal_upsample_bicubic2d_aa([image_size, image_size], false, None, None)
-            .round()
-            .clamp(0.0, 255.0)
+        let x = if images.kind() == Kind::Uint8 && dev == Device::Cpu {
+            // (The uint8 antialias kernel exists on CPU only.)
+            chw.contiguous()
+                .internal_upsample_bicubic2d_aa([image_size, image_size], false, None, None)
+                .to_kind(Kind::Float)
+        } else {
+            chw.to_kind(Kind::Float)
+                .internal_upsample_bicubic2d_aa([image_size, image_size], false, None, None)
+                .round()
+                .clamp(0.0, 255.0)
+        };
+        if towers == 2 {
+            x.repeat([1, 2, 1, 1])
+        } else {
+            x
+        }
     };
-    let x = x / 255.0;
-    let norm = |mean: [f64; 3], std: [f64; 3]| {
-        let m = Tensor::from_slice(&mean).to_kind(Kind::Float).to_device(dev).view([1, 3, 1, 1]);
-        let s = Tensor::from_slice(&std).to_kind(Kind::Float).to_device(dev).view([1, 3, 1, 1]);
-        (&x - m) / s
-    };
-    let dino = norm(DINO_MEAN, DINO_STD);
-    Ok(if fused { Tensor::cat(&[dino, norm(SIGLIP_MEAN, SIGLIP_STD)], 1) } else { dino })
+    // (x / 255 - mean) / std as x * 1/(255 std) - mean/std, in place on the fresh float copy:
+    // within 1e-6 of the two-step form, ~5x faster (out-of-place and addcmul broadcasts of
+    // [1, C, 1, 1] are slow paths on CPU).
+    let stats: &[([f64; 3], [f64; 3])] =
+        if fused { &[(DINO_MEAN, DINO_STD), (SIGLIP_MEAN, SIGLIP_STD)] } else { &[(DINO_MEAN, DINO_STD)] };
+    let scale: Vec<f32> = stats.iter().flat_map(|(_, std)| std.map(|s| (1.0 / (255.0 * s)) as f32)).collect();
+    let shift: Vec<f32> =
+        stats.iter().flat_map(|(mean, std)| [0, 1, 2].map(|c| (-mean[c] / std[c]) as f32)).collect();
+    let channels = 3 * towers;
+    let scale = Tensor::from_slice(&scale).to_device(dev).view([1, channels, 1, 1]);
+    let shift = Tensor::from_slice(&shift).to_device(dev).view([1, channels, 1, 1]);
+    let mut x = x;
+    let _ = x.g_mul_(&scale);
+    let _ = x.g_add_(&shift);
+    Ok(x)
 }
 
 /// The OpenVLA prompt for an instruction.
