@@ -86,12 +86,15 @@ fn rotate_half(x: &Tensor) -> Tensor {
     Tensor::cat(&[-x2, x1], -1)
 }
 
+/// RoPE's inverse frequencies theta^(-2i/head_dim), [head_dim / 2] f32, computed as HF does.
+fn inv_freq(head_dim: i64, theta: f64, device: tch::Device) -> Tensor {
+    let exponents = Tensor::arange_start_step(0, head_dim, 2, (Kind::Int64, device)).to_kind(Kind::Float)
+        / head_dim as f64;
+    Tensor::pow_scalar(theta, &exponents).reciprocal()
+}
+
 /// cos/sin [B, 1, T, head_dim] for integer positions [B, T]; computed in f32 like HF.
-fn rope(position_ids: &Tensor, head_dim: i64, theta: f64, kind: Kind) -> (Tensor, Tensor) {
-    let dev = position_ids.device();
-    let inv_freq =
-        Tensor::arange_start_step(0, head_dim, 2, (Kind::Int64, dev)).to_kind(Kind::Float) / head_dim as f64;
-    let inv_freq = Tensor::pow_scalar(theta, &inv_freq).reciprocal();
+fn rope(position_ids: &Tensor, inv_freq: &Tensor, kind: Kind) -> (Tensor, Tensor) {
     let freqs = position_ids.to_kind(Kind::Float).unsqueeze(-1) * inv_freq.view([1, 1, -1]);
     let emb = Tensor::cat(&[&freqs, &freqs], -1).unsqueeze(1);
     (emb.cos().to_kind(kind), emb.sin().to_kind(kind))
@@ -193,6 +196,9 @@ pub struct Llama {
     layers: Vec<DecoderLayer>,
     norm: RmsNorm,
     pub lm_head: Linear,
+    /// RoPE's inverse frequencies (a constant of the config, not a checkpoint tensor): made
+    /// once, not in every forward (a cached decode step is ~100 small ops; this was 5 of them).
+    inv_freq: Tensor,
 }
 
 impl Llama {
@@ -239,7 +245,8 @@ impl Llama {
         } else {
             Linear::new(&p / "lm_head", h, c.vocab_size, false, init)
         };
-        Llama { config: c.clone(), embed_tokens, layers, norm, lm_head }
+        let inv_freq = inv_freq(hd, c.rope_theta, p.device());
+        Llama { config: c.clone(), embed_tokens, layers, norm, lm_head, inv_freq }
     }
 
     pub fn embed(&self, ids: &Tensor) -> Tensor {
@@ -275,20 +282,30 @@ impl Llama {
         let (b, t, _) = embeds.size3().unwrap();
         let past = cache.as_ref().map_or(0, |c| c.len());
         let dev = embeds.device();
-        let (cos, sin) = rope(position_ids, self.config.head_dim(), self.config.rope_theta, embeds.kind());
+        let (cos, sin) = rope(position_ids, &self.inv_freq, embeds.kind());
         // Query i (absolute past+i) sees key j <= past+i that is real; always itself, so padded
         // query rows stay finite (their outputs are never used).
-        let qi = Tensor::arange_start(past, past + t, (Kind::Int64, dev)).view([t, 1]);
-        let kj = Tensor::arange(past + t, (Kind::Int64, dev)).view([1, past + t]);
-        let causal = kj.le_tensor(&qi);
-        let diag = kj.eq_tensor(&qi);
-        let mask = (causal.view([1, 1, t, past + t]).logical_and(&key_mask.to_kind(Kind::Bool).view([
-            b,
-            1,
-            1,
-            past + t,
-        ])))
-        .logical_or(&diag.view([1, 1, t, past + t]));
+        let key_real = key_mask.to_kind(Kind::Bool).view([b, 1, 1, past + t]);
+        let mask = if t == 1 {
+            // A cached decode step: every key is at or before the query, which is the last.
+            key_real.logical_or(&Tensor::arange(past + 1, (Kind::Int64, dev)).eq(past).view([
+                1,
+                1,
+                1,
+                past + 1,
+            ]))
+        } else {
+            let qi = Tensor::arange_start(past, past + t, (Kind::Int64, dev)).view([t, 1]);
+            let kj = Tensor::arange(past + t, (Kind::Int64, dev)).view([1, past + t]);
+            let causal = kj.le_tensor(&qi);
+            let diag = kj.eq_tensor(&qi);
+            causal.view([1, 1, t, past + t]).logical_and(&key_real).logical_or(&diag.view([
+                1,
+                1,
+                t,
+                past + t,
+            ]))
+        };
         let n_layers = self.layers.len();
         let mut x = embeds.shallow_clone();
         for (li, layer) in self.layers.iter().enumerate() {

@@ -261,7 +261,11 @@ impl OpenVla {
                     .squeeze_dim(1)
             });
             let mut pos = mm.positions.gather(1, &last.view([-1, 1]), false);
-            let mut mask = mm.mask;
+            // The key mask of every decode step at once (the new tokens are real): each step
+            // reads a prefix instead of concatenating a column onto the last step's mask.
+            let (b, prompt_len) = mm.mask.size2()?;
+            let decode_mask =
+                Tensor::cat(&[&mm.mask, &Tensor::ones([b, opts.action_dim - 1], (Kind::Bool, dev))], 1);
             let mut cur = first_hidden.shallow_clone();
             let (mut toks, mut lps, mut ents) = (vec![], vec![], vec![]);
             let offset = if opts.restrict_to_actions { self.action_token_range().0 } else { 0 };
@@ -278,7 +282,7 @@ impl OpenVla {
                 }
                 cur = time_stage(timings.as_deref_mut().map(|t| &mut t.decode), dev, || {
                     pos += 1;
-                    mask = Tensor::cat(&[&mask, &mask.ones_like().narrow(1, 0, 1)], 1);
+                    let mask = decode_mask.narrow(1, 0, prompt_len + step + 1);
                     let emb = self.language_model.embed(&tok.view([-1, 1]));
                     self.language_model.forward_embeds(&emb, &pos, &mask, Some(&mut cache)).squeeze_dim(1)
                 });
@@ -370,20 +374,29 @@ fn last_real_index(mask: &Tensor) -> Tensor {
 }
 
 fn log_softmax_entropy(logits: &Tensor, temperature: f64) -> (Tensor, Tensor) {
-    let tau = if temperature > 0.0 { temperature } else { 1.0 };
-    let logp = (logits / tau).log_softmax(-1, Kind::Float);
+    let logp = log_softmax_at(logits, temperature);
     let ent = -(logp.exp() * &logp).sum_dim_intlist(-1, false, Kind::Float);
     (logp, ent)
 }
 
+/// log softmax(logits / T) in f32 (T <= 0 counts as 1; T = 1 skips the division, which is exact).
+fn log_softmax_at(logits: &Tensor, temperature: f64) -> Tensor {
+    let tau = if temperature > 0.0 { temperature } else { 1.0 };
+    if tau == 1.0 {
+        logits.log_softmax(-1, Kind::Float)
+    } else {
+        (logits / tau).log_softmax(-1, Kind::Float)
+    }
+}
+
 /// Picks an index per row of [B, V] logits: greedy (temperature <= 0) or a temperature sample.
 fn choose(logits: &Tensor, temperature: f64) -> (Tensor, Tensor, Tensor) {
-    let (logp, ent) = log_softmax_entropy(logits, temperature);
-    let idx = if temperature > 0.0 {
-        logp.exp().multinomial(1, true).squeeze_dim(1)
-    } else {
-        logits.argmax(-1, false)
-    };
+    let logp = log_softmax_at(logits, temperature);
+    // The probabilities serve both the entropy and the draw.
+    let probs = logp.exp();
+    let ent = -(&probs * &logp).sum_dim_intlist(-1, false, Kind::Float);
+    let idx =
+        if temperature > 0.0 { probs.multinomial(1, true).squeeze_dim(1) } else { logits.argmax(-1, false) };
     let lp = logp.gather(1, &idx.view([-1, 1]), false).squeeze_dim(1);
     (idx, lp, ent)
 }
