@@ -49,7 +49,7 @@ else
   section update "$bin" bench update --configs tiny --batches 64 --reps 5 --threads "$threads"
   section envs "$bin" envs bench --tasks tabletop_40 --workers 1,2 --envs 32 --steps 100 --image-size 64
   section rollout "$bin" bench rollout --tasks tabletop_40 --envs 32 --workers 2 --image-size 64 \
-    --steps 100 --warmup 5 --threads "$threads" --baseline
+    --steps 200 --warmup 5 --threads "$threads" --baseline
 fi
 # HyperVLA vs OpenVLA: `vla-rl bench actor` (written separately); until it exists, a note.
 if "$bin" bench actor --help 2>/dev/null | grep -q -- '--out'; then
