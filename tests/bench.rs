@@ -82,6 +82,7 @@ fn rollout_bench_reports_every_runner_and_stage() {
         "vla-rl, sequential",
         "vla-rl, overlapped (the trainer's default; 2 env groups of 1, 1 worker(s) each)",
         "vla-rl, overlapped (the trainer's default; 2 env groups of 1, 1 worker(s) each; bf16 sampler)",
+        "vla-rl, overlapped (the trainer's default; 2 env groups of 1, 1 worker(s) each; mixed sampler",
         "baseline: PyTorch + HF transformers/timm, AsyncVectorEnv (2 processes) ",
         "baseline: PyTorch + HF transformers/timm, AsyncVectorEnv (2 processes), model in bf16",
     ];
@@ -94,8 +95,14 @@ fn rollout_bench_reports_every_runner_and_stage() {
     }
     assert!(printed.contains("Per env step, µs"), "{printed}");
     let header = row(&printed, "stage");
-    let columns =
-        ["vla-rl sequential", "vla-rl overlapped", "vla-rl overlapped bf16", "baseline", "baseline bf16"];
+    let columns = [
+        "vla-rl sequential",
+        "vla-rl overlapped",
+        "vla-rl overlapped bf16",
+        "vla-rl overlapped mixed",
+        "baseline",
+        "baseline bf16",
+    ];
     assert_eq!(&header[1..], columns, "{header:?}");
     let stages = [
         "env step",
@@ -129,8 +136,8 @@ fn rollout_bench_reports_every_runner_and_stage() {
     }
     let env = row(&printed, "env step");
     positive(number(env[1]), "sequential env step");
-    positive(number(env[4]), "baseline env step");
-    positive(number(env[5]), "bf16 baseline env step");
+    positive(number(env[5]), "baseline env step");
+    positive(number(env[6]), "bf16 baseline env step");
     assert!(printed.contains("ran while the main process computed (hidden)"), "{printed}");
     for c in &row(&printed, "**wall**")[1..] {
         positive(number(c), "wall per env step");
@@ -138,6 +145,7 @@ fn rollout_bench_reports_every_runner_and_stage() {
     assert!(printed.contains("Overlapping env stepping with inference"), "{printed}");
     assert!(printed.contains("The bf16 sampler, overlapped"), "{printed}");
     assert!(printed.contains("bf16 on both sides"), "{printed}");
+    assert!(printed.contains("f32 decode steps beside the bf16 prefill (mixed)"), "{printed}");
     assert!(printed.contains("Baseline: torch "), "versions of the baseline's stack missing:\n{printed}");
 }
 

@@ -76,6 +76,14 @@ impl KvCache {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+    /// The cached keys and values in `kind` (buffers and free room kept), for decoding with a
+    /// model of another dtype than the one that filled the cache.
+    pub fn to_kind(&mut self, kind: Kind) {
+        for layer in self.layers.iter_mut().flatten() {
+            layer.k = layer.k.to_kind(kind);
+            layer.v = layer.v.to_kind(kind);
+        }
+    }
 }
 
 /// HF rotate_half convention: the two halves of head_dim are the (real, imaginary) pairs.

@@ -245,9 +245,30 @@ impl OpenVla {
         patches: &Tensor,
         prompts: &PromptBatch,
         opts: &SampleOptions,
+        timings: Option<&mut SampleTimings>,
+    ) -> Result<ActionOutput> {
+        self.sample_from_patches_decoding_with(self, patches, prompts, opts, timings)
+    }
+
+    /// `sample_from_patches_timed` with the prefill run by this model and the cached decode
+    /// steps and every token's action head by `decoder`, a model of the same config and
+    /// weights, possibly in another dtype (`ppo.rollout_dtype = "mixed"`: bf16 towers and prefill,
+    /// where AMX pays, and f32 single-token steps, which bf16 makes slower on CPU). The prefill's
+    /// cache and hidden state are converted to the decoder's dtype.
+    pub fn sample_from_patches_decoding_with(
+        &self,
+        decoder: &OpenVla,
+        patches: &Tensor,
+        prompts: &PromptBatch,
+        opts: &SampleOptions,
         mut timings: Option<&mut SampleTimings>,
     ) -> Result<ActionOutput> {
         let dev = self.device();
+        ensure!(decoder.device() == dev, "the decoder is on {:?}, the prefill on {dev:?}", decoder.device());
+        ensure!(
+            decoder.config == self.config,
+            "the decoder's config differs from the prefill model's (it must hold the same weights)"
+        );
         tch::no_grad(|| {
             let mm = time_stage(timings.as_deref_mut().map(|t| &mut t.assemble), dev, || {
                 self.multimodal_inputs_from_patches(patches, &prompts.input_ids, &prompts.attention_mask)
@@ -260,6 +281,10 @@ impl OpenVla {
                     .forward_embeds_at(&mm.embeds, &mm.positions, &mm.mask, Some(&mut cache), Some(&at))
                     .squeeze_dim(1)
             });
+            if decoder.kind() != self.kind() {
+                cache.to_kind(decoder.kind());
+            }
+            let first_hidden = first_hidden.to_kind(decoder.kind());
             let mut pos = mm.positions.gather(1, &last.view([-1, 1]), false);
             // The key mask of every decode step at once (the new tokens are real): each step
             // reads a prefix instead of concatenating a column onto the last step's mask.
@@ -271,7 +296,7 @@ impl OpenVla {
             let offset = if opts.restrict_to_actions { self.action_token_range().0 } else { 0 };
             for step in 0..opts.action_dim {
                 let (idx, lp, ent) = time_stage(timings.as_deref_mut().map(|t| &mut t.sampling), dev, || {
-                    choose(&self.head_logits(&cur, opts), opts.temperature)
+                    choose(&decoder.head_logits(&cur, opts), opts.temperature)
                 });
                 let tok = &idx + offset;
                 toks.push(tok.shallow_clone());
@@ -283,8 +308,8 @@ impl OpenVla {
                 cur = time_stage(timings.as_deref_mut().map(|t| &mut t.decode), dev, || {
                     pos += 1;
                     let mask = decode_mask.narrow(1, 0, prompt_len + step + 1);
-                    let emb = self.language_model.embed(&tok.view([-1, 1]));
-                    self.language_model.forward_embeds(&emb, &pos, &mask, Some(&mut cache)).squeeze_dim(1)
+                    let emb = decoder.language_model.embed(&tok.view([-1, 1]));
+                    decoder.language_model.forward_embeds(&emb, &pos, &mask, Some(&mut cache)).squeeze_dim(1)
                 });
             }
             Ok(ActionOutput {

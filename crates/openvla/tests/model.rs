@@ -557,3 +557,53 @@ fn merged_sampler_follows_adapter_updates() {
         previous = Some(merged);
     }
 }
+
+/// `sample_from_patches_decoding_with`: the prefill of one model hands its KV cache and hidden
+/// state to another for the decode steps and every token's head. With a second copy of the same
+/// f32 weights it is `sample_from_patches` exactly; with a bf16 prefill it stays close; and the
+/// decoder's head, not the prefill model's, scores all 7 tokens.
+#[test]
+fn decoding_with_another_model_continues_the_prefill() {
+    let _g = serial();
+    let (dir, ck) = tiny_ckpt();
+    let m = &ck.model;
+    let twin = load(dir.path(), LoadOptions::default()).unwrap();
+    let tok = ck.tokenizer.as_ref().unwrap();
+    let pv = preprocess_images(&images(4, 64, 13), 64, true).unwrap();
+    let batch = tok.encode_batch(&INSTR, Device::Cpu).unwrap();
+    let patches = tch::no_grad(|| m.patch_embeddings(&pv)).unwrap();
+    for opts in [SampleOptions { temperature: 0.0, ..Default::default() }, SampleOptions::default()] {
+        tch::manual_seed(7);
+        let alone = m.sample_from_patches(&patches, &batch, &opts).unwrap();
+        tch::manual_seed(7);
+        let handed = m.sample_from_patches_decoding_with(&twin.model, &patches, &batch, &opts, None).unwrap();
+        assert!(alone.tokens.equal(&handed.tokens), "{opts:?}: tokens differ");
+        assert!(alone.log_probs.equal(&handed.log_probs), "{opts:?}: log-probs differ");
+        assert!(alone.hidden.equal(&handed.hidden));
+    }
+
+    // A bf16 prefill, f32 decode: the f32 scorer's log-probs of the same tokens are close.
+    let bf16 = load(dir.path(), LoadOptions { kind: Kind::BFloat16, ..LoadOptions::default() }).unwrap();
+    let greedy = SampleOptions { temperature: 0.0, ..Default::default() };
+    let bf16_patches = tch::no_grad(|| bf16.model.patch_embeddings(&pv)).unwrap();
+    let mixed =
+        bf16.model.sample_from_patches_decoding_with(m, &bf16_patches, &batch, &greedy, None).unwrap();
+    assert_eq!(mixed.hidden.kind(), Kind::Float, "the decoder's dtype");
+    let scored = m.score_from_patches(&patches, &batch, &mixed.tokens, &greedy).unwrap();
+    let gap = max_abs_diff(&scored.log_probs, &mixed.log_probs);
+    assert!(gap > 0.0 && gap < 0.3, "bf16 prefill + f32 decode vs the f32 scorer: |Δ log π| = {gap}");
+
+    // A decoder whose action rows of lm_head are zero: every token, the first included, is
+    // then scored uniformly over the 256 bins.
+    let (start, n) = twin.model.action_token_range();
+    tch::no_grad(|| {
+        let _ = twin.model.language_model.lm_head.weight.narrow(0, start, n).zero_();
+    });
+    let flat = m.sample_from_patches_decoding_with(&twin.model, &patches, &batch, &greedy, None).unwrap();
+    let uniform = -(256f64).ln();
+    assert!(
+        to_vec_f(&flat.log_probs).iter().all(|&lp| (f64::from(lp) - uniform).abs() < 1e-5),
+        "log-probs {:?}, expected {uniform} everywhere",
+        to_vec_f(&flat.log_probs)
+    );
+}

@@ -228,12 +228,12 @@ impl TrainConfig {
                 "ppo.episode_weighting must be \"step\" or \"episode\"",
             ),
             (
-                !matches!(p.rollout_dtype.as_str(), "f32" | "bf16"),
-                "ppo.rollout_dtype must be \"f32\" or \"bf16\"",
+                !matches!(p.rollout_dtype.as_str(), "f32" | "bf16" | "mixed"),
+                "ppo.rollout_dtype must be \"f32\", \"bf16\" or \"mixed\"",
             ),
             (
-                p.rollout_dtype == "bf16" && self.model.actor != "openvla",
-                "ppo.rollout_dtype = \"bf16\" is for the OpenVLA actor (model.actor = \"openvla\")",
+                p.rollout_dtype != "f32" && self.model.actor != "openvla",
+                "ppo.rollout_dtype = \"bf16\" or \"mixed\" is for the OpenVLA actor (model.actor = \"openvla\")",
             ),
             (
                 !["fixed", "random"].contains(&self.demos.init_states.as_str()),

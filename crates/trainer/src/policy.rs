@@ -23,9 +23,12 @@ pub struct Policy {
     prompt_cache: openvla::preprocess::PromptCache,
     /// RL's LoRA adapters (their own VarStore: the actor's trained variables), if any.
     lora: Option<(nn::VarStore, openvla::Lora)>,
-    /// `ppo.rollout_dtype = "bf16"`: the RL rollout samples with a bf16 copy of the (merged)
-    /// weights, copied from the f32 ones when each rollout starts.
+    /// `ppo.rollout_dtype = "bf16"` or `"mixed"`: the RL rollout samples with a bf16 copy of
+    /// the (merged) weights, copied from the f32 ones when each rollout starts.
     sampler: Option<(nn::VarStore, OpenVla)>,
+    /// `"mixed"`: the sampler's prefill hands its cache to the f32 model for the decode steps
+    /// and action heads.
+    decode_in_f32: bool,
     /// `act` and `values` use the sampler (RL rollouts only: evaluation stays f32).
     in_rollout: bool,
 }
@@ -103,6 +106,7 @@ impl Policy {
             prompt_cache: Default::default(),
             lora: None,
             sampler: None,
+            decode_in_f32: false,
             in_rollout: false,
         })
     }
@@ -134,7 +138,7 @@ impl Policy {
         }
         match ppo.rollout_dtype.as_str() {
             "f32" => self.sampler = None,
-            "bf16" if self.sampler.is_none() => {
+            "bf16" | "mixed" if self.sampler.is_none() => {
                 let mut vs = nn::VarStore::new(self.device());
                 let model = OpenVla::new(
                     &vs.root(),
@@ -148,9 +152,10 @@ impl Policy {
                 }
                 self.sampler = Some((vs, model));
             }
-            "bf16" => {}
-            other => bail!("ppo.rollout_dtype = {other:?}: expected f32 or bf16"),
+            "bf16" | "mixed" => {}
+            other => bail!("ppo.rollout_dtype = {other:?}: expected f32, bf16 or mixed"),
         }
+        self.decode_in_f32 = ppo.rollout_dtype == "mixed";
         Ok(())
     }
 
@@ -178,6 +183,24 @@ impl Policy {
         match &self.sampler {
             Some((_, model)) if self.in_rollout => model,
             _ => &self.checkpoint.model,
+        }
+    }
+
+    /// In rollouts with a bf16 sampler: decode steps and heads with the f32 weights (`"mixed"`)
+    /// or in bf16 (`"bf16"`); `prepare_for_rl` sets it from `ppo.rollout_dtype` (benchmarks
+    /// switch it between runs of one policy).
+    pub fn set_decode_in_f32(&mut self, on: bool) {
+        self.decode_in_f32 = on;
+    }
+
+    /// `acting_model` and the model that runs its decode steps: itself, or with
+    /// `ppo.rollout_dtype = "mixed"` in a rollout the f32 policy beside the bf16 sampler.
+    fn acting_models(&mut self) -> (&OpenVla, &OpenVla) {
+        self.set_merged(true);
+        match &self.sampler {
+            Some((_, model)) if self.in_rollout && self.decode_in_f32 => (model, &self.checkpoint.model),
+            Some((_, model)) if self.in_rollout => (model, model),
+            _ => (&self.checkpoint.model, &self.checkpoint.model),
         }
     }
 
@@ -280,11 +303,12 @@ impl Policy {
             time_stage(timings.as_deref_mut().map(|t| &mut t.preprocess), dev, || self.pixel_values(images))?;
         let prompts =
             time_stage(timings.as_deref_mut().map(|t| &mut t.prompts), dev, || self.prompts(instructions))?;
-        let model = self.acting_model();
+        let (model, decoder) = self.acting_models();
         let patches = time_stage(timings.as_deref_mut().map(|t| &mut t.vision), dev, || {
             tch::no_grad(|| model.patch_embeddings(&pixels))
         })?;
-        let out = model.sample_from_patches_timed(
+        let out = model.sample_from_patches_decoding_with(
+            decoder,
             &patches,
             &prompts,
             &Self::options(temperature),
@@ -579,6 +603,31 @@ mod tests {
         assert!(moved_by > 0.5, "the adapters' change moved log π by only {moved_by}");
         policy.set_in_rollout(false);
         assert_eq!(policy.act(&obs, &instr, 0.0).unwrap().patches.kind(), Kind::Float);
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
+    /// `ppo.rollout_dtype = "mixed"`: in rollouts the bf16 copy runs the towers and the prefill
+    /// (bf16 patch embeddings), the f32 weights the decode steps (an f32 hidden state), closer
+    /// to the f32 scorer than the all-bf16 sampler; outside rollouts the f32 policy acts.
+    #[test]
+    fn the_mixed_sampler_decodes_with_the_f32_weights() {
+        let (mut policy, dir) = tiny_policy("mixed");
+        let mut ppo = crate::config::TrainConfig::load(None, &[]).unwrap().ppo;
+        ppo.lora_rank = 4;
+        ppo.rollout_dtype = "mixed".into();
+        policy.prepare_for_rl(&ppo, 0).unwrap();
+        let (obs, instr) = (images(4), ["pick up the blue can and lift it"; 4]);
+        policy.set_in_rollout(true);
+        tch::manual_seed(3);
+        let mixed = policy.act(&obs, &instr, 1.0).unwrap();
+        assert_eq!(mixed.patches.kind(), Kind::BFloat16, "the bf16 copy runs the towers");
+        assert_eq!(mixed.out.hidden.kind(), Kind::Float, "the f32 weights decode");
+        let scored = policy.score_patches(&mixed.patches, &instr, &mixed.out.tokens, 1.0).unwrap();
+        let gap = (&mixed.logp - &scored.logp).abs().max().double_value(&[]);
+        assert!(gap > 0.0 && gap < 0.5, "mixed sampler vs f32 scorer: |Δ log π| = {gap}");
+        policy.set_in_rollout(false);
+        let outside = policy.act(&obs, &instr, 0.0).unwrap();
+        assert_eq!(outside.patches.kind(), Kind::Float);
         std::fs::remove_dir_all(dir).unwrap();
     }
 }

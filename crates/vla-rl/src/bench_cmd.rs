@@ -56,8 +56,13 @@ pub struct RolloutBenchArgs {
     /// Rust loops to run: `sequential` (`env.overlap = false`: infer all N, then step all N),
     /// `overlapped` (the trainer's default, `env.overlap = true`: two env groups, one steps
     /// while the other's actions are inferred), and either with `-bf16` (`ppo.rollout_dtype =
-    /// "bf16"`: the sampler runs a bf16 copy of the weights).
-    #[arg(long, value_delimiter = ',', default_value = "sequential,overlapped,overlapped-bf16")]
+    /// "bf16"`: the sampler runs a bf16 copy of the weights) or `-mixed` (`"mixed"`: that copy
+    /// for the towers and the prefill, the f32 weights for the decode steps and heads).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "sequential,overlapped,overlapped-bf16,overlapped-mixed"
+    )]
     pub modes: Vec<String>,
     /// Also run the Python baseline (benches/baseline/rollout_torch.py) and report the ratio.
     #[arg(long)]
@@ -215,7 +220,7 @@ pub fn rollout(args: RolloutBenchArgs) -> Result<()> {
     // As the trainer's RL stage at its defaults: vision frozen (patch embeddings stored), LoRA
     // adapters on the LLM, merged for sampling (the same matmuls as the base weights).
     let mut ppo = trainer::config::TrainConfig::load(None, &[])?.ppo;
-    if args.modes.iter().any(|m| m.ends_with("-bf16")) {
+    if args.modes.iter().any(|m| m.ends_with("-bf16") || m.ends_with("-mixed")) {
         ppo.rollout_dtype = "bf16".into();
     }
     policy.prepare_for_rl(&ppo, args.seed)?;
@@ -227,9 +232,10 @@ pub fn rollout(args: RolloutBenchArgs) -> Result<()> {
     let mut runs = Vec::new();
     for mode in &args.modes {
         eprintln!("bench rollout: vla-rl, {mode}");
-        let &(_, column, overlapped, bf16) = MODES.iter().find(|(name, ..)| name == mode).expect("checked");
+        let &(_, column, overlapped, dtype) = MODES.iter().find(|(name, ..)| name == mode).expect("checked");
         // The sampler (bf16 or not) is what rollouts use; outside them the f32 policy acts.
-        policy.set_in_rollout(bf16);
+        policy.set_decode_in_f32(dtype == "mixed");
+        policy.set_in_rollout(dtype != "f32");
         let run = run_rust(&mut policy, &args, &names, overlapped, column);
         policy.set_in_rollout(false);
         runs.push(run?);
@@ -276,12 +282,14 @@ impl Specs {
     }
 }
 
-/// The Rust loops: (mode name, breakdown column, overlapped, bf16 sampler).
-const MODES: [(&str, &str, bool, bool); 4] = [
-    ("sequential", "vla-rl sequential", false, false),
-    ("overlapped", "vla-rl overlapped", true, false),
-    ("sequential-bf16", "vla-rl sequential bf16", false, true),
-    ("overlapped-bf16", "vla-rl overlapped bf16", true, true),
+/// The Rust loops: (mode name, breakdown column, overlapped, `ppo.rollout_dtype`).
+const MODES: [(&str, &str, bool, &str); 6] = [
+    ("sequential", "vla-rl sequential", false, "f32"),
+    ("overlapped", "vla-rl overlapped", true, "f32"),
+    ("sequential-bf16", "vla-rl sequential bf16", false, "bf16"),
+    ("overlapped-bf16", "vla-rl overlapped bf16", true, "bf16"),
+    ("sequential-mixed", "vla-rl sequential mixed", false, "mixed"),
+    ("overlapped-mixed", "vla-rl overlapped mixed", true, "mixed"),
 ];
 
 fn run_rust(
@@ -390,7 +398,13 @@ fn run_rust(
             } else {
                 format!("vla-rl, sequential (env.overlap = false; {} workers", args.workers.min(n))
             };
-            let sampler = if column.ends_with("bf16") { "; bf16 sampler" } else { "" };
+            let sampler = if column.ends_with("bf16") {
+                "; bf16 sampler"
+            } else if column.ends_with("mixed") {
+                "; mixed sampler: bf16 towers and prefill, f32 decode"
+            } else {
+                ""
+            };
             format!("{schedule}{sampler})")
         },
         env_steps: n * args.steps,
@@ -618,6 +632,13 @@ fn where_the_time_goes(runs: &[Run]) -> String {
             s,
             "- The bf16 sampler, overlapped: {f32_:.1} -> {bf16:.1} env-steps/s ({:.2}x).",
             bf16 / f32_
+        );
+    }
+    if let (Some(bf16), Some(mixed)) = (rate("vla-rl overlapped bf16"), rate("vla-rl overlapped mixed")) {
+        let _ = writeln!(
+            s,
+            "- f32 decode steps beside the bf16 prefill (mixed), overlapped: {bf16:.1} -> {mixed:.1} env-steps/s ({:.2}x).",
+            mixed / bf16
         );
     }
     if let (Some(ours), Some(theirs)) = (rate("vla-rl overlapped bf16"), rate("baseline bf16")) {
