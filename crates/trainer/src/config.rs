@@ -122,6 +122,10 @@ pub struct PpoSection {
     /// HyperVLA: log σ of the Gaussian over the normalised continuous actions when RL starts
     /// (SFT does not train σ; a resumed run loads the trained one from its checkpoint).
     pub hypervla_log_std: f64,
+    /// What RL trains of the HyperVLA actor: `"all"` (the hypernetwork but its frozen text
+    /// table, and log σ) or `"head_biases"` (the heads' biases and log σ: one episode-independent
+    /// offset per generated weight, 76k numbers for `hypervla-tiny` against 10M).
+    pub hypervla_train: String,
     pub critic_lr: f64,
     pub epochs: usize,
     pub minibatch_size: usize,
@@ -226,6 +230,10 @@ impl TrainConfig {
             (
                 !matches!(p.episode_weighting.as_str(), "step" | "episode"),
                 "ppo.episode_weighting must be \"step\" or \"episode\"",
+            ),
+            (
+                !matches!(p.hypervla_train.as_str(), "all" | "head_biases"),
+                "ppo.hypervla_train must be \"all\" or \"head_biases\"",
             ),
             (
                 !matches!(p.rollout_dtype.as_str(), "f32" | "bf16" | "mixed"),

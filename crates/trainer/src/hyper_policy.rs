@@ -298,6 +298,13 @@ impl Actor for HyperPolicy {
             }
             self.vision_trains = false;
         }
+        if ppo.hypervla_train == "head_biases" {
+            for (name, mut t) in self.checkpoint.vs.variables() {
+                if !(name == "log_std" || (name.starts_with("hypernet.heads.") && name.ends_with(".bias"))) {
+                    let _ = t.requires_grad_(false);
+                }
+            }
+        }
         Ok(())
     }
 
@@ -374,5 +381,30 @@ mod tests {
         }
         let v = policy.values(&images(2, 4), &instr[..2], &[2, 0]).unwrap();
         assert_eq!(v.size(), [2]);
+    }
+
+    /// `ppo.hypervla_train = "head_biases"`: the update's gradient reaches the heads' biases and
+    /// log σ only; the heads' weights, the context encoder and the vision get none.
+    #[test]
+    fn head_bias_training_leaves_the_rest_of_the_hypernetwork_alone() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut policy = HyperPolicy::create("hypervla-tiny", dir.path(), 32, Device::Cpu, 1).unwrap();
+        let mut ppo = crate::config::TrainConfig::load(None, &[]).unwrap().ppo;
+        ppo.hypervla_train = "head_biases".into();
+        policy.prepare_for_rl(&ppo, 0).unwrap();
+        let instr = ["pick up the blue can", "open the top drawer"];
+        let acted = policy.act(&images(2, 5), &instr, &[0, 1], &[true; 2], 1.0).unwrap();
+        let scored = policy.score(&acted.observation, &instr, &acted.action, 1.0).unwrap();
+        scored.logp.sum(Kind::Float).backward();
+        let vars = policy.checkpoint.vs.variables();
+        let with_grad: Vec<&String> =
+            vars.iter().filter(|(_, t)| t.grad().defined()).map(|(n, _)| n).collect();
+        assert!(with_grad.contains(&&"log_std".to_string()), "{with_grad:?}");
+        let biases = vars.keys().filter(|n| n.starts_with("hypernet.heads.") && n.ends_with(".bias")).count();
+        assert!(biases > 0);
+        assert_eq!(with_grad.len(), biases + 1, "only the head biases and log σ: {with_grad:?}");
+        assert!(with_grad
+            .iter()
+            .all(|n| *n == "log_std" || (n.starts_with("hypernet.heads.") && n.ends_with(".bias"))));
     }
 }
