@@ -179,11 +179,7 @@ impl Policy {
     /// The model `act` and `values` run: the f32 policy (merged), or in a rollout the bf16
     /// sampler.
     fn acting_model(&mut self) -> &OpenVla {
-        self.set_merged(true);
-        match &self.sampler {
-            Some((_, model)) if self.in_rollout => model,
-            _ => &self.checkpoint.model,
-        }
+        self.acting_models().0
     }
 
     /// In rollouts with a bf16 sampler: decode steps and heads with the f32 weights (`"mixed"`)
