@@ -264,11 +264,18 @@ impl OpenVla {
         mut timings: Option<&mut SampleTimings>,
     ) -> Result<ActionOutput> {
         let dev = self.device();
-        ensure!(decoder.device() == dev, "the decoder is on {:?}, the prefill on {dev:?}", decoder.device());
-        ensure!(
-            decoder.config == self.config,
-            "the decoder's config differs from the prefill model's (it must hold the same weights)"
-        );
+        // (Checked only for a second model: this runs once per env step.)
+        if !std::ptr::eq(decoder, self) {
+            ensure!(
+                decoder.device() == dev,
+                "the decoder is on {:?}, the prefill on {dev:?}",
+                decoder.device()
+            );
+            ensure!(
+                decoder.config == self.config,
+                "the decoder's config differs from the prefill model's (it must hold the same weights)"
+            );
+        }
         tch::no_grad(|| {
             let mm = time_stage(timings.as_deref_mut().map(|t| &mut t.assemble), dev, || {
                 self.multimodal_inputs_from_patches(patches, &prompts.input_ids, &prompts.attention_mask)
@@ -399,27 +406,27 @@ fn last_real_index(mask: &Tensor) -> Tensor {
 }
 
 fn log_softmax_entropy(logits: &Tensor, temperature: f64) -> (Tensor, Tensor) {
-    let logp = log_softmax_at(logits, temperature);
-    let ent = -(logp.exp() * &logp).sum_dim_intlist(-1, false, Kind::Float);
+    let (logp, _, ent) = distribution(logits, temperature);
     (logp, ent)
 }
 
-/// log softmax(logits / T) in f32 (T <= 0 counts as 1; T = 1 skips the division, which is exact).
-fn log_softmax_at(logits: &Tensor, temperature: f64) -> Tensor {
+/// log softmax(logits / T) in f32, its probabilities and its entropy (T <= 0 counts as 1; at
+/// T = 1 the division, exact anyway, is skipped).
+fn distribution(logits: &Tensor, temperature: f64) -> (Tensor, Tensor, Tensor) {
     let tau = if temperature > 0.0 { temperature } else { 1.0 };
-    if tau == 1.0 {
+    let logp = if tau == 1.0 {
         logits.log_softmax(-1, Kind::Float)
     } else {
         (logits / tau).log_softmax(-1, Kind::Float)
-    }
+    };
+    let probs = logp.exp();
+    let ent = -(&probs * &logp).sum_dim_intlist(-1, false, Kind::Float);
+    (logp, probs, ent)
 }
 
 /// Picks an index per row of [B, V] logits: greedy (temperature <= 0) or a temperature sample.
 fn choose(logits: &Tensor, temperature: f64) -> (Tensor, Tensor, Tensor) {
-    let logp = log_softmax_at(logits, temperature);
-    // The probabilities serve both the entropy and the draw.
-    let probs = logp.exp();
-    let ent = -(&probs * &logp).sum_dim_intlist(-1, false, Kind::Float);
+    let (logp, probs, ent) = distribution(logits, temperature);
     let idx =
         if temperature > 0.0 { probs.multinomial(1, true).squeeze_dim(1) } else { logits.argmax(-1, false) };
     let lp = logp.gather(1, &idx.view([-1, 1]), false).squeeze_dim(1);

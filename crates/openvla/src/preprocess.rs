@@ -27,34 +27,24 @@ pub fn preprocess_images(images: &Tensor, image_size: i64, fused: bool) -> Resul
     let size = images.size();
     ensure!(size.len() == 4 && size[3] == 3, "images must be [B,H,W,3] RGB, got {size:?}");
     let dev = images.device();
-    let native = size[1] == image_size && size[2] == image_size;
-    // Both towers' copies of the channels, made before the float conversion when it is cheapest
-    // (uint8 at native size: a quarter of the bytes).
     let towers = if fused { 2 } else { 1 };
     let chw = images.permute([0, 3, 1, 2]);
-    let x = if native {
-        // Channels-first and both towers' copies in uint8 (a quarter of the bytes), then float.
-        let x = chw.contiguous();
-        let x = if towers == 2 { x.repeat([1, 2, 1, 1]) } else { x };
-        x.to_kind(Kind::Float)
+    let x = if size[1] == image_size && size[2] == image_size {
+        // Channels-first in uint8: the towers' copies below then move a quarter of the bytes.
+        chw.contiguous()
+    } else if images.kind() == Kind::Uint8 && dev == Device::Cpu {
+        // (The uint8 antialias kernel exists on CPU only.)
+        chw.contiguous()
+            .internal_upsample_bicubic2d_aa([image_size, image_size], false, None, None)
+            .to_kind(Kind::Float)
     } else {
-        let x = if images.kind() == Kind::Uint8 && dev == Device::Cpu {
-            // (The uint8 antialias kernel exists on CPU only.)
-            chw.contiguous()
-                .internal_upsample_bicubic2d_aa([image_size, image_size], false, None, None)
-                .to_kind(Kind::Float)
-        } else {
-            chw.to_kind(Kind::Float)
-                .internal_upsample_bicubic2d_aa([image_size, image_size], false, None, None)
-                .round()
-                .clamp(0.0, 255.0)
-        };
-        if towers == 2 {
-            x.repeat([1, 2, 1, 1])
-        } else {
-            x
-        }
+        chw.to_kind(Kind::Float)
+            .internal_upsample_bicubic2d_aa([image_size, image_size], false, None, None)
+            .round()
+            .clamp(0.0, 255.0)
     };
+    let x = if towers == 2 { x.repeat([1, 2, 1, 1]) } else { x };
+    let mut x = x.to_kind(Kind::Float);
     // (x / 255 - mean) / std as x * 1/(255 std) - mean/std, in place on the fresh float copy:
     // within 1e-6 of the two-step form, ~5x faster (out-of-place and addcmul broadcasts of
     // [1, C, 1, 1] are slow paths on CPU).
@@ -66,7 +56,6 @@ pub fn preprocess_images(images: &Tensor, image_size: i64, fused: bool) -> Resul
     let channels = 3 * towers;
     let scale = Tensor::from_slice(&scale).to_device(dev).view([1, channels, 1, 1]);
     let shift = Tensor::from_slice(&shift).to_device(dev).view([1, channels, 1, 1]);
-    let mut x = x;
     let _ = x.g_mul_(&scale);
     let _ = x.g_add_(&shift);
     Ok(x)
