@@ -562,16 +562,22 @@ mod tests {
         std::fs::remove_dir_all(dir).unwrap();
     }
 
+    /// A tiny policy set up for RL (LoRA rank 4) with `ppo.rollout_dtype = rollout_dtype`.
+    fn rl_policy(rollout_dtype: &str) -> (Policy, PathBuf) {
+        let (mut policy, dir) = tiny_policy(rollout_dtype);
+        let mut ppo = crate::config::TrainConfig::load(None, &[]).unwrap().ppo;
+        ppo.lora_rank = 4;
+        ppo.rollout_dtype = rollout_dtype.into();
+        policy.prepare_for_rl(&ppo, 0).unwrap();
+        (policy, dir)
+    }
+
     /// `ppo.rollout_dtype = "bf16"`: inside rollouts the policy acts through a bf16 copy of the
     /// merged weights (its patch embeddings are bf16), close to the f32 scorer; outside them it
     /// acts in f32 as before; after the weights change, the next rollout's copy follows them.
     #[test]
     fn the_bf16_sampler_acts_in_rollouts_only_and_follows_the_weights() {
-        let (mut policy, dir) = tiny_policy("bf16");
-        let mut ppo = crate::config::TrainConfig::load(None, &[]).unwrap().ppo;
-        ppo.lora_rank = 4;
-        ppo.rollout_dtype = "bf16".into();
-        policy.prepare_for_rl(&ppo, 0).unwrap();
+        let (mut policy, dir) = rl_policy("bf16");
         let (obs, instr) = (images(4), ["pick up the blue can and lift it"; 4]);
         let f32_act = policy.act(&obs, &instr, 0.0).unwrap();
         assert_eq!(f32_act.patches.kind(), Kind::Float, "outside rollouts the f32 policy acts");
@@ -607,11 +613,7 @@ mod tests {
     /// to the f32 scorer than the all-bf16 sampler; outside rollouts the f32 policy acts.
     #[test]
     fn the_mixed_sampler_decodes_with_the_f32_weights() {
-        let (mut policy, dir) = tiny_policy("mixed");
-        let mut ppo = crate::config::TrainConfig::load(None, &[]).unwrap().ppo;
-        ppo.lora_rank = 4;
-        ppo.rollout_dtype = "mixed".into();
-        policy.prepare_for_rl(&ppo, 0).unwrap();
+        let (mut policy, dir) = rl_policy("mixed");
         let (obs, instr) = (images(4), ["pick up the blue can and lift it"; 4]);
         policy.set_in_rollout(true);
         tch::manual_seed(3);

@@ -236,7 +236,7 @@ pub fn rollout(args: RolloutBenchArgs) -> Result<()> {
         // The sampler (bf16 or not) is what rollouts use; outside them the f32 policy acts.
         policy.set_decode_in_f32(dtype == "mixed");
         policy.set_in_rollout(dtype != "f32");
-        let run = run_rust(&mut policy, &args, &names, overlapped, column);
+        let run = run_rust(&mut policy, &args, &names, overlapped, column, dtype);
         policy.set_in_rollout(false);
         runs.push(run?);
     }
@@ -298,6 +298,7 @@ fn run_rust(
     names: &[String],
     overlapped: bool,
     column: &'static str,
+    dtype: &str,
 ) -> Result<Run> {
     let n = args.envs;
     let count = if overlapped { 2 } else { 1 };
@@ -398,12 +399,10 @@ fn run_rust(
             } else {
                 format!("vla-rl, sequential (env.overlap = false; {} workers", args.workers.min(n))
             };
-            let sampler = if column.ends_with("bf16") {
-                "; bf16 sampler"
-            } else if column.ends_with("mixed") {
-                "; mixed sampler: bf16 towers and prefill, f32 decode"
-            } else {
-                ""
+            let sampler = match dtype {
+                "bf16" => "; bf16 sampler",
+                "mixed" => "; mixed sampler: bf16 towers and prefill, f32 decode",
+                _ => "",
             };
             format!("{schedule}{sampler})")
         },
