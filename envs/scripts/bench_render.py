@@ -51,6 +51,15 @@ def main():
               f"vs the first row: mean |diff| {np.mean(diffs):.4f} grey levels, "
               f"{changed}/{pixels} pixels off by > 8")
     S.RENDER_STACKS = ours
+    # The floor of a frame: the same render with every geom hidden (group 5 is not drawn).
+    env = V.make(names[0], image_size=a.size)
+    env.model.geom_group[:] = 5
+    env.render()
+    t0 = time.perf_counter()
+    for _ in range(a.renders):
+        env.render()
+    print(f"no geoms ({names[0]}): {1e3 * (time.perf_counter() - t0) / a.renders:.3f} ms per render")
+    env.close()
 
 
 if __name__ == "__main__":

@@ -46,8 +46,8 @@ TIMESTEP = 0.004
 WELD_SOLREF = 0.008                        # weld time constant (>= 2 timesteps)
 # Stacks of MuJoCo's built-in cylinder/sphere meshes (default 16). llvmpipe rasterises on the
 # CPU, so vertex count is most of a 64 px frame's cost: 4 stacks halve the render time of the
-# 40 tasks (0.66 -> 0.34 ms) while the images stay within a few pixels of the default's
-# (envs/tests/test_envs.py::test_render_quality_matches_the_default).
+# 40 tasks (0.58 -> 0.32 ms, envs/scripts/bench_render.py) while the images stay within a few
+# pixels of the default's (envs/tests/test_envs.py::test_render_quality_matches_the_default).
 RENDER_STACKS = 4
 MOCAP_INTERP = 5                           # substeps over which the mocap target moves to its new pose
 SUBSTEPS = 10                              # physics steps per control step (control at 25 Hz)
