@@ -22,7 +22,8 @@ pub struct Acted {
     pub action: Tensor,
     /// What the update's scoring pass starts from, each part [B, ...] (row b is sample b):
     /// cached patch embeddings, or images when vision trains; HyperVLA adds the episode's
-    /// first-image token, from which the update regenerates the policy with gradients.
+    /// first-image token, from which the update regenerates the policy with gradients, and the
+    /// step's exploration noise state n_{t-1} (zeros for white noise).
     pub observation: Vec<Tensor>,
 }
 
@@ -101,13 +102,17 @@ pub fn create(config: &TrainConfig, init: &str, scratch: &Path, device: Device) 
         "openvla" => {
             Box::new(crate::policy::Policy::create(init, scratch, m.value_mlp_dim, device, config.seed)?)
         }
-        "hypervla" => Box::new(crate::hyper_policy::HyperPolicy::create(
-            init,
-            scratch,
-            m.value_mlp_dim,
-            device,
-            config.seed,
-        )?),
+        "hypervla" => {
+            let mut policy = crate::hyper_policy::HyperPolicy::create(
+                init,
+                scratch,
+                m.value_mlp_dim,
+                device,
+                config.seed,
+            )?;
+            policy.set_noise_correlation(config.ppo.hypervla_noise_correlation)?;
+            Box::new(policy)
+        }
         other => bail!("model.actor = {other:?}: expected openvla or hypervla"),
     })
 }

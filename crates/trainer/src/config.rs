@@ -126,6 +126,10 @@ pub struct PpoSection {
     /// table, and log σ) or `"head_biases"` (the heads' biases and log σ: one episode-independent
     /// offset per generated weight, 76k numbers for `hypervla-tiny` against 10M).
     pub hypervla_train: String,
+    /// HyperVLA: correlation ρ in [0, 1) of the exploration noise from one step to the next (an
+    /// AR(1) process with the Gaussian's σ as its marginal; `hypervla::distribution`), in
+    /// rollouts and in evaluation at temperature > 0. 0: white noise.
+    pub hypervla_noise_correlation: f64,
     pub critic_lr: f64,
     pub epochs: usize,
     pub minibatch_size: usize,
@@ -234,6 +238,10 @@ impl TrainConfig {
             (
                 !matches!(p.hypervla_train.as_str(), "all" | "head_biases"),
                 "ppo.hypervla_train must be \"all\" or \"head_biases\"",
+            ),
+            (
+                !(0.0..1.0).contains(&p.hypervla_noise_correlation),
+                "ppo.hypervla_noise_correlation must be in [0, 1)",
             ),
             (
                 !matches!(p.rollout_dtype.as_str(), "f32" | "bf16" | "mixed"),
@@ -379,5 +387,19 @@ mod tests {
         std::fs::write(&file, DEFAULT_TOML.replace("[eval]", "[eval]\nepisodes = 3")).unwrap();
         let err = format!("{:#}", TrainConfig::load(Some(&file), &[]).unwrap_err());
         assert!(err.contains("bad.toml") && err.contains("episodes"), "{err}");
+        let err = format!(
+            "{:#}",
+            TrainConfig::load(None, &["ppo.hypervla_noise_correlation=1.0".into()]).unwrap_err()
+        );
+        assert!(err.contains("hypervla_noise_correlation"), "{err}");
+    }
+
+    /// configs/hypervla.toml (the HyperVLA recipe) loads over the defaults as documented.
+    #[test]
+    fn the_hypervla_config_file_loads() {
+        let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/hypervla.toml");
+        let c = TrainConfig::load(Some(&file), &[]).unwrap();
+        assert_eq!((c.model.actor.as_str(), c.env.num_envs, c.ppo.minibatch_size), ("hypervla", 64, 128));
+        assert_eq!(c.ppo.iterations, TrainConfig::load(None, &[]).unwrap().ppo.iterations);
     }
 }

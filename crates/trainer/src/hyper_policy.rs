@@ -25,12 +25,16 @@ pub struct HyperPolicy {
     /// Whether the shared ViT trains (then frames are encoded with gradients and the update
     /// re-encodes them); `prepare_for_rl` freezes it unless `ppo.train_vision`.
     vision_trains: bool,
+    /// ρ of the exploration noise's AR(1) process (`ppo.hypervla_noise_correlation`; 0: white).
+    noise_correlation: f64,
 }
 
-/// Row e: env e's episode policy and first-image token (`filled[e]`: generated at least once).
+/// Row e: env e's episode policy and first-image token (`filled[e]`: generated at least once),
+/// and its exploration noise state n_{t-1} [A-1] (`hypervla::distribution`).
 struct EpisodeCache {
     weights: Vec<Tensor>,
     image_tokens: Tensor,
+    noise: Tensor,
     filled: Vec<bool>,
 }
 
@@ -69,7 +73,25 @@ impl HyperPolicy {
         tch::manual_seed(seed as i64);
         let critic_vs = nn::VarStore::new(device);
         let value_head = ValueHead::new(&critic_vs.root(), checkpoint.model.config.base.width, value_mlp_dim);
-        Ok(Self { checkpoint, critic_vs, value_head, cache: None, vision_trains: true })
+        Ok(Self {
+            checkpoint,
+            critic_vs,
+            value_head,
+            cache: None,
+            vision_trains: true,
+            noise_correlation: 0.0,
+        })
+    }
+
+    /// Exploration noise correlated in time with `rho` in [0, 1) (0: white noise), for rollouts
+    /// and evaluation alike (`actor::create` sets it from `ppo.hypervla_noise_correlation`).
+    pub fn set_noise_correlation(&mut self, rho: f64) -> Result<()> {
+        ensure!(
+            (0.0..1.0).contains(&rho),
+            "ppo.hypervla_noise_correlation = {rho}: expected a value in [0, 1)"
+        );
+        self.noise_correlation = rho;
+        Ok(())
     }
 
     pub fn model(&self) -> &HyperVla {
@@ -147,6 +169,14 @@ impl HyperPolicy {
         let tokens = class.index_select(0, &rows);
         let instr: Vec<&str> = stale.iter().map(|&b| instructions[b as usize]).collect();
         let fresh = tch::no_grad(|| self.generate(&instr, &tokens))?;
+        // A new episode's noise state starts from the stationary N(0, 1); white noise has none
+        // (and draws nothing, so its random stream is as without the option).
+        let action_dims = self.model().config.action_dim - 1;
+        let fresh_noise = if self.noise_correlation > 0.0 {
+            Tensor::randn([stale.len() as i64, action_dims], (Kind::Float, self.device()))
+        } else {
+            Tensor::zeros([stale.len() as i64, action_dims], (Kind::Float, self.device()))
+        };
         if need > filled {
             // Room for envs not seen yet: grown with zero rows, marked unfilled.
             let grow = |t: &Tensor, old: Option<&Tensor>| {
@@ -162,9 +192,10 @@ impl HyperPolicy {
             let weights =
                 fresh.iter().enumerate().map(|(k, f)| grow(f, old.as_ref().map(|c| &c.weights[k]))).collect();
             let image_tokens = grow(&tokens, old.as_ref().map(|c| &c.image_tokens));
+            let noise = grow(&fresh_noise, old.as_ref().map(|c| &c.noise));
             let mut marks = old.map_or_else(Vec::new, |c| c.filled);
             marks.resize(need, false);
-            self.cache = Some(EpisodeCache { weights, image_tokens, filled: marks });
+            self.cache = Some(EpisodeCache { weights, image_tokens, noise, filled: marks });
         }
         let cache = self.cache.as_mut().expect("allocated");
         let at = ids.index_select(0, &rows);
@@ -173,6 +204,7 @@ impl HyperPolicy {
                 let _ = w.index_copy_(0, &at, f);
             }
             let _ = cache.image_tokens.index_copy_(0, &at, &tokens);
+            let _ = cache.noise.index_copy_(0, &at, &fresh_noise);
         });
         for &b in &stale {
             cache.filled[envs[b as usize]] = true;
@@ -202,19 +234,31 @@ impl Actor for HyperPolicy {
         tch::no_grad(|| {
             let (class, patches) = self.frames(images)?;
             let ids = self.refresh(instructions, envs, new_episode, &class)?;
+            let rho = self.noise_correlation;
             let cache = self.cache.as_ref().expect("refreshed");
             let weights: Vec<Tensor> = cache.weights.iter().map(|w| w.index_select(0, &ids)).collect();
             let out = self.model().step(&weights, &patches);
-            let dist = ActionDistribution::new(&out.head, &self.model().log_std, temperature);
+            // Copies (index_select): the cache is updated in place, the buffer must not be.
+            let noise = cache.noise.index_select(0, &ids);
+            let dist = ActionDistribution::with_noise_state(
+                &out.head,
+                &self.model().log_std,
+                temperature,
+                Some(&noise),
+                rho,
+            );
             let action = dist.sample();
-            // A copy (index_select): the cache is updated in place when episodes start, the
-            // buffer must not be.
+            if rho > 0.0 && temperature > 0.0 {
+                let mut state = self.cache.as_ref().expect("refreshed").noise.shallow_clone();
+                let _ = state.index_copy_(0, &ids, &dist.noise_state(&action));
+            }
+            let cache = self.cache.as_ref().expect("refreshed");
             let tokens = cache.image_tokens.index_select(0, &ids);
             let observation = if self.vision_frozen() {
-                vec![patches, tokens]
+                vec![patches, tokens, noise]
             } else {
                 // Vision trains: the update re-encodes the frames (and uses the tokens as kept).
-                vec![images.to_device(self.device()), tokens]
+                vec![images.to_device(self.device()), tokens, noise]
             };
             Ok(actor::Acted {
                 logp: dist.log_prob(&action),
@@ -233,13 +277,22 @@ impl Actor for HyperPolicy {
         actions: &Tensor,
         temperature: f64,
     ) -> Result<actor::Acted> {
-        let [obs, image_tokens] = observation else {
-            anyhow::bail!("HyperVLA observations are [patches or images, first-image tokens]");
+        let [obs, image_tokens, noise] = observation else {
+            anyhow::bail!(
+                "HyperVLA observations are [patches or images, first-image tokens, noise states]; got {} parts",
+                observation.len()
+            );
         };
         let patches = if obs.kind() == Kind::Uint8 { self.frames(obs)?.1 } else { obs.shallow_clone() };
         let weights = self.generate(instructions, image_tokens)?;
         let out = self.model().step(&weights, &patches);
-        let dist = ActionDistribution::new(&out.head, &self.model().log_std, temperature);
+        let dist = ActionDistribution::with_noise_state(
+            &out.head,
+            &self.model().log_std,
+            temperature,
+            Some(noise),
+            self.noise_correlation,
+        );
         Ok(actor::Acted {
             logp: dist.log_prob(actions),
             entropy: dist.entropy(),
@@ -381,6 +434,47 @@ mod tests {
         }
         let v = policy.values(&images(2, 4), &instr[..2], &[2, 0]).unwrap();
         assert_eq!(v.size(), [2]);
+    }
+
+    /// Correlated exploration: each env carries its noise state n = (a - μ) / σ from step to
+    /// step, a new episode starts a fresh one, and the update scores the stored actions given
+    /// the stored states exactly as the rollout sampled them.
+    #[test]
+    fn correlated_noise_state_is_carried_per_env_and_scored() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut policy = HyperPolicy::create("hypervla-tiny", dir.path(), 32, Device::Cpu, 1).unwrap();
+        assert!(policy.set_noise_correlation(1.0).is_err());
+        policy.set_noise_correlation(0.9).unwrap();
+        let ppo = crate::config::TrainConfig::load(None, &[]).unwrap().ppo;
+        policy.prepare_for_rl(&ppo, 0).unwrap();
+        let instr = ["pick up the blue can", "open the top drawer", "pick up the blue can"];
+        let first = policy.act(&images(3, 2), &instr, &[0, 1, 2], &[true; 3], 1.0).unwrap();
+        let second = policy.act(&images(3, 3), &instr, &[0, 1, 2], &[false, true, false], 1.0).unwrap();
+        // The first step's standardised noise, from its own policy and patches.
+        let weights = tch::no_grad(|| policy.generate(&instr, &first.observation[1])).unwrap();
+        let head = policy.model().step(&weights, &first.observation[0]).head;
+        let mean = head.select(1, 0).narrow(1, 0, 6);
+        let sigma = policy.model().log_std.exp();
+        let carried = (first.action.narrow(1, 0, 6) - mean) / sigma;
+        for env in [0, 2] {
+            let diff = (second.observation[2].get(env) - carried.get(env)).abs().max().double_value(&[]);
+            assert!(diff < 1e-4, "env {env}: stored noise state off by {diff}");
+        }
+        assert!(
+            !second.observation[2].get(1).allclose(&carried.get(1), 1e-3, 1e-3, false),
+            "a new episode restarts"
+        );
+        let scored = policy.score(&second.observation, &instr, &second.action, 1.0).unwrap();
+        let diff = (&scored.logp - &second.logp).abs().max().double_value(&[]);
+        assert!(diff < 1e-4, "rollout and update log-probs differ by {diff}");
+        let mut white = second.observation.iter().map(Tensor::shallow_clone).collect::<Vec<_>>();
+        white[2] = white[2].zeros_like();
+        let unconditioned = policy.score(&white, &instr, &second.action, 1.0).unwrap();
+        assert!((&unconditioned.logp - &second.logp).abs().max().double_value(&[]) > 0.1);
+        // White noise keeps no state.
+        policy.set_noise_correlation(0.0).unwrap();
+        let third = policy.act(&images(3, 5), &instr, &[0, 1, 2], &[true; 3], 1.0).unwrap();
+        assert_eq!(third.observation[2].abs().sum(Kind::Float).double_value(&[]), 0.0);
     }
 
     /// `ppo.hypervla_train = "head_biases"`: the update's gradient reaches the heads' biases and
