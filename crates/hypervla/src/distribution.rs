@@ -52,13 +52,17 @@ impl ActionDistribution {
         let t = temperature.max(1e-6);
         let policy_mean = first.narrow(1, 0, a - 1);
         let marginal_log_std = log_std + t.ln();
-        let mean = match previous {
-            Some(n) if rho > 0.0 => &policy_mean + marginal_log_std.exp() * n * rho,
-            _ => policy_mean.shallow_clone(),
+        // White noise: the conditional is the marginal (no extra ops per env step).
+        let (mean, log_std) = match previous {
+            Some(n) if rho > 0.0 => (
+                &policy_mean + marginal_log_std.exp() * n * rho,
+                &marginal_log_std + 0.5 * (1.0 - rho * rho).ln(),
+            ),
+            _ => (policy_mean.shallow_clone(), marginal_log_std.shallow_clone()),
         };
         Self {
             mean,
-            log_std: &marginal_log_std + 0.5 * (1.0 - rho * rho).ln(),
+            log_std,
             gripper_logit: first.select(1, a - 1) / t,
             policy_mean,
             marginal_log_std,
@@ -88,6 +92,7 @@ impl ActionDistribution {
             (actions.narrow(1, 0, a - 1) - &self.policy_mean) * (-&self.marginal_log_std).exp()
         })
     }
+
     /// log π(a) [B] of actions laid out as `sample` gives them.
     pub fn log_prob(&self, actions: &Tensor) -> Tensor {
         let a = actions.size()[1];

@@ -110,7 +110,7 @@ pub fn create(config: &TrainConfig, init: &str, scratch: &Path, device: Device) 
                 device,
                 config.seed,
             )?;
-            policy.set_noise_correlation(config.ppo.hypervla_noise_correlation)?;
+            policy.set_noise_correlation(config.ppo.hypervla_noise_correlation);
             Box::new(policy)
         }
         other => bail!("model.actor = {other:?}: expected openvla or hypervla"),

@@ -84,14 +84,11 @@ impl HyperPolicy {
     }
 
     /// Exploration noise correlated in time with `rho` in [0, 1) (0: white noise), for rollouts
-    /// and evaluation alike (`actor::create` sets it from `ppo.hypervla_noise_correlation`).
-    pub fn set_noise_correlation(&mut self, rho: f64) -> Result<()> {
-        ensure!(
-            (0.0..1.0).contains(&rho),
-            "ppo.hypervla_noise_correlation = {rho}: expected a value in [0, 1)"
-        );
+    /// and evaluation alike (`actor::create` sets it from `ppo.hypervla_noise_correlation`, which
+    /// the config's validation keeps in range).
+    pub fn set_noise_correlation(&mut self, rho: f64) {
+        assert!((0.0..1.0).contains(&rho), "noise correlation {rho} outside [0, 1)");
         self.noise_correlation = rho;
-        Ok(())
     }
 
     pub fn model(&self) -> &HyperVla {
@@ -249,10 +246,8 @@ impl Actor for HyperPolicy {
             );
             let action = dist.sample();
             if rho > 0.0 && temperature > 0.0 {
-                let mut state = self.cache.as_ref().expect("refreshed").noise.shallow_clone();
-                let _ = state.index_copy_(0, &ids, &dist.noise_state(&action));
+                let _ = cache.noise.shallow_clone().index_copy_(0, &ids, &dist.noise_state(&action));
             }
-            let cache = self.cache.as_ref().expect("refreshed");
             let tokens = cache.image_tokens.index_select(0, &ids);
             let observation = if self.vision_frozen() {
                 vec![patches, tokens, noise]
@@ -443,8 +438,7 @@ mod tests {
     fn correlated_noise_state_is_carried_per_env_and_scored() {
         let dir = tempfile::tempdir().unwrap();
         let mut policy = HyperPolicy::create("hypervla-tiny", dir.path(), 32, Device::Cpu, 1).unwrap();
-        assert!(policy.set_noise_correlation(1.0).is_err());
-        policy.set_noise_correlation(0.9).unwrap();
+        policy.set_noise_correlation(0.9);
         let ppo = crate::config::TrainConfig::load(None, &[]).unwrap().ppo;
         policy.prepare_for_rl(&ppo, 0).unwrap();
         let instr = ["pick up the blue can", "open the top drawer", "pick up the blue can"];
@@ -472,7 +466,7 @@ mod tests {
         let unconditioned = policy.score(&white, &instr, &second.action, 1.0).unwrap();
         assert!((&unconditioned.logp - &second.logp).abs().max().double_value(&[]) > 0.1);
         // White noise keeps no state.
-        policy.set_noise_correlation(0.0).unwrap();
+        policy.set_noise_correlation(0.0);
         let third = policy.act(&images(3, 5), &instr, &[0, 1, 2], &[true; 3], 1.0).unwrap();
         assert_eq!(third.observation[2].abs().sum(Kind::Float).double_value(&[]), 0.0);
     }
