@@ -7,19 +7,18 @@
 //!   which leaves the optimal policy unchanged; φ of a terminal state is 0, and a truncated
 //!   episode uses φ of its final observation (the episode would have gone on).
 
-use anyhow::{bail, Result};
 use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RewardConfig {
     /// `sparse` | `rprm` | `rprm_potential`.
-    pub kind: String,
+    pub kind: Kind,
     /// λ, the weight of the shaping term.
     pub coef: f64,
     /// How λ changes over RL: `constant`, or `linear_decay` (λ · (1 − iteration / iterations),
     /// handing the objective back to success alone by the end).
-    pub schedule: String,
+    pub schedule: Schedule,
     /// The RPRM folder (`vla-rl rprm train`); empty: `<run>/rprm/model`, trained by the main job
     /// when `kind` is not `sparse`.
     pub model: String,
@@ -27,15 +26,25 @@ pub struct RewardConfig {
 
 impl Default for RewardConfig {
     fn default() -> Self {
-        Self { kind: "sparse".into(), coef: 0.1, schedule: "constant".into(), model: String::new() }
+        Self { kind: Kind::Sparse, coef: 0.1, schedule: Schedule::Constant, model: String::new() }
     }
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// `reward.kind`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Kind {
     Sparse,
     Rprm,
     RprmPotential,
+}
+
+/// `reward.schedule`: how λ changes over RL.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Schedule {
+    Constant,
+    LinearDecay,
 }
 
 /// What followed step t: the next state of the same episode, or the episode's end.
@@ -48,22 +57,12 @@ pub enum Next {
 }
 
 impl RewardConfig {
-    pub fn kind(&self) -> Result<Kind> {
-        Ok(match self.kind.as_str() {
-            "sparse" => Kind::Sparse,
-            "rprm" => Kind::Rprm,
-            "rprm_potential" => Kind::RprmPotential,
-            other => bail!("reward.kind = {other:?}: expected sparse, rprm or rprm_potential"),
-        })
-    }
-
     /// λ at RL iteration `iteration` of `iterations`.
-    pub fn coef_at(&self, iteration: usize, iterations: usize) -> Result<f64> {
-        Ok(match self.schedule.as_str() {
-            "constant" => self.coef,
-            "linear_decay" => self.coef * (1.0 - iteration as f64 / iterations.max(1) as f64).max(0.0),
-            other => bail!("reward.schedule = {other:?}: expected constant or linear_decay"),
-        })
+    pub fn coef_at(&self, iteration: usize, iterations: usize) -> f64 {
+        match self.schedule {
+            Schedule::Constant => self.coef,
+            Schedule::LinearDecay => self.coef * (1.0 - iteration as f64 / iterations.max(1) as f64).max(0.0),
+        }
     }
 }
 
@@ -103,13 +102,18 @@ mod tests {
         assert_eq!(shaping(Kind::Sparse, 0.2, 0.99, 0.1, Next::State(0.6)), 0.0);
     }
 
+    /// Unknown values are refused by name, with the allowed ones listed.
     #[test]
     fn bad_kind_and_schedule_are_named() {
-        let mut c = RewardConfig { kind: "dense".into(), ..RewardConfig::default() };
-        assert!(c.kind().unwrap_err().to_string().contains("\"dense\""));
-        c.schedule = "cosine".into();
-        assert!(c.coef_at(0, 10).unwrap_err().to_string().contains("\"cosine\""));
-        c.schedule = "linear_decay".into();
-        assert!((c.coef_at(5, 10).unwrap() - 0.05).abs() < 1e-12);
+        let parse = |kind: &str, schedule: &str| {
+            let text = format!(r#"{{"kind": "{kind}", "coef": 0.1, "schedule": "{schedule}", "model": ""}}"#);
+            serde_json::from_str::<RewardConfig>(&text).unwrap_err().to_string()
+        };
+        let e = parse("dense", "constant");
+        assert!(e.contains("dense") && e.contains("rprm_potential"), "{e}");
+        let e = parse("rprm", "cosine");
+        assert!(e.contains("cosine") && e.contains("linear_decay"), "{e}");
+        let c = RewardConfig { schedule: Schedule::LinearDecay, ..RewardConfig::default() };
+        assert!((c.coef_at(5, 10) - 0.05).abs() < 1e-12);
     }
 }

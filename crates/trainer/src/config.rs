@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
-use crate::curriculum::CurriculumConfig;
+use crate::rl::curriculum::CurriculumConfig;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -28,8 +28,8 @@ pub struct TrainConfig {
     /// Sparse success, or success + λ · shaping from the RPRM (reward_model/README.md).
     pub reward: reward_model::RewardConfig,
     pub eval: EvalConfig,
-    /// The process reward model (issue 6): `[rprm.labels]` are its pseudo-labels
-    /// (reward_model/README.md).
+    /// The process reward model: `[rprm.labels]` are its pseudo-labels, `[rprm.train]` its
+    /// training (reward_model/README.md).
     pub rprm: reward_model::RprmConfig,
 }
 
@@ -38,7 +38,7 @@ pub struct TrainConfig {
 pub struct ModelConfig {
     /// The actor: `openvla` (action tokens from the VLA, `init`) or `hypervla` (a generated
     /// per-episode policy, `hypervla`); `--actor` on the command line.
-    pub actor: String,
+    pub actor: ActorKind,
     /// A built-in config name (`tiny`, `tiny-224`, `openvla-7b`: random weights) or a HF
     /// checkpoint folder (`config.json` + safetensors + `tokenizer.json`).
     pub init: String,
@@ -47,8 +47,8 @@ pub struct ModelConfig {
     pub hypervla: String,
     /// Hidden width of the value head's MLP (0: a single linear layer).
     pub value_mlp_dim: i64,
-    /// `cpu` or `cuda`.
-    pub device: String,
+    /// `cpu`, `cuda` (the first GPU) or `cuda:N`; a CUDA device that is not there is an error.
+    pub device: DeviceChoice,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -79,7 +79,7 @@ pub struct DemosConfig {
     pub noise_std: f64,
     /// "random": every demo from its own random init state (seed * 1e6 + e), for layouts the
     /// fixed states do not cover; "fixed": episode e from fixed init state e % 50.
-    pub init_states: String,
+    pub init_states: InitStates,
     /// Fixed init states 0..train_init_states are the ones demos and RL use (evaluation draws
     /// random init states instead, so none of these is ever evaluated on).
     pub train_init_states: u32,
@@ -125,7 +125,7 @@ pub struct PpoSection {
     /// What RL trains of the HyperVLA actor: `"all"` (the hypernetwork but its frozen text
     /// table, and log σ) or `"head_biases"` (the heads' biases and log σ: one episode-independent
     /// offset per generated weight, 76k numbers for `hypervla-tiny` against 10M).
-    pub hypervla_train: String,
+    pub hypervla_train: HyperVlaTrain,
     /// HyperVLA: correlation ρ in [0, 1) of the exploration noise from one step to the next (an
     /// AR(1) process with the Gaussian's σ as its marginal; `hypervla::distribution`), in
     /// rollouts and in evaluation at temperature > 0. 0: white noise.
@@ -145,7 +145,7 @@ pub struct PpoSection {
     /// `gae`: GAE(γ, λ) with the critic as baseline. `group`: every `group_size` envs run the
     /// same layout each iteration and each first episode's return is compared with its group's
     /// (GRPO-style, `gae::group_advantages`); the critic still trains, as a diagnostic.
-    pub advantage: String,
+    pub advantage: Advantage,
     /// Envs per layout with `advantage = "group"` (must divide `env.num_envs`).
     pub group_size: usize,
     /// `group`: leave out of the update the episodes whose advantage is 0 (their group all
@@ -155,7 +155,7 @@ pub struct PpoSection {
     /// `group`: how the policy loss weighs samples. `step`: every step the same (a failed
     /// episode that runs to the time limit outweighs a short success). `episode`: every episode
     /// the same (each step's advantage x mean length / its episode's length; GRPO's 1/|o|).
-    pub episode_weighting: String,
+    pub episode_weighting: EpisodeWeighting,
     /// 0: RL episodes start from the fixed init states 0..demos.train_init_states. N > 0: from
     /// N random layouts instead, those of seeds `seed * 1e6 + k` (k < N), the same seeds the
     /// random-layout demos use, so RL sees the demos' layouts and more, never the evaluation's.
@@ -164,12 +164,12 @@ pub struct PpoSection {
     /// only): they stay as SFT left them, and the update starts from the patch embeddings the
     /// rollout computed, with no vision forward or backward.
     pub train_vision: bool,
-    /// Arithmetic of the OpenVLA actor's rollout sampler: `f32`, or `bf16` (a bf16 copy of the
-    /// merged weights, filled at each rollout's start; on this AMX CPU 1.4-1.8x faster overlapped
-    /// rollouts, docs/BENCHMARKS.md). The
-    /// stored log-probs are the bf16 sampler's, the behaviour policy's; the update and the
-    /// evaluation stay f32.
-    pub rollout_dtype: String,
+    /// Arithmetic of the OpenVLA actor's rollout sampler: `f32`, `bf16` (a bf16 copy of the
+    /// merged weights, filled at each rollout's start; it pays only on CPUs with bf16 matrix
+    /// units, docs/BENCHMARKS.md) or `mixed` (that copy for the towers and the prefill, the f32
+    /// weights for the decode steps and heads). The stored log-probs are the sampler's, the
+    /// behaviour policy's; the update and the evaluation stay f32.
+    pub rollout_dtype: RolloutDtype,
     /// LoRA rank of the actor in RL (0: the LLM's weights themselves are trained). With LoRA,
     /// adapters on every LLM linear and the LM head train, the base stays as SFT left it, and
     /// rollouts sample on the LoRA-merged weights.
@@ -226,57 +226,91 @@ impl TrainConfig {
         self.runs_dir.join(&self.run_name)
     }
 
+    /// The actor's learning rate in RL: `ppo.actor_lr`, or `ppo.hypervla_actor_lr` for HyperVLA.
+    pub fn actor_lr(&self) -> f64 {
+        match self.model.actor {
+            ActorKind::Openvla => self.ppo.actor_lr,
+            ActorKind::Hypervla => self.ppo.hypervla_actor_lr,
+        }
+    }
+
+    /// The built-in name or folder the run's actor starts from before SFT.
+    pub fn initial_actor(&self) -> &str {
+        match self.model.actor {
+            ActorKind::Openvla => &self.model.init,
+            ActorKind::Hypervla => &self.model.hypervla,
+        }
+    }
+
+    /// Every check that needs no file: values out of range, settings that contradict each
+    /// other, sizes that would exhaust memory. Runs before anything is written or started.
     fn validate(&self) -> Result<()> {
-        let p = &self.ppo;
+        let (p, e) = (&self.ppo, &self.env);
+        let finite_pos = |x: f64| x.is_finite() && x > 0.0;
+        let finite_nonneg = |x: f64| x.is_finite() && x >= 0.0;
         let checks = [
-            (self.env.num_envs == 0, "env.num_envs must be ≥ 1"),
-            (self.env.workers == 0, "env.workers must be ≥ 1"),
+            (!(1..=MAX_ENVS).contains(&e.num_envs), format!("env.num_envs = {}: expected 1..={MAX_ENVS}", e.num_envs)),
+            (!(1..=MAX_WORKERS).contains(&e.workers), format!("env.workers = {}: expected 1..={MAX_WORKERS}", e.workers)),
             (
-                !matches!(p.episode_weighting.as_str(), "step" | "episode"),
-                "ppo.episode_weighting must be \"step\" or \"episode\"",
+                !(8..=MAX_IMAGE_SIZE).contains(&e.image_size),
+                format!("env.image_size = {}: expected 8..={MAX_IMAGE_SIZE} pixels", e.image_size),
+            ),
+            (!finite_pos(e.step_timeout_s), format!("env.step_timeout_s = {}: expected a positive number of seconds", e.step_timeout_s)),
+            (
+                !(1..=50).contains(&self.demos.train_init_states),
+                format!("demos.train_init_states = {}: expected 1..=50", self.demos.train_init_states),
+            ),
+            (!finite_nonneg(self.demos.noise_std), format!("demos.noise_std = {}: expected ≥ 0", self.demos.noise_std)),
+            (self.sft.steps > 0 && self.sft.batch_size == 0, "sft.batch_size must be ≥ 1".to_string()),
+            (!finite_nonneg(self.sft.lr) || !finite_nonneg(self.sft.weight_decay), format!("sft.lr = {} and sft.weight_decay = {}: expected finite numbers ≥ 0", self.sft.lr, self.sft.weight_decay)),
+            (p.iterations > 0 && p.rollout_steps == 0, "ppo.rollout_steps must be ≥ 1".to_string()),
+            (p.minibatch_size == 0, "ppo.minibatch_size must be ≥ 1".to_string()),
+            (p.grad_accum == 0, "ppo.grad_accum must be ≥ 1".to_string()),
+            (p.epochs == 0, "ppo.epochs must be ≥ 1".to_string()),
+            (p.checkpoint_every == 0, "ppo.checkpoint_every must be ≥ 1".to_string()),
+            (p.keep_checkpoints == 0, "ppo.keep_checkpoints must be ≥ 1 (the newest checkpoint is what --resume needs)".to_string()),
+            (!finite_nonneg(p.temperature), format!("ppo.temperature = {}: expected a finite number ≥ 0 (0: greedy)", p.temperature)),
+            (!finite_nonneg(self.eval.temperature), format!("eval.temperature = {}: expected a finite number ≥ 0 (0: greedy)", self.eval.temperature)),
+            (
+                ![p.actor_lr, p.hypervla_actor_lr, p.critic_lr].into_iter().all(finite_nonneg),
+                format!(
+                    "ppo.actor_lr = {}, ppo.hypervla_actor_lr = {}, ppo.critic_lr = {}: expected finite numbers ≥ 0",
+                    p.actor_lr, p.hypervla_actor_lr, p.critic_lr
+                ),
             ),
             (
-                !matches!(p.hypervla_train.as_str(), "all" | "head_biases"),
-                "ppo.hypervla_train must be \"all\" or \"head_biases\"",
+                ![p.clip_low, p.clip_high, p.value_coef, p.entropy_coef, p.max_grad_norm, p.lora_alpha].into_iter().all(finite_nonneg)
+                    || !p.value_clip.is_finite() || !p.target_kl.is_finite() || !p.hypervla_log_std.is_finite(),
+                "ppo.clip_low, clip_high, value_coef, entropy_coef, max_grad_norm and lora_alpha must be finite and ≥ 0; value_clip, target_kl and hypervla_log_std finite".to_string(),
+            ),
+            (
+                !(0.0..=1.0).contains(&p.gamma) || !(0.0..=1.0).contains(&p.lambda),
+                format!("ppo.gamma = {} and ppo.lambda = {}: expected values in [0, 1]", p.gamma, p.lambda),
             ),
             (
                 !(0.0..1.0).contains(&p.hypervla_noise_correlation),
-                "ppo.hypervla_noise_correlation must be in [0, 1)",
+                format!("ppo.hypervla_noise_correlation = {}: expected a value in [0, 1)", p.hypervla_noise_correlation),
             ),
             (
-                !matches!(p.rollout_dtype.as_str(), "f32" | "bf16" | "mixed"),
-                "ppo.rollout_dtype must be \"f32\", \"bf16\" or \"mixed\"",
+                p.rollout_dtype != RolloutDtype::F32 && self.model.actor != ActorKind::Openvla,
+                "ppo.rollout_dtype = \"bf16\" or \"mixed\" is for the OpenVLA actor (model.actor = \"openvla\")".to_string(),
             ),
+            (!(0..=1024).contains(&p.lora_rank), format!("ppo.lora_rank = {}: expected 0..=1024 (0: no LoRA)", p.lora_rank)),
             (
-                p.rollout_dtype != "f32" && self.model.actor != "openvla",
-                "ppo.rollout_dtype = \"bf16\" or \"mixed\" is for the OpenVLA actor (model.actor = \"openvla\")",
-            ),
-            (
-                !["fixed", "random"].contains(&self.demos.init_states.as_str()),
-                "demos.init_states must be \"fixed\" or \"random\"",
-            ),
-            (!(1..=50).contains(&self.demos.train_init_states), "demos.train_init_states must be in 1..=50"),
-            (
-                !["openvla", "hypervla"].contains(&self.model.actor.as_str()),
-                "model.actor must be \"openvla\" or \"hypervla\"",
-            ),
-            (p.minibatch_size == 0, "ppo.minibatch_size must be ≥ 1"),
-            (p.grad_accum == 0, "ppo.grad_accum must be ≥ 1"),
-            (
-                !(0.0..=1.0).contains(&p.gamma) || !(0.0..=1.0).contains(&p.lambda),
-                "ppo.gamma and ppo.lambda must be in [0, 1]",
-            ),
-            (self.sft.steps > 0 && self.sft.batch_size == 0, "sft.batch_size must be ≥ 1"),
-            (p.lora_rank < 0, "ppo.lora_rank must be ≥ 0 (0: no LoRA)"),
-            (!["gae", "group"].contains(&p.advantage.as_str()), "ppo.advantage must be \"gae\" or \"group\""),
-            (
-                p.advantage == "group"
-                    && (p.group_size < 2 || !self.env.num_envs.is_multiple_of(p.group_size)),
-                "ppo.advantage = \"group\" needs ppo.group_size ≥ 2 dividing env.num_envs",
+                p.advantage == Advantage::Group && (p.group_size < 2 || !e.num_envs.is_multiple_of(p.group_size)),
+                format!(
+                    "ppo.advantage = \"group\" needs ppo.group_size ≥ 2 dividing env.num_envs (group_size {}, num_envs {})",
+                    p.group_size, e.num_envs
+                ),
             ),
             (
                 p.lora_rank > 0 && p.train_vision,
-                "ppo.train_vision = true needs ppo.lora_rank = 0 (LoRA adapts the LLM only)",
+                "ppo.train_vision = true needs ppo.lora_rank = 0 (LoRA adapts the LLM only)".to_string(),
+            ),
+            (self.eval.episodes_per_task == 0, "eval.episodes_per_task must be ≥ 1".to_string()),
+            (
+                !finite_nonneg(self.reward.coef),
+                format!("reward.coef = {}: expected a finite number ≥ 0", self.reward.coef),
             ),
         ];
         for (bad, message) in checks {
@@ -284,7 +318,146 @@ impl TrainConfig {
                 bail!("invalid config: {message}");
             }
         }
+        self.curriculum.validate()?;
         self.rprm.labels.validate()
+    }
+}
+
+/// Bounds that keep a typo from exhausting memory (`env.num_envs = 1e9` would allocate 24 GB of
+/// image buffers before anything fails).
+pub const MAX_ENVS: usize = 4096;
+pub const MAX_WORKERS: usize = 256;
+pub const MAX_IMAGE_SIZE: u32 = 1024;
+
+/// `model.actor`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ActorKind {
+    Openvla,
+    Hypervla,
+}
+
+impl ActorKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            ActorKind::Openvla => "openvla",
+            ActorKind::Hypervla => "hypervla",
+        }
+    }
+}
+
+impl std::fmt::Display for ActorKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// `demos.init_states`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InitStates {
+    /// Every demo from its own random layout (seed * 1e6 + e).
+    Random,
+    /// Episode e from fixed init state e % 50.
+    Fixed,
+}
+
+impl InitStates {
+    /// As the recorder (`vla_rl_envs.record`) names it.
+    pub fn name(self) -> &'static str {
+        match self {
+            InitStates::Random => "random",
+            InitStates::Fixed => "fixed",
+        }
+    }
+}
+
+/// `ppo.advantage`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Advantage {
+    /// GAE(γ, λ) with the critic as baseline.
+    Gae,
+    /// Group-relative (GRPO-style): each first episode against its layout group's.
+    Group,
+}
+
+/// `ppo.episode_weighting` (group advantages).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EpisodeWeighting {
+    Step,
+    Episode,
+}
+
+/// `ppo.hypervla_train`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HyperVlaTrain {
+    All,
+    HeadBiases,
+}
+
+/// `ppo.rollout_dtype`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RolloutDtype {
+    F32,
+    Bf16,
+    Mixed,
+}
+
+/// `model.device`: `cpu`, `cuda` or `cuda:N`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(try_from = "String", into = "String")]
+pub enum DeviceChoice {
+    Cpu,
+    /// `cuda` is `cuda:0`.
+    Cuda(usize),
+}
+
+impl TryFrom<String> for DeviceChoice {
+    type Error = String;
+    fn try_from(s: String) -> std::result::Result<Self, String> {
+        match s.as_str() {
+            "cpu" => Ok(DeviceChoice::Cpu),
+            "cuda" => Ok(DeviceChoice::Cuda(0)),
+            other => other
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(DeviceChoice::Cuda)
+                .ok_or_else(|| format!("unknown device `{other}`, expected `cpu`, `cuda` or `cuda:N`")),
+        }
+    }
+}
+
+impl From<DeviceChoice> for String {
+    fn from(d: DeviceChoice) -> String {
+        match d {
+            DeviceChoice::Cpu => "cpu".into(),
+            DeviceChoice::Cuda(0) => "cuda".into(),
+            DeviceChoice::Cuda(n) => format!("cuda:{n}"),
+        }
+    }
+}
+
+impl DeviceChoice {
+    /// The libtorch device, refusing a CUDA device this machine does not have (rather than
+    /// running on the CPU without a word).
+    pub fn resolve(self) -> Result<tch::Device> {
+        match self {
+            DeviceChoice::Cpu => Ok(tch::Device::Cpu),
+            DeviceChoice::Cuda(n) => {
+                let count = tch::Cuda::device_count().max(0) as usize;
+                anyhow::ensure!(
+                    n < count,
+                    "model.device = \"{}\": this machine has {count} CUDA device(s){}",
+                    String::from(self),
+                    if count == 0 { " (no CUDA build of libtorch or no GPU): use \"cpu\"" } else { "" }
+                );
+                Ok(tch::Device::Cuda(n))
+            }
+        }
     }
 }
 

@@ -849,7 +849,7 @@ pub fn run(plan: &Plan, exe: &Path, opts: &RunOptions) -> Result<()> {
     let slots = (opts.parallel > 1).then(|| split_cpus(&allowed_cpus(), opts.parallel));
     let cpus_of = |slot: usize| slots.as_ref().map(|s| s[slot].as_slice());
     let mut free = vec![true; opts.parallel];
-    let bar = crate::sft::progress(plan.runs.len() as u64, "runs");
+    let bar = crate::progress::progress(plan.runs.len() as u64, "runs");
     bar.set_position(finished_before as u64);
     let mut ended = finished_before;
     let total = plan.runs.len();
@@ -1437,7 +1437,7 @@ set = ["ppo.iterations=3", RUNS_DIR]
         let r = &plan.runs[13];
         assert_eq!((plan.arms[r.arm].name.as_str(), r.seed), ("sparse-uniform-8", 1));
         let c = &r.config;
-        assert_eq!((c.reward.kind.as_str(), c.curriculum.rule), ("sparse", crate::curriculum::Rule::Uniform));
+        assert_eq!((c.reward.kind.as_str(), c.curriculum.rule), ("sparse", crate::rl::curriculum::Rule::Uniform));
         assert_eq!((c.ppo.group_size, c.ppo.iterations, c.eval.episodes_per_task, c.seed), (8, 3, 7, 1));
         assert_eq!(c.run_name, "sweeps/rc/sparse-uniform-8-s1");
         assert_eq!(r.dir(), dir.path().join("runs/sweeps/rc/sparse-uniform-8-s1"));
@@ -1471,7 +1471,7 @@ name = "default"
         let fast = &plan.runs[0].config;
         assert_eq!(
             (fast.ppo.actor_lr, fast.curriculum.rule, fast.seed),
-            (1e-3, crate::curriculum::Rule::Uniform, 3)
+            (1e-3, crate::rl::curriculum::Rule::Uniform, 3)
         );
         assert_eq!(plan.runs[1].config.ppo.actor_lr, TrainConfig::load(None, &[]).unwrap().ppo.actor_lr);
 

@@ -8,9 +8,9 @@ use rollout::{ResetSpec, VecEnv};
 use serde::Serialize;
 use tch::Tensor;
 
-use crate::actor::Actor;
-use crate::record::EpisodeRecorder;
-use crate::sft::progress;
+use crate::actors::Actor;
+use crate::run::record::EpisodeRecorder;
+use crate::progress::progress;
 use crate::stats::wilson_interval;
 
 #[derive(Clone, Debug, Default, Serialize)]

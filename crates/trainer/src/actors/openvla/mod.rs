@@ -1,9 +1,11 @@
 //! The OpenVLA actor as the trainer uses it: environment images and instructions in, action
 //! tokens, their log-probabilities, values and environment actions out.
 
+pub mod sft;
+
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, ensure, Context, Result};
+use anyhow::{ensure, Context, Result};
 use openvla::config::ActionStats;
 use openvla::{
     time_stage, ActionOutput, ActionTokenizer, Checkpoint, LoadOptions, OpenVla, OpenVlaConfig, PromptBatch,
@@ -11,7 +13,8 @@ use openvla::{
 };
 use tch::{nn, Device, Kind, Tensor};
 
-use crate::actor;
+use crate::actors::{self, Observation, VisionInput};
+use crate::config::{PpoSection, RolloutDtype};
 
 pub struct Policy {
     pub checkpoint: Checkpoint,
@@ -114,7 +117,7 @@ impl Policy {
     /// Sets the policy up for RL as `ppo` says: frozen vision (unless `train_vision`), LoRA
     /// adapters (if `lora_rank` > 0) with everything else frozen. Call before creating the
     /// optimiser and before loading an RL checkpoint, which holds exactly the trained variables.
-    pub fn prepare_for_rl(&mut self, ppo: &crate::config::PpoSection, seed: u64) -> Result<()> {
+    pub fn prepare_for_rl(&mut self, ppo: &PpoSection, seed: u64) -> Result<()> {
         if !ppo.train_vision {
             self.freeze_vision();
         }
@@ -136,9 +139,9 @@ impl Policy {
             let lora = self.checkpoint.model.add_lora(&vs, &config)?;
             self.lora = Some((vs, lora));
         }
-        match ppo.rollout_dtype.as_str() {
-            "f32" => self.sampler = None,
-            "bf16" | "mixed" if self.sampler.is_none() => {
+        match ppo.rollout_dtype {
+            RolloutDtype::F32 => self.sampler = None,
+            RolloutDtype::Bf16 | RolloutDtype::Mixed if self.sampler.is_none() => {
                 let mut vs = nn::VarStore::new(self.device());
                 let model = OpenVla::new(
                     &vs.root(),
@@ -152,10 +155,9 @@ impl Policy {
                 }
                 self.sampler = Some((vs, model));
             }
-            "bf16" | "mixed" => {}
-            other => bail!("ppo.rollout_dtype = {other:?}: expected f32, bf16 or mixed"),
+            RolloutDtype::Bf16 | RolloutDtype::Mixed => {}
         }
-        self.decode_in_f32 = ppo.rollout_dtype == "mixed";
+        self.decode_in_f32 = ppo.rollout_dtype == RolloutDtype::Mixed;
         Ok(())
     }
 
@@ -205,15 +207,15 @@ impl Policy {
         self.lora.as_ref().map_or(&self.checkpoint.vs, |(vs, _)| vs)
     }
 
-    /// Loads an RL checkpoint's actor and critic (after `prepare_for_rl` with the run's config).
-    pub fn load_rl_checkpoint(&mut self, dir: &Path) -> Result<crate::checkpoint::Loaded> {
+    /// The trained variables (adapters or the model's own) and the critic's, writable: LoRA is
+    /// unmerged first, so what is loaded into the adapters is what later merges.
+    pub fn trained_mut(&mut self) -> (&mut nn::VarStore, &mut nn::VarStore) {
         self.set_merged(false);
         let actor = match self.lora.as_mut() {
             Some((vs, _)) => vs,
             None => &mut self.checkpoint.vs,
         };
-        crate::checkpoint::load(dir, actor, &mut self.critic_vs)
-            .with_context(|| format!("loading the RL checkpoint {}", dir.display()))
+        (actor, &mut self.critic_vs)
     }
 
     /// Sampling runs on merged weights (one matmul per linear, as deployment would); scoring
@@ -374,9 +376,9 @@ impl Policy {
     }
 }
 
-impl crate::actor::Actor for Policy {
-    fn kind(&self) -> &'static str {
-        "openvla"
+impl actors::Actor for Policy {
+    fn kind(&self) -> crate::config::ActorKind {
+        crate::config::ActorKind::Openvla
     }
 
     fn device(&self) -> Device {
@@ -390,38 +392,38 @@ impl crate::actor::Actor for Policy {
         _envs: &[usize],
         _new_episode: &[bool],
         temperature: f64,
-    ) -> Result<actor::Acted> {
+    ) -> Result<actors::Acted> {
         let a = Policy::act(self, images, instructions, temperature)?;
         // Frozen vision: the update starts from the patch embeddings; else from the images.
-        let observation = vec![if self.vision_frozen() { a.patches } else { images.shallow_clone() }];
-        Ok(actor::Acted {
+        let vision = if self.vision_frozen() {
+            VisionInput::Patches(a.patches)
+        } else {
+            VisionInput::Images(images.shallow_clone())
+        };
+        Ok(actors::Acted {
             entropy: a.out.entropy.sum_dim_intlist(1, false, Kind::Float),
             logp: a.logp,
             values: a.values,
             action: a.out.tokens,
-            observation,
+            observation: Observation { vision, episode: None },
         })
     }
 
     fn score(
         &mut self,
-        observation: &[Tensor],
+        observation: &Observation,
         instructions: &[&str],
         actions: &Tensor,
         temperature: f64,
-    ) -> Result<actor::Acted> {
-        let obs = &observation[0];
-        let a = if obs.kind() == Kind::Uint8 {
-            Policy::score(self, obs, instructions, actions, temperature)?
-        } else {
-            self.score_patches(obs, instructions, actions, temperature)?
+    ) -> Result<actors::Scored> {
+        let a = match &observation.vision {
+            VisionInput::Images(images) => Policy::score(self, images, instructions, actions, temperature)?,
+            VisionInput::Patches(patches) => self.score_patches(patches, instructions, actions, temperature)?,
         };
-        Ok(actor::Acted {
+        Ok(actors::Scored {
             entropy: a.out.entropy.sum_dim_intlist(1, false, Kind::Float),
             logp: a.logp,
             values: a.values,
-            action: actions.shallow_clone(),
-            observation: observation.iter().map(Tensor::shallow_clone).collect(),
         })
     }
 
@@ -433,7 +435,7 @@ impl crate::actor::Actor for Policy {
         Policy::decode_actions(self, actions)
     }
 
-    fn prepare_for_rl(&mut self, ppo: &crate::config::PpoSection, seed: u64) -> Result<()> {
+    fn prepare_for_rl(&mut self, ppo: &PpoSection, seed: u64) -> Result<()> {
         Policy::prepare_for_rl(self, ppo, seed)
     }
 
@@ -445,8 +447,8 @@ impl crate::actor::Actor for Policy {
         &self.critic_vs
     }
 
-    fn load_rl_checkpoint(&mut self, dir: &Path) -> Result<crate::checkpoint::Loaded> {
-        Policy::load_rl_checkpoint(self, dir)
+    fn trained_mut(&mut self) -> (&mut nn::VarStore, &mut nn::VarStore) {
+        Policy::trained_mut(self)
     }
 
     fn set_in_rollout(&mut self, on: bool) {
@@ -475,12 +477,12 @@ impl crate::actor::Actor for Policy {
         demos: &crate::demos::DemoSet,
         config: &crate::config::SftConfig,
         seed: u64,
-        log: &mut crate::tensorboard::EventWriter,
+        log: actors::SftLog<'_>,
     ) -> Result<f64> {
-        crate::sft::train(self, demos, config, seed, log)
+        sft::train(self, demos, config, seed, log)
     }
 
-    fn openvla(&self) -> Option<&Policy> {
+    fn as_openvla(&self) -> Option<&Policy> {
         Some(self)
     }
 }
@@ -563,11 +565,11 @@ mod tests {
     }
 
     /// A tiny policy set up for RL (LoRA rank 4) with `ppo.rollout_dtype = rollout_dtype`.
-    fn rl_policy(rollout_dtype: &str) -> (Policy, PathBuf) {
-        let (mut policy, dir) = tiny_policy(rollout_dtype);
+    fn rl_policy(rollout_dtype: RolloutDtype) -> (Policy, PathBuf) {
+        let (mut policy, dir) = tiny_policy(&format!("{rollout_dtype:?}"));
         let mut ppo = crate::config::TrainConfig::load(None, &[]).unwrap().ppo;
         ppo.lora_rank = 4;
-        ppo.rollout_dtype = rollout_dtype.into();
+        ppo.rollout_dtype = rollout_dtype;
         policy.prepare_for_rl(&ppo, 0).unwrap();
         (policy, dir)
     }
@@ -577,7 +579,7 @@ mod tests {
     /// acts in f32 as before; after the weights change, the next rollout's copy follows them.
     #[test]
     fn the_bf16_sampler_acts_in_rollouts_only_and_follows_the_weights() {
-        let (mut policy, dir) = rl_policy("bf16");
+        let (mut policy, dir) = rl_policy(RolloutDtype::Bf16);
         let (obs, instr) = (images(4), ["pick up the blue can and lift it"; 4]);
         let f32_act = policy.act(&obs, &instr, 0.0).unwrap();
         assert_eq!(f32_act.patches.kind(), Kind::Float, "outside rollouts the f32 policy acts");
@@ -613,7 +615,7 @@ mod tests {
     /// to the f32 scorer than the all-bf16 sampler; outside rollouts the f32 policy acts.
     #[test]
     fn the_mixed_sampler_decodes_with_the_f32_weights() {
-        let (mut policy, dir) = rl_policy("mixed");
+        let (mut policy, dir) = rl_policy(RolloutDtype::Mixed);
         let (obs, instr) = (images(4), ["pick up the blue can and lift it"; 4]);
         policy.set_in_rollout(true);
         tch::manual_seed(3);

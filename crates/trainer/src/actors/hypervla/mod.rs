@@ -13,7 +13,10 @@ use openvla::layers::WeightInit;
 use openvla::ValueHead;
 use tch::{nn, Device, Kind, Tensor};
 
-use crate::actor::{self, Actor};
+use crate::actors::{self, Actor, EpisodeContext, Observation, VisionInput};
+use crate::config::{ActorKind, HyperVlaTrain, PpoSection};
+
+pub mod sft;
 
 pub struct HyperPolicy {
     pub checkpoint: Checkpoint,
@@ -211,8 +214,8 @@ impl HyperPolicy {
 }
 
 impl Actor for HyperPolicy {
-    fn kind(&self) -> &'static str {
-        "hypervla"
+    fn kind(&self) -> ActorKind {
+        ActorKind::Hypervla
     }
 
     fn device(&self) -> Device {
@@ -248,13 +251,14 @@ impl Actor for HyperPolicy {
             if rho > 0.0 && temperature > 0.0 {
                 let _ = cache.noise.shallow_clone().index_copy_(0, &ids, &dist.noise_state(&action));
             }
-            let tokens = cache.image_tokens.index_select(0, &ids);
-            let observation = if self.vision_frozen() {
-                vec![patches, tokens, noise]
+            let image_tokens = cache.image_tokens.index_select(0, &ids);
+            let vision = if self.vision_frozen() {
+                VisionInput::Patches(patches)
             } else {
                 // Vision trains: the update re-encodes the frames (and uses the tokens as kept).
-                vec![images.to_device(self.device()), tokens, noise]
+                VisionInput::Images(images.to_device(self.device()))
             };
+            let observation = Observation { vision, episode: Some(EpisodeContext { image_tokens, noise }) };
             Ok(actor::Acted {
                 logp: dist.log_prob(&action),
                 entropy: dist.entropy(),
@@ -267,33 +271,29 @@ impl Actor for HyperPolicy {
 
     fn score(
         &mut self,
-        observation: &[Tensor],
+        observation: &Observation,
         instructions: &[&str],
         actions: &Tensor,
         temperature: f64,
-    ) -> Result<actor::Acted> {
-        let [obs, image_tokens, noise] = observation else {
-            anyhow::bail!(
-                "HyperVLA observations are [patches or images, first-image tokens, noise states]; got {} parts",
-                observation.len()
-            );
+    ) -> Result<actors::Scored> {
+        let context = observation.episode.as_ref().context("a HyperVLA sample without its episode context")?;
+        let patches = match &observation.vision {
+            VisionInput::Images(images) => self.frames(images)?.1,
+            VisionInput::Patches(patches) => patches.shallow_clone(),
         };
-        let patches = if obs.kind() == Kind::Uint8 { self.frames(obs)?.1 } else { obs.shallow_clone() };
-        let weights = self.generate(instructions, image_tokens)?;
+        let weights = self.generate(instructions, &context.image_tokens)?;
         let out = self.model().step(&weights, &patches);
         let dist = ActionDistribution::with_noise_state(
             &out.head,
             &self.model().log_std,
             temperature,
-            Some(noise),
+            Some(&context.noise),
             self.noise_correlation,
         );
-        Ok(actor::Acted {
+        Ok(actors::Scored {
             logp: dist.log_prob(actions),
             entropy: dist.entropy(),
             values: self.value_head.forward(&out.hidden.detach()),
-            action: actions.shallow_clone(),
-            observation: observation.iter().map(Tensor::shallow_clone).collect(),
         })
     }
 
@@ -336,7 +336,7 @@ impl Actor for HyperPolicy {
             .collect()
     }
 
-    fn prepare_for_rl(&mut self, ppo: &crate::config::PpoSection, _seed: u64) -> Result<()> {
+    fn prepare_for_rl(&mut self, ppo: &PpoSection, _seed: u64) -> Result<()> {
         let _ = tch::no_grad(|| self.checkpoint.model.log_std.shallow_clone().fill_(ppo.hypervla_log_std));
         if !ppo.train_vision {
             for (name, mut t) in self.checkpoint.vs.variables() {
@@ -346,7 +346,7 @@ impl Actor for HyperPolicy {
             }
             self.vision_trains = false;
         }
-        if ppo.hypervla_train == "head_biases" {
+        if ppo.hypervla_train == HyperVlaTrain::HeadBiases {
             for (name, mut t) in self.checkpoint.vs.variables() {
                 if !(name == "log_std" || (name.starts_with("hypernet.heads.") && name.ends_with(".bias"))) {
                     let _ = t.requires_grad_(false);
@@ -364,10 +364,10 @@ impl Actor for HyperPolicy {
         &self.critic_vs
     }
 
-    fn load_rl_checkpoint(&mut self, dir: &Path) -> Result<crate::checkpoint::Loaded> {
+    fn trained_mut(&mut self) -> (&mut nn::VarStore, &mut nn::VarStore) {
+        // The cached episode policies were generated from the weights about to change.
         self.cache = None;
-        crate::checkpoint::load(dir, &mut self.checkpoint.vs, &mut self.critic_vs)
-            .with_context(|| format!("loading the RL checkpoint {}", dir.display()))
+        (&mut self.checkpoint.vs, &mut self.critic_vs)
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
@@ -379,9 +379,9 @@ impl Actor for HyperPolicy {
         demos: &crate::demos::DemoSet,
         config: &crate::config::SftConfig,
         seed: u64,
-        log: &mut crate::tensorboard::EventWriter,
+        log: actors::SftLog<'_>,
     ) -> Result<f64> {
-        crate::sft::train_hyper(self, demos, config, seed, log)
+        sft::train(self, demos, config, seed, log)
     }
 }
 
@@ -414,8 +414,9 @@ mod tests {
         let first = policy.act(&images(3, 2), &instr, &[0, 1, 2], &[true; 3], 1.0).unwrap();
         // Step 2: env 1 starts a new episode; envs 0 and 2 keep their first-frame context.
         let second = policy.act(&images(3, 3), &instr, &[0, 1, 2], &[false, true, false], 1.0).unwrap();
-        assert!(second.observation[1].get(0).equal(&first.observation[1].get(0)));
-        assert!(!second.observation[1].get(1).equal(&first.observation[1].get(1)));
+        let tokens = |a: &actors::Acted| a.observation.episode.as_ref().unwrap().image_tokens.shallow_clone();
+        assert!(tokens(&second).get(0).equal(&tokens(&first).get(0)));
+        assert!(!tokens(&second).get(1).equal(&tokens(&first).get(1)));
         let scored = policy.score(&second.observation, &instr, &second.action, 1.0).unwrap();
         let diff = (&scored.logp - &second.logp).abs().max().double_value(&[]);
         assert!(diff < 1e-4, "rollout and update log-probs differ by {diff}");
@@ -445,30 +446,40 @@ mod tests {
         let first = policy.act(&images(3, 2), &instr, &[0, 1, 2], &[true; 3], 1.0).unwrap();
         let second = policy.act(&images(3, 3), &instr, &[0, 1, 2], &[false, true, false], 1.0).unwrap();
         // The first step's standardised noise, from its own policy and patches.
-        let weights = tch::no_grad(|| policy.generate(&instr, &first.observation[1])).unwrap();
-        let head = policy.model().step(&weights, &first.observation[0]).head;
+        let context = |a: &actors::Acted| {
+            let c = a.observation.episode.as_ref().unwrap();
+            (c.image_tokens.shallow_clone(), c.noise.shallow_clone())
+        };
+        let VisionInput::Patches(first_patches) = &first.observation.vision else { panic!("frozen vision") };
+        let weights = tch::no_grad(|| policy.generate(&instr, &context(&first).0)).unwrap();
+        let head = policy.model().step(&weights, first_patches).head;
         let mean = head.select(1, 0).narrow(1, 0, 6);
         let sigma = policy.model().log_std.exp();
         let carried = (first.action.narrow(1, 0, 6) - mean) / sigma;
         for env in [0, 2] {
-            let diff = (second.observation[2].get(env) - carried.get(env)).abs().max().double_value(&[]);
+            let diff = (context(&second).1.get(env) - carried.get(env)).abs().max().double_value(&[]);
             assert!(diff < 1e-4, "env {env}: stored noise state off by {diff}");
         }
         assert!(
-            !second.observation[2].get(1).allclose(&carried.get(1), 1e-3, 1e-3, false),
+            !context(&second).1.get(1).allclose(&carried.get(1), 1e-3, 1e-3, false),
             "a new episode restarts"
         );
         let scored = policy.score(&second.observation, &instr, &second.action, 1.0).unwrap();
         let diff = (&scored.logp - &second.logp).abs().max().double_value(&[]);
         assert!(diff < 1e-4, "rollout and update log-probs differ by {diff}");
-        let mut white = second.observation.iter().map(Tensor::shallow_clone).collect::<Vec<_>>();
-        white[2] = white[2].zeros_like();
+        let white = Observation {
+            vision: VisionInput::Patches(match &second.observation.vision {
+                VisionInput::Patches(p) => p.shallow_clone(),
+                VisionInput::Images(_) => panic!("frozen vision"),
+            }),
+            episode: Some(EpisodeContext { image_tokens: context(&second).0, noise: context(&second).1.zeros_like() }),
+        };
         let unconditioned = policy.score(&white, &instr, &second.action, 1.0).unwrap();
         assert!((&unconditioned.logp - &second.logp).abs().max().double_value(&[]) > 0.1);
         // White noise keeps no state.
         policy.set_noise_correlation(0.0);
         let third = policy.act(&images(3, 5), &instr, &[0, 1, 2], &[true; 3], 1.0).unwrap();
-        assert_eq!(third.observation[2].abs().sum(Kind::Float).double_value(&[]), 0.0);
+        assert_eq!(context(&third).1.abs().sum(Kind::Float).double_value(&[]), 0.0);
     }
 
     /// `ppo.hypervla_train = "head_biases"`: the update's gradient reaches the heads' biases and
@@ -478,7 +489,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let mut policy = HyperPolicy::create("hypervla-tiny", dir.path(), 32, Device::Cpu, 1).unwrap();
         let mut ppo = crate::config::TrainConfig::load(None, &[]).unwrap().ppo;
-        ppo.hypervla_train = "head_biases".into();
+        ppo.hypervla_train = HyperVlaTrain::HeadBiases;
         policy.prepare_for_rl(&ppo, 0).unwrap();
         let instr = ["pick up the blue can", "open the top drawer"];
         let acted = policy.act(&images(2, 5), &instr, &[0, 1], &[true; 2], 1.0).unwrap();

@@ -18,21 +18,8 @@ use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use tch::{nn, Tensor};
 
-use crate::curriculum::Curriculum;
-
-pub const STATE_FORMAT: &str = "vla_rl.rl_checkpoint.v1";
-
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct TrainerState {
-    pub format: String,
-    /// Completed PPO iterations.
-    pub iteration: usize,
-    pub env_steps: u64,
-    pub seed: u64,
-    pub actor_optimizer_steps: i64,
-    pub critic_optimizer_steps: i64,
-    pub curriculum: Curriculum,
-}
+use crate::actors::Actor;
+use crate::rl::{Restored, Snapshot, TrainerState, STATE_FORMAT};
 
 fn iteration_dir(root: &Path, iteration: usize) -> PathBuf {
     root.join(format!("iter-{iteration:06}"))
@@ -78,17 +65,8 @@ fn sync_file(path: &Path) -> Result<()> {
     fs::File::open(path)?.sync_all().with_context(|| format!("syncing {}", path.display()))
 }
 
-/// The parts of a checkpoint, borrowed from the trainer and the policy.
-pub struct Parts<'a> {
-    pub actor: &'a nn::VarStore,
-    pub critic: &'a nn::VarStore,
-    pub actor_optimizer: Vec<(String, Tensor)>,
-    pub critic_optimizer: Vec<(String, Tensor)>,
-    pub state: TrainerState,
-}
-
 /// Writes a checkpoint atomically and keeps the newest `keep`. Refuses non-finite weights.
-pub fn save(root: &Path, parts: Parts<'_>, keep: usize) -> Result<PathBuf> {
+pub fn save(root: &Path, parts: Snapshot<'_>, keep: usize) -> Result<PathBuf> {
     for (what, vs) in [("actor", parts.actor), ("critic", parts.critic)] {
         if let Some(name) = all_finite(vs) {
             bail!("not writing a checkpoint: the {what}'s `{name}` holds NaN or Inf");
@@ -142,15 +120,14 @@ fn prune(root: &Path, keep: usize) -> Result<()> {
     Ok(())
 }
 
-/// What `load` gives back besides the weights it copies into the VarStores.
-pub struct Loaded {
-    pub state: TrainerState,
-    pub actor_optimizer: Vec<(String, Tensor)>,
-    pub critic_optimizer: Vec<(String, Tensor)>,
+/// Copies a checkpoint's weights into the policy's trained variables (after `prepare_for_rl`;
+/// names and shapes must match) and returns the trainer's state and optimiser moments.
+pub fn load(dir: &Path, policy: &mut dyn Actor) -> Result<Restored> {
+    load_into(dir, policy).with_context(|| format!("loading the RL checkpoint {}", dir.display()))
 }
 
-/// Copies a checkpoint's weights into `actor` and `critic` (names and shapes must match).
-pub fn load(dir: &Path, actor: &mut nn::VarStore, critic: &mut nn::VarStore) -> Result<Loaded> {
+fn load_into(dir: &Path, policy: &mut dyn Actor) -> Result<Restored> {
+    let (actor, critic) = policy.trained_mut();
     let state_path = dir.join("state.json");
     let state: TrainerState = serde_json::from_str(
         &fs::read_to_string(&state_path).with_context(|| format!("reading {}", state_path.display()))?,
@@ -167,7 +144,7 @@ pub fn load(dir: &Path, actor: &mut nn::VarStore, critic: &mut nn::VarStore) -> 
         let path = dir.join(file);
         Tensor::read_safetensors(&path).with_context(|| format!("reading {}", path.display()))
     };
-    Ok(Loaded {
+    Ok(Restored {
         actor_optimizer: read("actor_optimizer.safetensors")?,
         critic_optimizer: read("critic_optimizer.safetensors")?,
         state,

@@ -29,6 +29,7 @@ pub enum Rule {
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct CurriculumConfig {
     pub rule: Rule,
     /// Per-outcome decay of old counts (1.0 = never forget).
@@ -42,6 +43,27 @@ pub struct CurriculumConfig {
 impl Default for CurriculumConfig {
     fn default() -> Self {
         Self { rule: Rule::Target50, decay: 0.95, floor: 0.02, temperature: 1.0 }
+    }
+}
+
+impl CurriculumConfig {
+    pub fn validate(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.decay > 0.0 && self.decay <= 1.0,
+            "invalid config: curriculum.decay = {}: expected a value in (0, 1]",
+            self.decay
+        );
+        anyhow::ensure!(
+            self.floor.is_finite() && self.floor >= 0.0,
+            "invalid config: curriculum.floor = {}: expected a finite number ≥ 0",
+            self.floor
+        );
+        anyhow::ensure!(
+            self.temperature.is_finite() && self.temperature > 0.0,
+            "invalid config: curriculum.temperature = {}: expected a positive number",
+            self.temperature
+        );
+        Ok(())
     }
 }
 

@@ -12,10 +12,10 @@ use rollout::demos::{DemoEpisode, DemoIndex};
 use rollout::VecEnv;
 use tch::Device;
 
-use crate::actor::Actor;
+use crate::actors::Actor;
 use crate::config::TrainConfig;
-use crate::eval::evaluate;
-use crate::record::EpisodeRecorder;
+use crate::run::eval::evaluate;
+use crate::run::record::EpisodeRecorder;
 
 /// `<run>/rprm`: `rollouts/` (the policy's episodes), `model/` (the trained RPRM).
 pub fn rprm_dir(config: &TrainConfig) -> PathBuf {
@@ -244,9 +244,9 @@ pub fn collect_command(config: &TrainConfig, out: Option<&Path>) -> Result<()> {
         "{}: no SFT policy (run `vla-rl sft` first)",
         sft.display()
     );
-    let device = crate::pipeline::device_of(config)?;
-    let mut policy = crate::actor::create(config, &sft.to_string_lossy(), &config.run_dir(), device)?;
-    let mut env = crate::pipeline::make_env(config, &tasks)?;
+    let device = crate::run::device_of(config)?;
+    let mut policy = crate::actors::create(config, &sft.to_string_lossy(), &config.run_dir(), device)?;
+    let mut env = crate::run::make_env(config, &tasks)?;
     let out = out.map_or_else(|| rprm_dir(config).join("rollouts"), Path::to_path_buf);
     collect(config, &mut *policy, &mut env, &tasks, &out)
 }
@@ -272,7 +272,7 @@ pub fn train_command(config: &TrainConfig, data: &[PathBuf], out: Option<&Path>)
         );
     }
     let out = out.map_or_else(|| model_dir(config), Path::to_path_buf);
-    let device = crate::pipeline::device_of(config)?;
+    let device = crate::run::device_of(config)?;
     train_rprm(config, &init_dir(config)?, &data, &out, device)?;
     println!("RPRM: {}", out.display());
     Ok(())
@@ -281,7 +281,7 @@ pub fn train_command(config: &TrainConfig, data: &[PathBuf], out: Option<&Path>)
 /// `vla-rl rprm eval`: a trained RPRM on every episode of the given folders (none held out
 /// here: pass folders it did not train on).
 pub fn eval_command(config: &TrainConfig, model: &Path, data: &[PathBuf]) -> Result<Validation> {
-    let device = crate::pipeline::device_of(config)?;
+    let device = crate::run::device_of(config)?;
     let mut rprm = Rprm::load(model, device)?;
     let mut episodes = Vec::new();
     for dir in data {

@@ -1,0 +1,55 @@
+//! Behaviour cloning of the OpenVLA actor on demonstrations: cross-entropy on the 7 action
+//! tokens (the negative log-likelihood of the expert's tokens under the temperature-1 policy).
+
+use anyhow::Result;
+use rand::seq::index::sample;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use tch::{Kind, Tensor};
+
+use super::Policy;
+use crate::config::SftConfig;
+use crate::demos::DemoSet;
+use crate::optim::AdamW;
+use crate::progress::LossTracker;
+use crate::actors::SftLog;
+
+/// Trains the policy's weights on `demos`; returns the final loss (mean over the last 20 steps).
+pub fn train(
+    policy: &mut Policy,
+    demos: &DemoSet,
+    config: &SftConfig,
+    seed: u64,
+    log: SftLog<'_>,
+) -> Result<f64> {
+    policy.action_stats = demos.action_stats();
+    let tokens = demos.action_tokens(&policy.action_stats, &policy.action_tokenizer)?;
+    let mut opt = AdamW::new(&policy.checkpoint.vs, config.lr, config.weight_decay);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut tracker = LossTracker::new(config.steps);
+    for step in 0..config.steps {
+        let idx: Vec<i64> = sample(&mut rng, demos.len(), config.batch_size.min(demos.len()))
+            .iter()
+            .map(|i| i as i64)
+            .collect();
+        let idx_t = Tensor::from_slice(&idx);
+        let images = demos.images.index_select(0, &idx_t);
+        let instructions: Vec<&str> =
+            idx.iter().map(|&i| demos.instructions[demos.instruction_ids[i as usize]].as_str()).collect();
+        let acted = policy.score(&images, &instructions, &tokens.index_select(0, &idx_t), 1.0)?;
+        let loss = -acted.out.log_probs.mean(Kind::Float);
+        opt.zero_grad();
+        loss.backward();
+        opt.clip_grad_norm(1.0);
+        opt.step();
+        let loss = loss.double_value(&[]);
+        // Fraction of the batch's tokens the greedy policy would get right: probability > 1/2
+        // guarantees the argmax, so this is a lower bound that needs no extra forward pass.
+        let confident =
+            acted.out.log_probs.gt((0.5f64).ln()).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+        log(step, &[("sft/loss", loss), ("sft/confident_token_fraction", confident)])?;
+        tracker.step(loss);
+    }
+    Ok(tracker.finish())
+}
+

@@ -1,0 +1,392 @@
+//! The main job in one run folder, stage by stage: demonstrations → SFT → evaluation → (the
+//! RPRM, for a dense reward) → PPO → evaluation. Stages whose output is already in the run
+//! folder are not redone, so running them one by one (`vla-rl demos`, `vla-rl sft`) or all at
+//! once is the same run. Everything that touches files lives here: checkpoints, TensorBoard,
+//! `metrics.jsonl`, evaluation results.
+
+pub mod checkpoint;
+pub mod eval;
+pub mod lock;
+pub mod metrics;
+pub mod record;
+pub mod rprm;
+pub mod tensorboard;
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use rollout::{tasks, OutOfRange, VecEnv, VecEnvConfig};
+use tch::Device;
+
+use crate::actors::{self, Actor};
+use crate::config::TrainConfig;
+use crate::demos::DemoSet;
+use crate::rl::curriculum::{Curriculum, Pair};
+use crate::rl::{PpoTrainer, RewardShaper};
+use eval::{evaluate, table, EvalReport};
+use record::EpisodeRecorder;
+use reward_model::shaping::Kind as RewardKind;
+use tensorboard::EventWriter;
+
+/// How far `run` goes: each stage is also a subcommand (`vla-rl demos`, `vla-rl sft`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Until {
+    Demos,
+    Sft,
+    All,
+}
+
+/// `resume`: continue the RL stage from the run folder's newest checkpoint (if any). Without
+/// it, a run folder that already holds RL checkpoints is an error rather than overwritten.
+pub fn run(config: &TrainConfig, resume: bool) -> Result<()> {
+    run_until(config, resume, Until::All)
+}
+
+pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()> {
+    let started = Instant::now();
+    // Everything that can be checked is checked before the run folder is touched.
+    let task_names = tasks::resolve(&config.tasks)?;
+    let device = config.model.device.resolve()?;
+    let run_dir = config.run_dir();
+    let checkpoints = run_dir.join("checkpoints");
+    if until == Until::All && !resume {
+        if let Some(dir) = checkpoint::latest(&checkpoints) {
+            bail!(
+                "{} already holds RL checkpoints (newest {}): pass --resume to continue that run, or \
+                 choose another run_name",
+                run_dir.display(),
+                dir.display()
+            );
+        }
+    }
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let _lock = lock::RunLock::acquire(&run_dir)?;
+    std::fs::write(run_dir.join("config.toml"), toml::to_string_pretty(config)?)
+        .with_context(|| format!("writing {}", run_dir.join("config.toml").display()))?;
+    tch::manual_seed(config.seed as i64);
+    let mut log = EventWriter::create(&run_dir.join("tb"))?;
+
+    let demo_dir = demos_stage(config, &task_names, &run_dir)?;
+    if until == Until::Demos {
+        return Ok(());
+    }
+    let mut policy = sft_stage(config, &run_dir, &demo_dir, device, &mut log)?;
+    if until == Until::Sft {
+        println!("SFT policy: {}", run_dir.join("sft").display());
+        return Ok(());
+    }
+
+    let mut env = make_env(config, &task_names)?;
+    println!(
+        "[3/4] evaluating the SFT policy: {} episodes per task from random init states (seeds {}..)",
+        config.eval.episodes_per_task, config.eval.seed
+    );
+    let before = evaluate_and_log(config, &mut *policy, &mut env, &task_names, &run_dir, &mut log, "eval_before", 0)?;
+    println!("      success {}", percent(&before.overall));
+    let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, &demo_dir, device)?;
+    let env_steps = rl_stage(config, &mut *policy, &mut env, &task_names, rprm, resume, &run_dir, &mut log)?;
+    let after =
+        evaluate_and_log(config, &mut *policy, &mut env, &task_names, &run_dir, &mut log, "eval_after", env_steps)?;
+    let results = table(&before, &after);
+    std::fs::write(run_dir.join("results.md"), &results)?;
+    println!("\nSuccess on held-out init states (Wilson 95% intervals), SFT -> after RL:\n\n{results}");
+    println!("run folder: {}  ({:.0} s in all)", run_dir.display(), started.elapsed().as_secs_f64());
+    println!("TensorBoard: .venv/bin/python -m tensorboard.main --logdir {}", config.runs_dir.display());
+    Ok(())
+}
+
+/// Stage 1: the expert demonstrations (`demos.dir`, or recorded into `<run>/demos`).
+fn demos_stage(config: &TrainConfig, task_names: &[String], run_dir: &Path) -> Result<PathBuf> {
+    let demo_dir =
+        if config.demos.dir.is_empty() { run_dir.join("demos") } else { config.demos.dir.clone().into() };
+    if demo_dir.join("index.json").is_file() {
+        println!("[1/4] demonstrations: {} (cached)", demo_dir.display());
+        return Ok(demo_dir);
+    }
+    println!(
+        "[1/4] recording {} expert episodes per task into {}",
+        config.demos.episodes_per_task,
+        demo_dir.display()
+    );
+    tasks::record_demos(
+        task_names,
+        config.demos.episodes_per_task,
+        &demo_dir,
+        config.env.image_size,
+        config.seed,
+        config.demos.noise_std,
+        config.demos.init_states.name(),
+    )?;
+    Ok(demo_dir)
+}
+
+/// Stage 2: the SFT policy (`<run>/sft`, cached), or the initial actor when `sft.steps = 0`.
+fn sft_stage(
+    config: &TrainConfig,
+    run_dir: &Path,
+    demo_dir: &Path,
+    device: Device,
+    log: &mut EventWriter,
+) -> Result<Box<dyn Actor>> {
+    let sft_dir = run_dir.join("sft");
+    if config.sft.steps > 0 && sft_dir.join("config.json").is_file() {
+        println!("[2/4] SFT {} policy: {} (cached)", config.model.actor, sft_dir.display());
+        return actors::create(config, &sft_dir.to_string_lossy(), run_dir, device);
+    }
+    let mut policy = actors::create(config, config.initial_actor(), run_dir, device)?;
+    if config.sft.steps == 0 {
+        return Ok(policy);
+    }
+    let demos = DemoSet::load(demo_dir)?;
+    println!(
+        "[2/4] SFT of the {} actor on {} steps of {} demonstrations",
+        policy.kind(),
+        demos.len(),
+        demos.episodes
+    );
+    let sft_started = Instant::now();
+    let mut write = |step: usize, scalars: &[(&str, f64)]| -> Result<()> {
+        for (tag, value) in scalars {
+            log.add_scalar(tag, *value as f32, step as i64)?;
+        }
+        Ok(())
+    };
+    let loss = policy.behaviour_cloning(&demos, &config.sft, config.seed, &mut write)?;
+    log.flush()?;
+    println!("      final loss {loss:.3} ({:.0} s)", sft_started.elapsed().as_secs_f64());
+    policy.save(&sft_dir)?;
+    Ok(policy)
+}
+
+/// The dense reward's model (`reward.kind` other than sparse), trained on demos and the SFT
+/// policy's own episodes (cached).
+fn rprm_stage(
+    config: &TrainConfig,
+    policy: &mut dyn Actor,
+    env: &mut VecEnv,
+    task_names: &[String],
+    demo_dir: &Path,
+    device: Device,
+) -> Result<Option<PathBuf>> {
+    if config.reward.kind == RewardKind::Sparse {
+        return Ok(None);
+    }
+    println!("[3/4] RPRM for reward.kind = {:?}", config.reward.kind);
+    rprm::build(config, policy, env, task_names, demo_dir, device).map(Some)
+}
+
+/// Every (task, init state) RL episodes start from: the fixed init states, or
+/// `ppo.random_init_states` random layouts.
+fn rl_candidates(config: &TrainConfig, task_names: &[String]) -> Vec<Pair> {
+    let per_task = match config.ppo.random_init_states {
+        0 => config.demos.train_init_states,
+        n => n,
+    };
+    task_names.iter().flat_map(|t| (0..per_task).map(move |k| (t.clone(), k))).collect()
+}
+
+/// Stage 4: PPO with checkpoints, continuing from the newest one with `resume`. Returns the
+/// env steps at its end.
+#[allow(clippy::too_many_arguments)]
+fn rl_stage(
+    config: &TrainConfig,
+    policy: &mut dyn Actor,
+    env: &mut VecEnv,
+    task_names: &[String],
+    rprm: Option<PathBuf>,
+    resume: bool,
+    run_dir: &Path,
+    log: &mut EventWriter,
+) -> Result<u64> {
+    policy.prepare_for_rl(&config.ppo, config.seed)?;
+    let mut trainer = PpoTrainer::new(
+        &*policy,
+        config.ppo.clone(),
+        config.actor_lr(),
+        Curriculum::new(config.curriculum),
+        rl_candidates(config, task_names),
+        config.seed,
+    )?;
+    trainer.overlap = config.env.overlap;
+    if let Some(dir) = rprm {
+        let rprm = reward_model::Rprm::load(&dir, config.model.device.resolve()?)?;
+        trainer.shaper = Some(RewardShaper::new(config.reward.clone(), rprm, &*policy)?);
+    }
+    let checkpoints = run_dir.join("checkpoints");
+    let metrics_path = run_dir.join("metrics.jsonl");
+    match checkpoint::latest(&checkpoints) {
+        Some(dir) if resume => {
+            trainer.restore(checkpoint::load(&dir, policy)?)?;
+            metrics::keep_up_to(&metrics_path, trainer.iteration)?;
+            println!("      resuming from {} (iteration {})", dir.display(), trainer.iteration);
+        }
+        Some(dir) => bail!("{} appeared while this job started (another job on this run folder?)", dir.display()),
+        None => {
+            let _ = std::fs::remove_file(&metrics_path);
+        }
+    }
+    let iterations = config.ppo.iterations;
+    if trainer.iteration < iterations {
+        println!("[4/4] PPO: {iterations} iterations of {} steps x {} envs", config.ppo.rollout_steps, env.num_envs());
+    }
+    let rl_started = Instant::now();
+    while trainer.iteration < iterations {
+        let report = trainer.iterate(policy, env)?;
+        metrics::log_iteration(log, &report, trainer.env_steps as i64)?;
+        metrics::append(&metrics_path, &report, &trainer)?;
+        if trainer.iteration % config.ppo.checkpoint_every == 0 || trainer.iteration == iterations {
+            checkpoint::save(&checkpoints, trainer.snapshot(&*policy), config.ppo.keep_checkpoints)?;
+        }
+        let u = &report.update;
+        println!(
+            "      it {:>3}/{iterations} | env-steps {:>6} | success {:>5.1}% ({:>3} episodes) | {:>6.1} env-steps/s | policy {:+.4} value {:.4} kl {:.4} | {:.0} s",
+            trainer.iteration,
+            trainer.env_steps,
+            100.0 * report.success_rate(),
+            report.episodes.len(),
+            report.env_steps_per_s(),
+            u.policy_loss,
+            u.value_loss,
+            u.approx_kl,
+            rl_started.elapsed().as_secs_f64()
+        );
+    }
+    Ok(trainer.env_steps)
+}
+
+fn percent(r: &eval::TaskResult) -> String {
+    format!("{:.1}% [{:.1}, {:.1}]", 100.0 * r.rate, 100.0 * r.low, 100.0 * r.high)
+}
+
+pub fn make_env(config: &TrainConfig, task_names: &[String]) -> Result<VecEnv> {
+    let mut env_config = VecEnvConfig::new(
+        (0..config.env.num_envs).map(|i| task_names[i % task_names.len()].clone()).collect(),
+        config.env.image_size,
+        config.env.workers,
+    );
+    env_config.step_timeout = Duration::from_secs_f64(config.env.step_timeout_s);
+    env_config.out_of_range = OutOfRange::Clip;
+    VecEnv::new(env_config)
+}
+
+/// `vla-rl eval`: the held-out evaluation of one policy of the run folder, at the config's
+/// `eval` settings. `which`: `latest` (the newest RL checkpoint, else the SFT policy), `sft`, an
+/// RL checkpoint folder (`.../checkpoints/iter-NNNNNN`) or a HF checkpoint folder. Writes
+/// `eval-<label>-t<temperature>.json` into the run folder and prints the success table.
+pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option<&Path>) -> Result<()> {
+    let run_dir = config.run_dir();
+    let task_names = tasks::resolve(&config.tasks)?;
+    let device = config.model.device.resolve()?;
+    let sft_dir = run_dir.join("sft");
+    let base = if sft_dir.join("config.json").is_file() {
+        sft_dir.to_string_lossy().into_owned()
+    } else {
+        config.initial_actor().to_string()
+    };
+    // Which policy: the SFT checkpoint alone, or an RL checkpoint on top of it, or any HF folder.
+    let (init, rl, label) = match which {
+        "sft" => {
+            anyhow::ensure!(
+                sft_dir.join("config.json").is_file(),
+                "{}: no SFT policy in this run folder (run the main job first)",
+                sft_dir.display()
+            );
+            (base, None, "sft".to_string())
+        }
+        "latest" => match checkpoint::latest(&run_dir.join("checkpoints")) {
+            Some(dir) => {
+                let label = dir.file_name().unwrap_or_default().to_string_lossy().into_owned();
+                (base, Some(dir), label)
+            }
+            None => (base, None, "sft".to_string()),
+        },
+        path => {
+            let dir = Path::new(path);
+            let label = dir.file_name().unwrap_or_default().to_string_lossy().into_owned();
+            if dir.join("state.json").is_file() {
+                (base, Some(dir.to_path_buf()), label)
+            } else if dir.join("config.json").is_file() {
+                (path.to_string(), None, label)
+            } else {
+                bail!(
+                    "{path}: neither an RL checkpoint (state.json) nor a HF checkpoint folder \
+                     (config.json); expected latest, sft or a folder"
+                )
+            }
+        }
+    };
+    std::fs::create_dir_all(&run_dir)?;
+    let mut policy = actors::create(config, &init, &run_dir, device)?;
+    if let Some(dir) = rl {
+        policy.prepare_for_rl(&config.ppo, config.seed)?;
+        checkpoint::load(&dir, &mut *policy)?;
+    }
+    let mut env = make_env(config, &task_names)?;
+    let e = &config.eval;
+    println!(
+        "evaluating {label}: {} episodes per task, temperature {}, random init states (seeds {}..)",
+        e.episodes_per_task, e.temperature, e.seed
+    );
+    let mut recorder = save_episodes.map(|dir| EpisodeRecorder::new(dir, &env)).transpose()?;
+    let report = evaluate(
+        &mut *policy,
+        &mut env,
+        &task_names,
+        e.episodes_per_task,
+        e.seed,
+        e.temperature,
+        recorder.as_mut(),
+    )?;
+    if let (Some(r), Some(dir)) = (recorder.as_mut(), save_episodes) {
+        println!("episodes written: {} in {} (demos format)", r.write_index()?, dir.display());
+    }
+    let path = run_dir.join(format!("eval-{label}-t{}.json", e.temperature));
+    std::fs::write(&path, serde_json::to_string_pretty(&report)?)?;
+    for (task, r) in report.tasks.iter().chain([(&"all".to_string(), &report.overall)]) {
+        println!("{task}: {} ({}/{})", percent(r), r.successes, r.episodes);
+    }
+    println!("written: {}", path.display());
+    Ok(())
+}
+
+/// The held-out evaluation (the same episodes before and after RL), written to `<tag>.json`
+/// and TensorBoard.
+#[allow(clippy::too_many_arguments)]
+fn evaluate_and_log(
+    config: &TrainConfig,
+    policy: &mut dyn Actor,
+    env: &mut VecEnv,
+    tasks: &[String],
+    run_dir: &Path,
+    log: &mut EventWriter,
+    tag: &str,
+    step: u64,
+) -> Result<EvalReport> {
+    let e = &config.eval;
+    let report = evaluate(policy, env, tasks, e.episodes_per_task, e.seed, e.temperature, None)?;
+    write_eval(&run_dir.join(format!("{tag}.json")), &report, log, tag, step as i64)?;
+    Ok(report)
+}
+
+fn write_eval(path: &Path, report: &EvalReport, log: &mut EventWriter, tag: &str, step: i64) -> Result<()> {
+    std::fs::write(path, serde_json::to_string_pretty(report)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    log.add_scalar(&format!("{tag}/success_rate"), report.overall.rate as f32, step)?;
+    // A strip of up to 16 frames of the first episode, side by side.
+    if let Some(first) = report.frames.first() {
+        let side = ((first.len() / 3) as f64).sqrt() as usize;
+        let frames: Vec<&Vec<u8>> =
+            report.frames.iter().step_by(report.frames.len().div_ceil(16).max(1)).collect();
+        let width = side * frames.len();
+        let mut strip = vec![0u8; side * width * 3];
+        for (k, f) in frames.iter().enumerate() {
+            for row in 0..side {
+                let dst = (row * width + k * side) * 3;
+                strip[dst..dst + side * 3].copy_from_slice(&f[row * side * 3..(row + 1) * side * 3]);
+            }
+        }
+        log.add_image(&format!("{tag}/frames"), &strip, side as u32, width as u32, step)?;
+    }
+    log.flush()
+}
