@@ -14,11 +14,10 @@ use std::path::Path;
 use anyhow::{bail, Result};
 use rollout::{VecEnv, VecEnvConfig};
 use tch::{nn, Device, Kind, Tensor};
-use trainer::actor::{Acted, Actor};
-use trainer::config::{PpoSection, TrainConfig};
-use trainer::curriculum::{Curriculum, CurriculumConfig, Rule};
+use trainer::actors::{Acted, Actor, Observation, Scored, SftLog, VisionInput};
+use trainer::config::{ActorKind, PpoSection, TrainConfig};
+use trainer::rl::curriculum::{Curriculum, CurriculumConfig, Rule};
 use trainer::rl::PpoTrainer;
-use trainer::tensorboard::EventWriter;
 
 const LIFT: &str = "tabletop_goal/lift_blue_can"; // 36 steps at most
 const PUT: &str = "tabletop_goal/put_red_cube_on_plate"; // 64 steps at most
@@ -63,8 +62,8 @@ impl Tagged {
 }
 
 impl Actor for Tagged {
-    fn kind(&self) -> &'static str {
-        "tagged"
+    fn kind(&self) -> ActorKind {
+        ActorKind::Openvla
     }
     fn device(&self) -> Device {
         Device::Cpu
@@ -95,17 +94,23 @@ impl Actor for Tagged {
             entropy: Tensor::zeros([envs.len() as i64], (Kind::Float, Device::Cpu)),
             values: Tensor::zeros([envs.len() as i64], (Kind::Float, Device::Cpu)),
             action: tags.unsqueeze(1).repeat([1, 7]),
-            observation: vec![tags.to_kind(Kind::Float).unsqueeze(1)],
+            observation: Observation {
+                vision: VisionInput::Patches(tags.to_kind(Kind::Float).unsqueeze(1)),
+                episode: None,
+            },
         })
     }
     fn score(
         &mut self,
-        observation: &[Tensor],
+        observation: &Observation,
         instructions: &[&str],
         actions: &Tensor,
         _temperature: f64,
-    ) -> Result<Acted> {
-        let from_obs = observation[0].squeeze_dim(1).to_kind(Kind::Int64);
+    ) -> Result<Scored> {
+        let VisionInput::Patches(stored) = &observation.vision else {
+            bail!("the fake actor stores patches")
+        };
+        let from_obs = stored.squeeze_dim(1).to_kind(Kind::Int64);
         let obs_tags = Vec::<i64>::try_from(&from_obs)?;
         let action_tags = Vec::<i64>::try_from(actions.select(1, 0))?;
         for ((t, a), i) in obs_tags.iter().zip(&action_tags).zip(instructions) {
@@ -116,13 +121,11 @@ impl Actor for Tagged {
         }
         let b = obs_tags.len() as i64;
         let zeros = Tensor::zeros([b], (Kind::Float, Device::Cpu));
-        Ok(Acted {
+        Ok(Scored {
             // Through the variables, so that the optimisers have gradients to step.
             logp: logp_of(&from_obs) + 0.0 * self.w.sum(Kind::Float),
             entropy: &zeros + 0.0 * self.w.sum(Kind::Float),
             values: &zeros + 0.0 * self.c.sum(Kind::Float),
-            action: actions.shallow_clone(),
-            observation: observation.iter().map(Tensor::shallow_clone).collect(),
         })
     }
     fn values(&mut self, images: &Tensor, _instructions: &[&str], _envs: &[usize]) -> Result<Tensor> {
@@ -140,8 +143,8 @@ impl Actor for Tagged {
     fn critic_vs(&self) -> &nn::VarStore {
         &self.critic
     }
-    fn load_rl_checkpoint(&mut self, _dir: &Path) -> Result<trainer::checkpoint::Loaded> {
-        bail!("not needed")
+    fn trained_mut(&mut self) -> (&mut nn::VarStore, &mut nn::VarStore) {
+        (&mut self.actor, &mut self.critic)
     }
     fn save(&self, _dir: &Path) -> Result<()> {
         bail!("not needed")
@@ -151,7 +154,7 @@ impl Actor for Tagged {
         _demos: &trainer::demos::DemoSet,
         _config: &trainer::config::SftConfig,
         _seed: u64,
-        _log: &mut EventWriter,
+        _log: SftLog<'_>,
     ) -> Result<f64> {
         bail!("not needed")
     }
@@ -185,18 +188,17 @@ fn check(overlap: bool) {
     let mut actor = Tagged::new();
     let curriculum = Curriculum::new(CurriculumConfig { rule: Rule::Uniform, ..CurriculumConfig::default() });
     let candidates = vec![(LIFT.to_string(), 0), (PUT.to_string(), 0)];
-    let mut trainer = PpoTrainer::new(&actor, ppo.clone(), curriculum, candidates, 3).unwrap();
+    let mut trainer =
+        PpoTrainer::new(&actor, ppo.clone(), config.actor_lr(), curriculum, candidates, 3).unwrap();
     trainer.overlap = overlap;
-    let logs = tempfile::tempdir().unwrap();
-    let mut log = EventWriter::create(logs.path()).unwrap();
-    let summary = trainer.iterate(&mut actor, &mut env, &mut log).unwrap();
+    let report = trainer.iterate(&mut actor, &mut env).unwrap();
 
     let r = &actor.record;
     let lengths: Vec<usize> = (0..ENVS).map(|e| r.acts[&e]).collect();
     // What this test needs: envs that idle from different steps on (a 36-step and a 64-step task).
     assert!(lengths.contains(&36) && lengths.contains(&64), "first-episode lengths {lengths:?}");
     assert_eq!(trainer.env_steps, lengths.iter().sum::<usize>() as u64, "env steps beyond first episodes");
-    assert_eq!(summary.episodes, ENVS, "episodes after the first were run");
+    assert_eq!(report.episodes.len(), ENVS, "episodes after the first were run");
     assert!(r.mismatched.is_empty(), "overlap {overlap}: {:?}", &r.mismatched[..r.mismatched.len().min(5)]);
     for (e, &len) in lengths.iter().enumerate() {
         for k in 0..len {
@@ -204,7 +206,7 @@ fn check(overlap: bool) {
         }
     }
     assert_eq!(r.scored.len(), lengths.iter().sum::<usize>(), "rows scored that never acted");
-    assert_eq!(summary.approx_kl, 0.0, "new and stored log-probs differ: rows out of place");
+    assert_eq!(report.update.approx_kl, 0.0, "new and stored log-probs differ: rows out of place");
 }
 
 #[test]

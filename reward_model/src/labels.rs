@@ -30,7 +30,7 @@
 //!    real (it did grasp), but they did not lead to the goal, and a reward model trained on
 //!    these labels should rank a trajectory that will fail below one that succeeds from the same
 //!    point; 1.0 stays reserved for the state the sparse reward calls success.
-//! 5. **Milestone** (binary, VLA-RL's released RPRM labels, `vla-rl-reference.md`): 1 in a window
+//! 5. **Milestone** (binary, VLA-RL's released RPRM labels): 1 in a window
 //!    of ±`milestone_half_window` steps around each gripper change, centred `close_offset` steps
 //!    after an open→close flip (when the grasp has settled) and at a close→open flip, 1 on the
 //!    last `final_steps` steps of a successful episode, 0 elsewhere. The released code uses ±2,

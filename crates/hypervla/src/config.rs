@@ -1,5 +1,5 @@
 //! `config.json` of a HyperVLA checkpoint. Dimensions follow the released design
-//! (../shared/reference/hypervla.md); the built-in `hypervla-tiny` shrinks them for a 2-core CPU
+//! (Xiong et al. 2025, docs/HYPERVLA.md); the built-in `hypervla-tiny` shrinks them for a 2-core CPU
 //! and shares its vision tower's shape with the tiny OpenVLA's DINOv2 featurizer.
 
 use anyhow::{ensure, Context, Result};

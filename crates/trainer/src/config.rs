@@ -572,7 +572,123 @@ mod tests {
     fn the_hypervla_config_file_loads() {
         let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/hypervla.toml");
         let c = TrainConfig::load(Some(&file), &[]).unwrap();
-        assert_eq!((c.model.actor.as_str(), c.env.num_envs, c.ppo.minibatch_size), ("hypervla", 64, 128));
+        assert_eq!((c.model.actor, c.env.num_envs, c.ppo.minibatch_size), (ActorKind::Hypervla, 64, 128));
         assert_eq!(c.ppo.iterations, TrainConfig::load(None, &[]).unwrap().ppo.iterations);
+    }
+
+    /// The run-config values a hostile but realistic user tried: each is refused before any
+    /// stage runs, with the field named (NaN and negative numbers used to slip through).
+    #[test]
+    fn out_of_range_values_are_refused_naming_the_field() {
+        for (set, field) in [
+            ("env.step_timeout_s=-1.0", "env.step_timeout_s"),
+            ("env.step_timeout_s=nan", "env.step_timeout_s"),
+            ("env.image_size=0", "env.image_size"),
+            ("env.num_envs=1000000000", "env.num_envs"),
+            ("ppo.rollout_steps=0", "ppo.rollout_steps"),
+            ("ppo.actor_lr=nan", "ppo.actor_lr"),
+            ("ppo.temperature=-1.0", "ppo.temperature"),
+            ("ppo.temperature=nan", "ppo.temperature"),
+            ("eval.temperature=-0.5", "eval.temperature"),
+            ("ppo.keep_checkpoints=0", "ppo.keep_checkpoints"),
+            ("ppo.checkpoint_every=0", "ppo.checkpoint_every"),
+            ("curriculum.decay=0.0", "curriculum.decay"),
+            ("reward.coef=-1.0", "reward.coef"),
+        ] {
+            let err = format!("{:#}", TrainConfig::load(None, &[set.into()]).unwrap_err());
+            assert!(err.contains(field), "{set}: {err}");
+        }
+    }
+
+    /// Every choice is an enum: unknown values are refused with the allowed ones listed.
+    #[test]
+    fn unknown_choices_list_the_allowed_values() {
+        for (set, allowed) in [
+            ("ppo.advantage=\"grpo\"", "group"),
+            ("model.actor=\"rt2\"", "hypervla"),
+            ("ppo.rollout_dtype=\"fp8\"", "mixed"),
+            ("ppo.episode_weighting=\"token\"", "episode"),
+            ("ppo.hypervla_train=\"heads\"", "head_biases"),
+            ("demos.init_states=\"some\"", "random"),
+            ("model.device=\"gpu\"", "cuda:N"),
+            ("reward.kind=\"dense\"", "rprm_potential"),
+            ("reward.schedule=\"cosine\"", "linear_decay"),
+            ("curriculum.rule=\"hard_first\"", "target50"),
+        ] {
+            let err = format!("{:#}", TrainConfig::load(None, &[set.into()]).unwrap_err());
+            assert!(err.contains(allowed), "{set}: {err}");
+        }
+        let c = TrainConfig::load(None, &["model.device=\"cuda:1\"".into()]).unwrap();
+        assert_eq!(c.model.device, DeviceChoice::Cuda(1));
+        assert!(toml::to_string(&c.model).unwrap().contains("device = \"cuda:1\""));
+    }
+
+    /// `model.device = "cuda"` on a machine without that GPU is refused, not run on the CPU.
+    #[test]
+    fn a_missing_cuda_device_is_refused() {
+        let n = tch::Cuda::device_count().max(0) as usize;
+        let err = DeviceChoice::Cuda(n).resolve().unwrap_err().to_string();
+        assert!(err.contains(&format!("cuda:{n}")) || (n == 0 && err.contains("\"cuda\"")), "{err}");
+        assert!(err.contains("CUDA device"), "{err}");
+    }
+
+    /// A few thousand mutated `--set` values over every field of the defaults: each loads or
+    /// is an error, never a panic.
+    #[test]
+    fn mutated_overrides_are_errors_never_panics() {
+        fn leaves(prefix: &str, v: &toml::Value, out: &mut Vec<String>) {
+            match v {
+                toml::Value::Table(t) => {
+                    for (k, v) in t {
+                        let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                        leaves(&key, v, out);
+                    }
+                }
+                _ => out.push(prefix.to_string()),
+            }
+        }
+        let mut fields = Vec::new();
+        leaves("", &toml::from_str(DEFAULT_TOML).unwrap(), &mut fields);
+        assert!(fields.len() > 80, "{} fields", fields.len());
+        let values = [
+            "0",
+            "-1",
+            "1",
+            "7",
+            "1e9",
+            "-1e300",
+            "1e300",
+            "nan",
+            "inf",
+            "-inf",
+            "0.5",
+            "-0.0",
+            "18446744073709551615",
+            "99999999999999999999",
+            "\"\"",
+            "\"x\"",
+            "\"cuda:7\"",
+            "true",
+            "[]",
+            "{}",
+            "[1, 2]",
+            "{ a = 1 }",
+            "\"group\"",
+            "\"0\"",
+            "=",
+            "\"\\u0000\"",
+        ];
+        let mut cases = 0;
+        for f in &fields {
+            for v in values {
+                let set = format!("{f}={v}");
+                let loaded = std::panic::catch_unwind(|| {
+                    TrainConfig::load(None, std::slice::from_ref(&set)).map(drop)
+                });
+                assert!(loaded.is_ok(), "--set {set} panicked");
+                cases += 1;
+            }
+        }
+        assert!(cases > 2000, "{cases} cases");
     }
 }

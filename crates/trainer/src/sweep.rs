@@ -319,7 +319,7 @@ pub fn stage_key(c: &TrainConfig, kind: StageKind) -> Result<Option<String>> {
         return Ok(None);
     }
     if kind == StageKind::Rprm
-        && (c.reward.kind()? == reward_model::shaping::Kind::Sparse
+        && (c.reward.kind == reward_model::shaping::Kind::Sparse
             || !c.reward.model.is_empty()
             || c.sft.steps == 0)
     {
@@ -575,7 +575,6 @@ fn identity(run_name: &str, seed: u64) -> [String; 2] {
 fn resolve(base: Option<&Path>, common: &[String], run_name: &str, seed: u64) -> Result<TrainConfig> {
     let overrides: Vec<String> = common.iter().cloned().chain(identity(run_name, seed)).collect();
     let config = TrainConfig::load(base, &overrides)?;
-    config.reward.kind()?;
     Ok(config)
 }
 
@@ -1437,7 +1436,10 @@ set = ["ppo.iterations=3", RUNS_DIR]
         let r = &plan.runs[13];
         assert_eq!((plan.arms[r.arm].name.as_str(), r.seed), ("sparse-uniform-8", 1));
         let c = &r.config;
-        assert_eq!((c.reward.kind.as_str(), c.curriculum.rule), ("sparse", crate::rl::curriculum::Rule::Uniform));
+        assert_eq!(
+            (c.reward.kind, c.curriculum.rule),
+            (reward_model::shaping::Kind::Sparse, crate::rl::curriculum::Rule::Uniform)
+        );
         assert_eq!((c.ppo.group_size, c.ppo.iterations, c.eval.episodes_per_task, c.seed), (8, 3, 7, 1));
         assert_eq!(c.run_name, "sweeps/rc/sparse-uniform-8-s1");
         assert_eq!(r.dir(), dir.path().join("runs/sweeps/rc/sparse-uniform-8-s1"));

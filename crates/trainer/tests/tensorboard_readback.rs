@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::process::Command;
 
-use trainer::tensorboard::EventWriter;
+use trainer::run::tensorboard::EventWriter;
 
 fn python() -> PathBuf {
     let venv = std::env::var_os("VLA_RL_VENV")

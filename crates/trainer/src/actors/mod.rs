@@ -168,8 +168,13 @@ pub trait Actor {
     fn save(&self, dir: &Path) -> Result<()>;
 
     /// Supervised fine-tuning on demonstrations; returns the final loss.
-    fn behaviour_cloning(&mut self, demos: &DemoSet, config: &SftConfig, seed: u64, log: SftLog<'_>)
-        -> Result<f64>;
+    fn behaviour_cloning(
+        &mut self,
+        demos: &DemoSet,
+        config: &SftConfig,
+        seed: u64,
+        log: SftLog<'_>,
+    ) -> Result<f64>;
 
     /// An RL rollout starts (`true`) or ends: an actor may act with a rollout-only sampler
     /// (`ppo.rollout_dtype`); evaluation acts outside rollouts.

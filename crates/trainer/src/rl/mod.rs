@@ -12,8 +12,8 @@
 //! 2. advantages (`advantages.rs`): group-relative (`ppo.advantage = "group"`, the default:
 //!    every `group_size` envs ran one layout, each first episode is compared with its group's)
 //!    or GAE(γ, λ) over env steps, truncated episodes bootstrapping from V(final observation);
-//! 3. update (`update.rs`): `epochs` passes over shuffled minibatches of the clipped surrogate
-//!    + value loss − entropy bonus (`ppo.rs`); only the critic trains during the first
+//! 3. update (`update.rs`): `epochs` passes over shuffled minibatches of the clipped surrogate,
+//!    value loss and entropy bonus (`ppo.rs`); only the critic trains during the first
 //!    `critic_warmup_iterations`;
 //! 4. summary: what the iteration did, for the logs.
 
@@ -27,10 +27,10 @@ pub mod update;
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+use ::rollout::VecEnv;
 use anyhow::Result;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rollout::VecEnv;
 
 use crate::actors::Actor;
 use crate::config::{Advantage, EpisodeWeighting, PpoSection};
@@ -183,8 +183,13 @@ impl PpoTrainer {
         let rollout = self.rollout(policy, env, None)?;
         let rollout_seconds = started.elapsed().as_secs_f64();
         let estimates = self.advantages(&rollout, env.num_envs());
-        let update =
-            self.update(policy, &rollout.buffer, &estimates.samples, &estimates.advantages, &estimates.returns)?;
+        let update = self.update(
+            policy,
+            &rollout.buffer,
+            &estimates.samples,
+            &estimates.advantages,
+            &estimates.returns,
+        )?;
         self.iteration += 1;
         Ok(self.summary(rollout, estimates, update, rollout_seconds))
     }
@@ -192,7 +197,8 @@ impl PpoTrainer {
     /// Seeds the curriculum's draws, the minibatch order and libtorch's sampling from
     /// (seed, iteration).
     pub fn seed_iteration(&mut self) {
-        let iteration_seed = self.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(self.iteration as u64);
+        let iteration_seed =
+            self.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(self.iteration as u64);
         self.rng = ChaCha8Rng::seed_from_u64(iteration_seed);
         tch::manual_seed(iteration_seed as i64);
     }
@@ -201,7 +207,8 @@ impl PpoTrainer {
     fn advantages(&self, rollout: &Rollout, envs: usize) -> Estimates {
         let cfg = &self.config;
         let b = &rollout.buffer;
-        let mut adv = gae(&b.rewards, &b.values, &b.ends, &rollout.last_values, cfg.gamma as f32, cfg.lambda as f32);
+        let mut adv =
+            gae(&b.rewards, &b.values, &b.ends, &rollout.last_values, cfg.gamma as f32, cfg.lambda as f32);
         let explained_variance = ppo::explained_variance(&b.values, &adv.returns);
         let samples = match cfg.advantage {
             Advantage::Group => {
@@ -222,7 +229,13 @@ impl PpoTrainer {
         Estimates { advantages: adv.advantages, returns: adv.returns, samples, explained_variance }
     }
 
-    fn summary(&self, rollout: Rollout, e: Estimates, update: UpdateStats, rollout_seconds: f64) -> IterationReport {
+    fn summary(
+        &self,
+        rollout: Rollout,
+        e: Estimates,
+        update: UpdateStats,
+        rollout_seconds: f64,
+    ) -> IterationReport {
         let mean = |v: &[f32]| v.iter().map(|&x| f64::from(x)).sum::<f64>() / v.len().max(1) as f64;
         let b = &rollout.buffer;
         IterationReport {
@@ -233,7 +246,11 @@ impl PpoTrainer {
             shaping: rollout.shaping_coef.zip(rollout.rprm_seconds),
             rollout_seconds,
             explained_variance: e.explained_variance,
-            actor_lr: if self.iteration <= self.config.critic_warmup_iterations { 0.0 } else { self.actor_opt.lr },
+            actor_lr: if self.iteration <= self.config.critic_warmup_iterations {
+                0.0
+            } else {
+                self.actor_opt.lr
+            },
             critic_lr: self.config.critic_lr,
             task_distribution: self.curriculum.task_distribution(&self.candidates),
             lost_episodes: rollout.lost_episodes,

@@ -235,7 +235,12 @@ impl PpoTrainer {
         rolled
     }
 
-    fn roll(&mut self, policy: &mut dyn Actor, env: &mut VecEnv, timings: Option<&mut RolloutTimings>) -> Result<Rollout> {
+    fn roll(
+        &mut self,
+        policy: &mut dyn Actor,
+        env: &mut VecEnv,
+        timings: Option<&mut RolloutTimings>,
+    ) -> Result<Rollout> {
         let n = env.num_envs();
         let t_len = self.config.rollout_steps;
         let worker_envs = env.groups();
@@ -247,7 +252,14 @@ impl PpoTrainer {
         };
         let block_envs = |b: &[usize]| worker_envs[b[0]].start..worker_envs[*b.last().unwrap()].end;
         let shaping = self.shaper.take().map(|shaper| {
-            Shaping::new(shaper, self.iteration, self.config.iterations, self.config.advantage, self.config.gamma, n)
+            Shaping::new(
+                shaper,
+                self.iteration,
+                self.config.iterations,
+                self.config.advantage,
+                self.config.gamma,
+                n,
+            )
         });
         let mut r = State {
             buffer: Buffer::with_capacity(t_len * n, t_len * blocks.len()),
@@ -332,7 +344,8 @@ impl PpoTrainer {
         let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
         let new_episode: Vec<bool> = ids.iter().map(|&i| r.new_episode[i]).collect();
         let temperature = self.config.temperature;
-        let acted = timed(r.time(|t| &mut t.act), || policy.act(&batch, &instr, &ids, &new_episode, temperature))?;
+        let acted =
+            timed(r.time(|t| &mut t.act), || policy.act(&batch, &instr, &ids, &new_episode, temperature))?;
         if let Some(shaping) = r.shaping.as_mut() {
             let patches = match &acted.observation.vision {
                 VisionInput::Patches(p) => Some(p),
@@ -362,7 +375,8 @@ impl PpoTrainer {
         r.buffer.observations.push(acted.observation);
         r.buffer.actions.push(acted.action);
         for &w in block {
-            let of_worker: Vec<usize> = (0..ids.len()).filter(|&k| r.worker_envs[w].contains(&ids[k])).collect();
+            let of_worker: Vec<usize> =
+                (0..ids.len()).filter(|&k| r.worker_envs[w].contains(&ids[k])).collect();
             if of_worker.is_empty() {
                 continue;
             }
@@ -422,7 +436,8 @@ impl PpoTrainer {
         // others wait for φ of their next observation.
         let mut final_shaping = vec![0.0f32; steps.len()];
         if let Some(shaping) = r.shaping.as_mut() {
-            let ended: Vec<usize> = (0..steps.len()).filter(|&k| steps[k].reset && steps[k].fault.is_none()).collect();
+            let ended: Vec<usize> =
+                (0..steps.len()).filter(|&k| steps[k].reset && steps[k].fault.is_none()).collect();
             if !ended.is_empty() {
                 let ids: Vec<usize> = ended.iter().map(|&k| stepped[k]).collect();
                 let finals = final_frames(env, &ids, r.side);

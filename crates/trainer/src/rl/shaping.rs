@@ -31,7 +31,12 @@ impl RewardShaper {
     }
 
     /// φ of a batch of observations: from the policy's patch embeddings when shared.
-    fn progress(&mut self, images: &Tensor, patches: Option<&Tensor>, instructions: &[&str]) -> Result<Vec<f32>> {
+    fn progress(
+        &mut self,
+        images: &Tensor,
+        patches: Option<&Tensor>,
+        instructions: &[&str],
+    ) -> Result<Vec<f32>> {
         match (self.shares_patches, patches) {
             (true, Some(p)) => self.rprm.score_patches(p, instructions),
             _ => self.rprm.score(images, instructions),
@@ -65,7 +70,14 @@ pub struct Shaping {
 }
 
 impl Shaping {
-    pub fn new(shaper: RewardShaper, iteration: usize, iterations: usize, advantage: Advantage, gamma: f64, envs: usize) -> Self {
+    pub fn new(
+        shaper: RewardShaper,
+        iteration: usize,
+        iterations: usize,
+        advantage: Advantage,
+        gamma: f64,
+        envs: usize,
+    ) -> Self {
         let coef = shaper.config.coef_at(iteration, iterations);
         Self {
             kind: shaper.config.kind,
@@ -97,7 +109,11 @@ impl Shaping {
         let mut completed = Vec::new();
         for (k, &i) in ids.iter().enumerate() {
             if let Some(row) = self.pending[i].take() {
-                completed.push((k, row, shaping(self.kind, self.coef, self.gamma, self.phi[i], Next::State(now[k]))));
+                completed.push((
+                    k,
+                    row,
+                    shaping(self.kind, self.coef, self.gamma, self.phi[i], Next::State(now[k])),
+                ));
             }
             self.phi[i] = now[k];
         }

@@ -15,7 +15,6 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use serde::{Deserialize, Serialize};
 use tch::{nn, Tensor};
 
 use crate::actors::Actor;
@@ -25,10 +24,10 @@ fn iteration_dir(root: &Path, iteration: usize) -> PathBuf {
     root.join(format!("iter-{iteration:06}"))
 }
 
-/// The newest complete checkpoint under `root` (temporary folders are ignored).
-pub fn latest(root: &Path) -> Option<PathBuf> {
-    let mut dirs: Vec<PathBuf> = fs::read_dir(root)
-        .ok()?
+/// The complete checkpoints under `root`, oldest first (temporary folders are ignored).
+fn all(root: &Path) -> Vec<PathBuf> {
+    let Ok(entries) = fs::read_dir(root) else { return Vec::new() };
+    let mut dirs: Vec<PathBuf> = entries
         .filter_map(|e| e.ok())
         .map(|e| e.path())
         .filter(|p| {
@@ -37,7 +36,38 @@ pub fn latest(root: &Path) -> Option<PathBuf> {
         })
         .collect();
     dirs.sort();
-    dirs.pop()
+    dirs
+}
+
+/// The newest complete checkpoint under `root`.
+pub fn latest(root: &Path) -> Option<PathBuf> {
+    all(root).pop()
+}
+
+/// Loads the newest checkpoint under `root` that loads, newest first: a damaged one (a disk
+/// error, a file cut short) is reported and the one before it is tried. `None`: there is none.
+pub fn load_newest(root: &Path, policy: &mut dyn Actor) -> Result<Option<(PathBuf, Restored)>> {
+    let dirs = all(root);
+    let mut failures = Vec::new();
+    for dir in dirs.iter().rev() {
+        match load(dir, policy) {
+            Ok(restored) => {
+                if !failures.is_empty() {
+                    eprintln!("      falling back to {} (newer checkpoints do not load)", dir.display());
+                }
+                return Ok(Some((dir.clone(), restored)));
+            }
+            Err(e) => {
+                eprintln!("      {e:#}");
+                failures.push(format!("{e:#}"));
+            }
+        }
+    }
+    if failures.is_empty() {
+        Ok(None)
+    } else {
+        bail!("no checkpoint under {} loads:\n  {}", root.display(), failures.join("\n  "))
+    }
 }
 
 fn all_finite(vs: &nn::VarStore) -> Option<String> {
@@ -62,7 +92,7 @@ fn write_tensors(path: &Path, tensors: &[(String, Tensor)]) -> Result<()> {
 }
 
 fn sync_file(path: &Path) -> Result<()> {
-    fs::File::open(path)?.sync_all().with_context(|| format!("syncing {}", path.display()))
+    fs::File::open(path).and_then(|f| f.sync_all()).with_context(|| format!("syncing {}", path.display()))
 }
 
 /// Writes a checkpoint atomically and keeps the newest `keep`. Refuses non-finite weights.
@@ -76,9 +106,9 @@ pub fn save(root: &Path, parts: Snapshot<'_>, keep: usize) -> Result<PathBuf> {
     let dest = iteration_dir(root, parts.state.iteration);
     let tmp = root.join(format!(".tmp-iter-{:06}-{}", parts.state.iteration, std::process::id()));
     if tmp.exists() {
-        fs::remove_dir_all(&tmp)?;
+        fs::remove_dir_all(&tmp).with_context(|| format!("removing {}", tmp.display()))?;
     }
-    fs::create_dir_all(&tmp)?;
+    fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
     let vars = |vs: &nn::VarStore| {
         let mut v = trained(vs);
         v.sort_by(|a, b| a.0.cmp(&b.0));
@@ -95,13 +125,14 @@ pub fn save(root: &Path, parts: Snapshot<'_>, keep: usize) -> Result<PathBuf> {
         sync_file(&tmp.join(file))?;
     }
     let state = tmp.join("state.json");
-    fs::write(&state, serde_json::to_string_pretty(&parts.state)?)?;
+    fs::write(&state, serde_json::to_string_pretty(&parts.state)?)
+        .with_context(|| format!("writing {}", state.display()))?;
     sync_file(&state)?;
     if dest.exists() {
-        fs::remove_dir_all(&dest)?;
+        fs::remove_dir_all(&dest).with_context(|| format!("removing {}", dest.display()))?;
     }
     fs::rename(&tmp, &dest).with_context(|| format!("moving {} to {}", tmp.display(), dest.display()))?;
-    fs::File::open(root)?.sync_all()?;
+    fs::File::open(root).and_then(|f| f.sync_all()).with_context(|| format!("syncing {}", root.display()))?;
     prune(root, keep)?;
     Ok(dest)
 }

@@ -9,8 +9,8 @@ use serde::Serialize;
 use tch::Tensor;
 
 use crate::actors::Actor;
-use crate::run::record::EpisodeRecorder;
 use crate::progress::progress;
+use crate::run::record::EpisodeRecorder;
 use crate::stats::wilson_interval;
 
 #[derive(Clone, Debug, Default, Serialize)]
@@ -26,6 +26,10 @@ pub struct TaskResult {
 pub struct EvalReport {
     pub tasks: BTreeMap<String, TaskResult>,
     pub overall: TaskResult,
+    /// Episodes cut by an env fault (a worker crashed or hung) and run again from the same init
+    /// state, and those cut twice, which count in no rate: a fault is not the policy's failure.
+    pub rerun: u64,
+    pub lost: u64,
     /// One strip of frames of the first episode, uint8 [steps, H, W, 3] flattened.
     #[serde(skip)]
     pub frames: Vec<Vec<u8>>,
@@ -40,6 +44,8 @@ fn result(successes: u64, episodes: u64) -> TaskResult {
 /// `seed + e`. Training only ever sees the fixed init states, so these are held out, and unlike a
 /// handful of fixed held-out states (which a greedy policy in a deterministic simulator would
 /// replay identically) every episode is an independent draw, as the Wilson interval assumes.
+/// An episode cut by an env fault is run again from the same init state; cut again, it is
+/// reported as lost.
 pub fn evaluate(
     policy: &mut dyn Actor,
     env: &mut VecEnv,
@@ -50,6 +56,8 @@ pub fn evaluate(
     mut record: Option<&mut EpisodeRecorder>,
 ) -> Result<EvalReport> {
     let mut queue: VecDeque<ResetSpec> = VecDeque::new();
+    let mut retried: std::collections::BTreeSet<(String, u64)> = Default::default();
+    let (mut rerun, mut lost) = (0u64, 0u64);
     for task in tasks {
         for e in 0..episodes_per_task {
             queue.push_back(ResetSpec { task: task.clone(), init_state: None, seed: seed + e as u64 });
@@ -94,7 +102,9 @@ pub fn evaluate(
         for (i, s) in steps.iter().enumerate() {
             if let (Some(r), Some(spec)) = (record.as_deref_mut(), &current[i]) {
                 r.act(i, &actions[i], s.reward);
-                if s.reset {
+                if s.reset && s.fault.is_some() {
+                    r.discard(i);
+                } else if s.reset {
                     let number = (spec.seed - seed) as usize;
                     r.finish(i, &spec.task, &instructions[i], spec.seed, number, s.success)?;
                 }
@@ -106,18 +116,38 @@ pub fn evaluate(
                 recording = false;
             }
             if let Some(spec) = current[i].take() {
-                let c = counts.entry(spec.task).or_default();
-                c.0 += u64::from(s.success);
-                c.1 += 1;
-                done += 1;
-                bar.inc(1);
+                if let Some(fault) = &s.fault {
+                    if retried.insert((spec.task.clone(), spec.seed)) {
+                        eprintln!(
+                            "[eval] {} seed {}: cut by an env fault ({fault}); running it again",
+                            spec.task, spec.seed
+                        );
+                        rerun += 1;
+                        queue.push_front(spec);
+                        // The env already started its next episode; the rerun waits for a free env.
+                    } else {
+                        eprintln!(
+                            "[eval] {} seed {}: cut by an env fault again ({fault}); reported as lost",
+                            spec.task, spec.seed
+                        );
+                        lost += 1;
+                        done += 1;
+                        bar.inc(1);
+                    }
+                } else {
+                    let c = counts.entry(spec.task).or_default();
+                    c.0 += u64::from(s.success);
+                    c.1 += 1;
+                    done += 1;
+                    bar.inc(1);
+                }
             }
             current[i] = upcoming[i].take();
             upcoming[i] = queue.pop_front();
         }
     }
     bar.finish_and_clear();
-    let mut report = EvalReport { frames, ..Default::default() };
+    let mut report = EvalReport { frames, rerun, lost, ..Default::default() };
     let (mut s_all, mut e_all) = (0, 0);
     for (task, (s, e)) in counts {
         s_all += s;
@@ -150,5 +180,13 @@ pub fn table(before: &EvalReport, after: &EvalReport) -> String {
         out += &format!("| {task} | {} | {} |\n", cell(before.tasks.get(task)), cell(after.tasks.get(task)));
     }
     out += &format!("| **all** | {} | {} |\n", cell(Some(&before.overall)), cell(Some(&after.overall)));
+    for (when, r) in [("before", before), ("after", after)] {
+        if r.rerun > 0 || r.lost > 0 {
+            out += &format!(
+                "\n{when}: {} episode(s) cut by env faults were run again; {} lost (in no rate)\n",
+                r.rerun, r.lost
+            );
+        }
+    }
     out
 }

@@ -21,8 +21,14 @@ pub fn log_iteration(log: &mut EventWriter, r: &IterationReport, step: i64) -> R
     scalars.insert("rollout/episodes", r.episodes.len() as f64);
     if !r.episodes.is_empty() {
         let n = r.episodes.len() as f64;
-        scalars.insert("rollout/episode_return", r.episodes.iter().map(|e| f64::from(e.total_reward)).sum::<f64>() / n);
-        scalars.insert("rollout/episode_length", r.episodes.iter().map(|e| f64::from(e.length)).sum::<f64>() / n);
+        scalars.insert(
+            "rollout/episode_return",
+            r.episodes.iter().map(|e| f64::from(e.total_reward)).sum::<f64>() / n,
+        );
+        scalars.insert(
+            "rollout/episode_length",
+            r.episodes.iter().map(|e| f64::from(e.length)).sum::<f64>() / n,
+        );
     }
     scalars.insert("reward/total_per_step", r.reward_per_step);
     scalars.insert("reward/shaping_per_step", r.shaping_per_step);

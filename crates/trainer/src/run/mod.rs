@@ -4,6 +4,7 @@
 //! once is the same run. Everything that touches files lives here: checkpoints, TensorBoard,
 //! `metrics.jsonl`, evaluation results.
 
+pub mod atomic;
 pub mod checkpoint;
 pub mod eval;
 pub mod lock;
@@ -62,8 +63,10 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
     }
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
     let _lock = lock::RunLock::acquire(&run_dir)?;
-    std::fs::write(run_dir.join("config.toml"), toml::to_string_pretty(config)?)
-        .with_context(|| format!("writing {}", run_dir.join("config.toml").display()))?;
+    for dir in [run_dir.clone(), checkpoints.clone(), run_dir.join("rprm")] {
+        atomic::clean(&dir)?;
+    }
+    atomic::write(&run_dir.join("config.toml"), toml::to_string_pretty(config)?)?;
     tch::manual_seed(config.seed as i64);
     let mut log = EventWriter::create(&run_dir.join("tb"))?;
 
@@ -82,14 +85,23 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
         "[3/4] evaluating the SFT policy: {} episodes per task from random init states (seeds {}..)",
         config.eval.episodes_per_task, config.eval.seed
     );
-    let before = evaluate_and_log(config, &mut *policy, &mut env, &task_names, &run_dir, &mut log, "eval_before", 0)?;
+    let before =
+        evaluate_and_log(config, &mut *policy, &mut env, &task_names, &run_dir, &mut log, "eval_before", 0)?;
     println!("      success {}", percent(&before.overall));
     let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, &demo_dir, device)?;
     let env_steps = rl_stage(config, &mut *policy, &mut env, &task_names, rprm, resume, &run_dir, &mut log)?;
-    let after =
-        evaluate_and_log(config, &mut *policy, &mut env, &task_names, &run_dir, &mut log, "eval_after", env_steps)?;
+    let after = evaluate_and_log(
+        config,
+        &mut *policy,
+        &mut env,
+        &task_names,
+        &run_dir,
+        &mut log,
+        "eval_after",
+        env_steps,
+    )?;
     let results = table(&before, &after);
-    std::fs::write(run_dir.join("results.md"), &results)?;
+    atomic::write(&run_dir.join("results.md"), &results)?;
     println!("\nSuccess on held-out init states (Wilson 95% intervals), SFT -> after RL:\n\n{results}");
     println!("run folder: {}  ({:.0} s in all)", run_dir.display(), started.elapsed().as_secs_f64());
     println!("TensorBoard: .venv/bin/python -m tensorboard.main --logdir {}", config.runs_dir.display());
@@ -104,20 +116,28 @@ fn demos_stage(config: &TrainConfig, task_names: &[String], run_dir: &Path) -> R
         println!("[1/4] demonstrations: {} (cached)", demo_dir.display());
         return Ok(demo_dir);
     }
+    if !config.demos.dir.is_empty() && demo_dir.exists() {
+        bail!(
+            "demos.dir = {}: a folder without index.json (not a demonstrations folder)",
+            demo_dir.display()
+        );
+    }
     println!(
         "[1/4] recording {} expert episodes per task into {}",
         config.demos.episodes_per_task,
         demo_dir.display()
     );
-    tasks::record_demos(
-        task_names,
-        config.demos.episodes_per_task,
-        &demo_dir,
-        config.env.image_size,
-        config.seed,
-        config.demos.noise_std,
-        config.demos.init_states.name(),
-    )?;
+    atomic::folder(&demo_dir, |tmp| {
+        tasks::record_demos(
+            task_names,
+            config.demos.episodes_per_task,
+            tmp,
+            config.env.image_size,
+            config.seed,
+            config.demos.noise_std,
+            config.demos.init_states.name(),
+        )
+    })?;
     Ok(demo_dir)
 }
 
@@ -155,7 +175,7 @@ fn sft_stage(
     let loss = policy.behaviour_cloning(&demos, &config.sft, config.seed, &mut write)?;
     log.flush()?;
     println!("      final loss {loss:.3} ({:.0} s)", sft_started.elapsed().as_secs_f64());
-    policy.save(&sft_dir)?;
+    atomic::folder(&sft_dir, |tmp| policy.save(tmp))?;
     Ok(policy)
 }
 
@@ -178,7 +198,7 @@ fn rprm_stage(
 
 /// Every (task, init state) RL episodes start from: the fixed init states, or
 /// `ppo.random_init_states` random layouts.
-fn rl_candidates(config: &TrainConfig, task_names: &[String]) -> Vec<Pair> {
+pub fn rl_candidates(config: &TrainConfig, task_names: &[String]) -> Vec<Pair> {
     let per_task = match config.ppo.random_init_states {
         0 => config.demos.train_init_states,
         n => n,
@@ -215,20 +235,23 @@ fn rl_stage(
     }
     let checkpoints = run_dir.join("checkpoints");
     let metrics_path = run_dir.join("metrics.jsonl");
-    match checkpoint::latest(&checkpoints) {
-        Some(dir) if resume => {
-            trainer.restore(checkpoint::load(&dir, policy)?)?;
+    if resume {
+        if let Some((dir, restored)) = checkpoint::load_newest(&checkpoints, policy)? {
+            trainer.restore(restored)?;
             metrics::keep_up_to(&metrics_path, trainer.iteration)?;
             println!("      resuming from {} (iteration {})", dir.display(), trainer.iteration);
         }
-        Some(dir) => bail!("{} appeared while this job started (another job on this run folder?)", dir.display()),
-        None => {
-            let _ = std::fs::remove_file(&metrics_path);
-        }
+    }
+    if trainer.iteration == 0 {
+        let _ = std::fs::remove_file(&metrics_path);
     }
     let iterations = config.ppo.iterations;
     if trainer.iteration < iterations {
-        println!("[4/4] PPO: {iterations} iterations of {} steps x {} envs", config.ppo.rollout_steps, env.num_envs());
+        println!(
+            "[4/4] PPO: {iterations} iterations of {} steps x {} envs",
+            config.ppo.rollout_steps,
+            env.num_envs()
+        );
     }
     let rl_started = Instant::now();
     while trainer.iteration < iterations {
@@ -342,7 +365,7 @@ pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option
         println!("episodes written: {} in {} (demos format)", r.write_index()?, dir.display());
     }
     let path = run_dir.join(format!("eval-{label}-t{}.json", e.temperature));
-    std::fs::write(&path, serde_json::to_string_pretty(&report)?)?;
+    atomic::write(&path, serde_json::to_string_pretty(&report)?)?;
     for (task, r) in report.tasks.iter().chain([(&"all".to_string(), &report.overall)]) {
         println!("{task}: {} ({}/{})", percent(r), r.successes, r.episodes);
     }
@@ -370,8 +393,7 @@ fn evaluate_and_log(
 }
 
 fn write_eval(path: &Path, report: &EvalReport, log: &mut EventWriter, tag: &str, step: i64) -> Result<()> {
-    std::fs::write(path, serde_json::to_string_pretty(report)?)
-        .with_context(|| format!("writing {}", path.display()))?;
+    atomic::write(path, serde_json::to_string_pretty(report)?)?;
     log.add_scalar(&format!("{tag}/success_rate"), report.overall.rate as f32, step)?;
     // A strip of up to 16 frames of the first episode, side by side.
     if let Some(first) = report.frames.first() {

@@ -98,6 +98,11 @@ impl EpisodeRecorder {
         Ok(())
     }
 
+    /// Env `i`'s episode was cut by an env fault: nothing of it is written.
+    pub fn discard(&mut self, i: usize) {
+        self.open[i] = Default::default();
+    }
+
     /// Writes `index.json` (episodes in path order); returns how many were written.
     pub fn write_index(&mut self) -> Result<usize> {
         self.index.sort_by(|a, b| a.path.cmp(&b.path));

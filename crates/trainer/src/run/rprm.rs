@@ -181,9 +181,9 @@ pub fn init_dir(config: &TrainConfig) -> Result<PathBuf> {
     let init = &config.rprm.train.init;
     if init == "sft" {
         anyhow::ensure!(
-            config.model.actor == "openvla",
+            config.model.actor == crate::config::ActorKind::Openvla,
             "rprm.train.init = \"sft\" starts the RPRM from the run's SFT OpenVLA, but model.actor is \
-             {:?}: set rprm.train.init to a built-in OpenVLA config (e.g. tiny) or a checkpoint folder",
+             \"{}\": set rprm.train.init to a built-in OpenVLA config (e.g. tiny) or a checkpoint folder",
             config.model.actor
         );
         let dir = config.run_dir().join("sft");
@@ -229,9 +229,12 @@ pub fn build(
     );
     let rollouts = rprm_dir(config).join("rollouts");
     if !rollouts.join("index.json").is_file() {
-        collect(config, policy, env, tasks, &rollouts)?;
+        super::atomic::folder(&rollouts, |tmp| collect(config, policy, env, tasks, tmp))?;
     }
-    train_rprm(config, &init_dir(config)?, &[demo_dir.to_path_buf(), rollouts], &out, device)?;
+    let init = init_dir(config)?;
+    super::atomic::folder(&out, |tmp| {
+        train_rprm(config, &init, &[demo_dir.to_path_buf(), rollouts.clone()], tmp, device).map(drop)
+    })?;
     Ok(out)
 }
 
@@ -244,7 +247,7 @@ pub fn collect_command(config: &TrainConfig, out: Option<&Path>) -> Result<()> {
         "{}: no SFT policy (run `vla-rl sft` first)",
         sft.display()
     );
-    let device = crate::run::device_of(config)?;
+    let device = config.model.device.resolve()?;
     let mut policy = crate::actors::create(config, &sft.to_string_lossy(), &config.run_dir(), device)?;
     let mut env = crate::run::make_env(config, &tasks)?;
     let out = out.map_or_else(|| rprm_dir(config).join("rollouts"), Path::to_path_buf);
@@ -272,7 +275,7 @@ pub fn train_command(config: &TrainConfig, data: &[PathBuf], out: Option<&Path>)
         );
     }
     let out = out.map_or_else(|| model_dir(config), Path::to_path_buf);
-    let device = crate::run::device_of(config)?;
+    let device = config.model.device.resolve()?;
     train_rprm(config, &init_dir(config)?, &data, &out, device)?;
     println!("RPRM: {}", out.display());
     Ok(())
@@ -281,7 +284,7 @@ pub fn train_command(config: &TrainConfig, data: &[PathBuf], out: Option<&Path>)
 /// `vla-rl rprm eval`: a trained RPRM on every episode of the given folders (none held out
 /// here: pass folders it did not train on).
 pub fn eval_command(config: &TrainConfig, model: &Path, data: &[PathBuf]) -> Result<Validation> {
-    let device = crate::run::device_of(config)?;
+    let device = config.model.device.resolve()?;
     let mut rprm = Rprm::load(model, device)?;
     let mut episodes = Vec::new();
     for dir in data {

@@ -229,7 +229,7 @@ impl Actor for HyperPolicy {
         envs: &[usize],
         new_episode: &[bool],
         temperature: f64,
-    ) -> Result<actor::Acted> {
+    ) -> Result<actors::Acted> {
         ensure!(new_episode.len() == instructions.len(), "one new_episode flag per row");
         tch::no_grad(|| {
             let (class, patches) = self.frames(images)?;
@@ -259,7 +259,7 @@ impl Actor for HyperPolicy {
                 VisionInput::Images(images.to_device(self.device()))
             };
             let observation = Observation { vision, episode: Some(EpisodeContext { image_tokens, noise }) };
-            Ok(actor::Acted {
+            Ok(actors::Acted {
                 logp: dist.log_prob(&action),
                 entropy: dist.entropy(),
                 values: self.value_head.forward(&out.hidden),
@@ -276,7 +276,8 @@ impl Actor for HyperPolicy {
         actions: &Tensor,
         temperature: f64,
     ) -> Result<actors::Scored> {
-        let context = observation.episode.as_ref().context("a HyperVLA sample without its episode context")?;
+        let context =
+            observation.episode.as_ref().context("a HyperVLA sample without its episode context")?;
         let patches = match &observation.vision {
             VisionInput::Images(images) => self.frames(images)?.1,
             VisionInput::Patches(patches) => patches.shallow_clone(),
@@ -472,7 +473,10 @@ mod tests {
                 VisionInput::Patches(p) => p.shallow_clone(),
                 VisionInput::Images(_) => panic!("frozen vision"),
             }),
-            episode: Some(EpisodeContext { image_tokens: context(&second).0, noise: context(&second).1.zeros_like() }),
+            episode: Some(EpisodeContext {
+                image_tokens: context(&second).0,
+                noise: context(&second).1.zeros_like(),
+            }),
         };
         let unconditioned = policy.score(&white, &instr, &second.action, 1.0).unwrap();
         assert!((&unconditioned.logp - &second.logp).abs().max().double_value(&[]) > 0.1);

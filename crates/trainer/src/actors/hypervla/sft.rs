@@ -9,11 +9,11 @@ use rand_chacha::ChaCha8Rng;
 use tch::{Kind, Tensor};
 
 use super::HyperPolicy;
+use crate::actors::SftLog;
 use crate::config::SftConfig;
 use crate::demos::DemoSet;
 use crate::optim::AdamW;
 use crate::progress::LossTracker;
-use crate::actors::SftLog;
 
 /// HyperVLA behaviour cloning; every variable trains (the frozen text table aside), the shared
 /// ViT included. Returns the final loss (mean over the last 20 steps).
@@ -80,9 +80,15 @@ pub fn train(
         opt.clip_grad_norm(1.0);
         opt.step();
         let loss = loss.double_value(&[]);
-        log(step, &[("sft/loss", loss), ("sft/action_mse", mse.double_value(&[])), ("sft/gripper_bce", bce.double_value(&[]))])?;
+        log(
+            step,
+            &[
+                ("sft/loss", loss),
+                ("sft/action_mse", mse.double_value(&[])),
+                ("sft/gripper_bce", bce.double_value(&[])),
+            ],
+        )?;
         tracker.step(loss);
     }
     Ok(tracker.finish())
 }
-

@@ -34,6 +34,8 @@ pub struct Policy {
     decode_in_f32: bool,
     /// `act` and `values` use the sampler (RL rollouts only: evaluation stays f32).
     in_rollout: bool,
+    /// `act` adds each stage's wall time here when set (`time_stages`: `vla-rl bench rollout`).
+    stage_timings: Option<ActTimings>,
 }
 
 /// Wall seconds of each stage of `Policy::act_timed`, added up over calls.
@@ -111,6 +113,7 @@ impl Policy {
             sampler: None,
             decode_in_f32: false,
             in_rollout: false,
+            stage_timings: None,
         })
     }
 
@@ -284,12 +287,25 @@ impl Policy {
         instructions: &[S],
         temperature: f64,
     ) -> Result<Acted> {
-        self.act_timed(images, instructions, temperature, None)
+        let mut timings = self.stage_timings.take();
+        let acted = self.act_timed(images, instructions, temperature, timings.as_mut());
+        self.stage_timings = timings;
+        acted
+    }
+
+    /// From now on `act` adds its stages' wall times up (`stage_timings`), from zero; `false`
+    /// stops (nothing is measured by default).
+    pub fn time_stages(&mut self, on: bool) {
+        self.stage_timings = on.then(ActTimings::default);
+    }
+
+    pub fn stage_timings(&self) -> Option<&ActTimings> {
+        self.stage_timings.as_ref()
     }
 
     /// `act`, adding each stage's wall time to `timings` when given (`vla-rl bench rollout`);
     /// with `None` nothing is measured.
-    pub fn act_timed<S: AsRef<str>>(
+    fn act_timed<S: AsRef<str>>(
         &mut self,
         images: &Tensor,
         instructions: &[S],
@@ -418,7 +434,9 @@ impl actors::Actor for Policy {
     ) -> Result<actors::Scored> {
         let a = match &observation.vision {
             VisionInput::Images(images) => Policy::score(self, images, instructions, actions, temperature)?,
-            VisionInput::Patches(patches) => self.score_patches(patches, instructions, actions, temperature)?,
+            VisionInput::Patches(patches) => {
+                self.score_patches(patches, instructions, actions, temperature)?
+            }
         };
         Ok(actors::Scored {
             entropy: a.out.entropy.sum_dim_intlist(1, false, Kind::Float),

@@ -8,11 +8,11 @@ use rand_chacha::ChaCha8Rng;
 use tch::{Kind, Tensor};
 
 use super::Policy;
+use crate::actors::SftLog;
 use crate::config::SftConfig;
 use crate::demos::DemoSet;
 use crate::optim::AdamW;
 use crate::progress::LossTracker;
-use crate::actors::SftLog;
 
 /// Trains the policy's weights on `demos`; returns the final loss (mean over the last 20 steps).
 pub fn train(
@@ -52,4 +52,3 @@ pub fn train(
     }
     Ok(tracker.finish())
 }
-

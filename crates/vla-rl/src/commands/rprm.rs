@@ -1,4 +1,4 @@
-//! `vla-rl rprm ...`: the process reward model (issue 6; reward_model/README.md).
+//! `vla-rl rprm ...`: the process reward model (reward_model/README.md).
 
 use std::path::{Path, PathBuf};
 
@@ -69,13 +69,13 @@ pub fn run(command: RprmCommand, config: &trainer::config::TrainConfig) -> Resul
             println!("{summary}");
             Ok(())
         }
-        RprmCommand::Collect { out } => trainer::rprm::collect_command(config, out.as_deref()),
-        RprmCommand::Train { data, out } => trainer::rprm::train_command(config, &data, out.as_deref()),
+        RprmCommand::Collect { out } => trainer::run::rprm::collect_command(config, out.as_deref()),
+        RprmCommand::Train { data, out } => trainer::run::rprm::train_command(config, &data, out.as_deref()),
         RprmCommand::Eval { model, data, out } => {
-            let model = model.unwrap_or_else(|| trainer::rprm::model_dir(config));
-            let v = trainer::rprm::eval_command(config, &model, &data)?;
+            let model = model.unwrap_or_else(|| trainer::run::rprm::model_dir(config));
+            let v = trainer::run::rprm::eval_command(config, &model, &data)?;
             if let Some(stem) = out {
-                trainer::rprm::write_validation(&v, &stem)?;
+                trainer::run::rprm::write_validation(&v, &stem)?;
             }
             Ok(())
         }

@@ -7,21 +7,23 @@
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
-use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Args;
 use hypervla::HyperVlaConfig;
 use openvla::OpenVlaConfig;
 use tch::{Device, Kind, Tensor};
-use trainer::actor::Actor;
-use trainer::hyper_policy::HyperPolicy;
-use trainer::policy::Policy;
+use trainer::actors::hypervla::HyperPolicy;
+use trainer::actors::openvla::Policy;
+use trainer::actors::Actor;
+
+use super::time_median;
+use crate::commands::model_configs::{medium_config, small_config};
 
 #[derive(Args)]
 pub struct ActorBenchArgs {
     /// Pairs OPENVLA:HYPERVLA of built-in configs: `small` is the decode benchmark's, `medium`
-    /// has its towers and an LLM in OpenVLA-7B's proportion to them (`model_cmd::medium_config`).
+    /// has its towers and an LLM in OpenVLA-7B's proportion to them (`model_configs::medium_config`).
     #[arg(
         long,
         default_value = "tiny:hypervla-tiny,small:hypervla-small,medium:hypervla-small",
@@ -52,22 +54,15 @@ struct Row {
     generate_ms: f64,
 }
 
-fn median_ms(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
-    f()?;
-    let mut v: Vec<f64> = (0..reps.max(1))
-        .map(|_| {
-            let t = Instant::now();
-            f().map(|()| t.elapsed().as_secs_f64() * 1e3)
-        })
-        .collect::<Result<_>>()?;
-    v.sort_by(f64::total_cmp);
-    Ok(v[v.len() / 2])
+/// Milliseconds of `f`, the median of `reps` runs after a warm-up.
+fn median_ms(reps: usize, f: impl FnMut() -> Result<()>) -> Result<f64> {
+    Ok(time_median(reps, f)? * 1e3)
 }
 
 fn openvla_config(name: &str) -> Result<OpenVlaConfig> {
     match name {
-        "small" => Ok(crate::model_cmd::small_config()),
-        "medium" => Ok(crate::model_cmd::medium_config()),
+        "small" => Ok(small_config()),
+        "medium" => Ok(medium_config()),
         _ => OpenVlaConfig::builtin(name),
     }
 }

@@ -1,8 +1,10 @@
-//! `vla-rl bench rollout`: env-steps/s of a full PPO rollout (the OpenVLA actor sampling at
-//! temperature 1 on N environments of the built-in suite, the buffer filled as the trainer fills
-//! it), with the time of an env step broken into its stages, side by side with
-//! benches/baseline/rollout_torch.py (the same model in PyTorch + HF transformers/timm, stepping
-//! the same tasks under gymnasium's AsyncVectorEnv). docs/BENCHMARKS.md has the method.
+//! `vla-rl bench rollout`: env-steps/s of the trainer's own PPO rollout (`PpoTrainer::rollout`,
+//! the OpenVLA actor sampling at temperature 1 on N environments of the built-in suite, the
+//! buffer filled as in training), with the time of an env step broken into its stages by the
+//! rollout's timing hook, side by side with benches/baseline/rollout_torch.py (the same model
+//! in PyTorch + HF transformers/timm, stepping the same tasks under gymnasium's
+//! AsyncVectorEnv). Every env acts and steps at every step (`ppo.advantage = "gae"`: no env
+//! idles). docs/BENCHMARKS.md has the method.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -10,13 +12,16 @@ use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::Instant;
 
-use anyhow::{bail, ensure, Context, Result};
+use anyhow::{ensure, Context, Result};
 use clap::Args;
-use rollout::{tasks, EnvStep, OutOfRange, ResetSpec, VecEnv, VecEnvConfig};
-use tch::{Device, Tensor};
-use trainer::policy::{ActTimings, Policy};
+use rollout::tasks;
+use tch::Device;
+use trainer::actors::openvla::Policy;
+use trainer::config::{Advantage, RolloutDtype, TrainConfig};
+use trainer::rl::curriculum::Curriculum;
+use trainer::rl::{PpoTrainer, RolloutTimings};
 
-use crate::model_cmd::{default_python, workspace_path};
+use super::{baseline_json, default_python, workspace_path};
 
 #[derive(Args)]
 pub struct RolloutBenchArgs {
@@ -83,6 +88,7 @@ pub struct RolloutBenchArgs {
 /// The stages of one env step, in report order: (key, label). The baseline's JSON uses the same
 /// keys, so both sides land in the same rows.
 const STAGES: &[(&str, &str)] = &[
+    ("reset", "episode draws + env resets (rollout start)"),
     ("env_step", "env step: physics + render + IPC (main process waiting)"),
     ("observe", "gather images + instructions"),
     ("preprocess", "preprocess: uint8 -> pixel values"),
@@ -94,7 +100,8 @@ const STAGES: &[(&str, &str)] = &[
     ("sampling", "action head + sampling, 7 tokens"),
     ("value", "value head"),
     ("unnormalize", "tokens -> env actions"),
-    ("store", "buffer: tokens, logp, value, patches"),
+    ("actor_other", "actor: conversions between stages"),
+    ("store", "buffer: tokens, logp, value, patches; actions sent"),
     ("bootstrap", "V(final obs) of truncated episodes, V(s_T)"),
 ];
 
@@ -119,24 +126,22 @@ impl Run {
     }
 }
 
-/// Stage seconds of the Rust loops.
-#[derive(Default)]
-struct Stages {
-    env_step: f64,
-    env_hidden: f64,
-    observe: f64,
-    act: ActTimings,
-    unnormalize: f64,
-    store: f64,
-    bootstrap: f64,
-}
-
-impl Stages {
-    fn by_key(&self) -> BTreeMap<String, f64> {
-        let a = &self.act;
-        [
-            ("env_step", self.env_step),
-            ("observe", self.observe),
+/// The rollout's stage seconds by report key: the trainer's timing hook and the policy's own
+/// stages within its act.
+fn stage_seconds(t: &RolloutTimings, policy: &Policy) -> BTreeMap<String, f64> {
+    let mut out: BTreeMap<String, f64> = [
+        ("reset", t.reset),
+        ("env_step", t.env_step),
+        ("observe", t.observe),
+        ("unnormalize", t.decode),
+        ("store", t.store),
+        ("bootstrap", t.bootstrap),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    if let Some(a) = policy.stage_timings() {
+        let inner = [
             ("preprocess", a.preprocess),
             ("vision", a.vision),
             ("prompts", a.prompts),
@@ -145,55 +150,15 @@ impl Stages {
             ("decode", a.sample.decode),
             ("sampling", a.sample.sampling),
             ("value", a.value),
-            ("unnormalize", self.unnormalize),
-            ("store", self.store),
-            ("bootstrap", self.bootstrap),
-        ]
-        .into_iter()
-        .map(|(k, v)| (k.to_string(), v))
-        .collect()
+        ];
+        let within: f64 = inner.iter().map(|(_, v)| v).sum();
+        out.extend(inner.into_iter().map(|(k, v)| (k.to_string(), v)));
+        out.insert("actor_other".into(), (t.act - within).max(0.0));
     }
+    out
 }
 
-/// What the trainer's rollout buffer keeps per step (`trainer::rl::Buffer`), here only so that
-/// the bench pays for it as the trainer does.
-#[derive(Default)]
-struct Buffer {
-    patches: Vec<Tensor>,
-    instructions: Vec<String>,
-    tokens: Vec<i64>,
-    logp: Vec<f32>,
-    values: Vec<f32>,
-    rewards: Vec<f32>,
-}
-
-/// `step` of one group in flight on its own thread: the engine, the outcome and its seconds.
-/// A group's step in flight (`VecEnv::send_step`, as the trainer's overlapped rollout): when it
-/// was sent.
-type InFlight = Instant;
-
-/// A block of environments with its own engine (and workers).
-struct Group {
-    env: VecEnv,
-    images: Vec<u8>,
-    side: i64,
-    pending: Option<InFlight>,
-    buffer: Buffer,
-}
-
-impl Group {
-    /// The current images as a uint8 [B, H, W, 3] tensor and the instructions, as the trainer
-    /// gathers them.
-    fn observe(&mut self) -> Result<(Tensor, Vec<String>)> {
-        let env = &self.env;
-        let b = env.num_envs();
-        env.copy_images(&mut self.images);
-        let batch = Tensor::from_slice(&self.images).view([b as i64, self.side, self.side, 3]);
-        Ok((batch, (0..b).map(|i| env.instruction(i).to_string()).collect()))
-    }
-}
-
-pub fn rollout(args: RolloutBenchArgs) -> Result<()> {
+pub fn run(args: RolloutBenchArgs) -> Result<()> {
     ensure!(args.envs >= 1 && args.steps >= 1, "--envs and --steps must be >= 1");
     for m in &args.modes {
         ensure!(
@@ -217,13 +182,6 @@ pub fn rollout(args: RolloutBenchArgs) -> Result<()> {
         None => args.model.clone(),
     };
     let mut policy = Policy::create(&init, scratch.path(), args.value_mlp_dim, Device::Cpu, args.seed)?;
-    // As the trainer's RL stage at its defaults: vision frozen (patch embeddings stored), LoRA
-    // adapters on the LLM, merged for sampling (the same matmuls as the base weights).
-    let mut ppo = trainer::config::TrainConfig::load(None, &[])?.ppo;
-    if args.modes.iter().any(|m| m.ends_with("-bf16") || m.ends_with("-mixed")) {
-        ppo.rollout_dtype = "bf16".into();
-    }
-    policy.prepare_for_rl(&ppo, args.seed)?;
     let checkpoint_dir = match &args.checkpoint {
         Some(dir) => dir.clone(),
         None => scratch.path().join(format!("init-{}", args.model)),
@@ -233,12 +191,7 @@ pub fn rollout(args: RolloutBenchArgs) -> Result<()> {
     for mode in &args.modes {
         eprintln!("bench rollout: vla-rl, {mode}");
         let &(_, column, overlapped, dtype) = MODES.iter().find(|(name, ..)| name == mode).expect("checked");
-        // The sampler (bf16 or not) is what rollouts use; outside them the f32 policy acts.
-        policy.set_decode_in_f32(dtype == "mixed");
-        policy.set_in_rollout(dtype != "f32");
-        let run = run_rust(&mut policy, &args, &names, overlapped, column, dtype);
-        policy.set_in_rollout(false);
-        runs.push(run?);
+        runs.push(run_trainer(&mut policy, &args, &names, overlapped, column, dtype)?);
     }
     let mut versions = None;
     if args.baseline {
@@ -265,187 +218,98 @@ fn load_average() -> String {
         .unwrap_or_else(|_| "unknown".into())
 }
 
-/// The bench's episode specs: random layouts, a fresh seed per episode, the env's own task.
-struct Specs {
-    seed: u64,
-    episode: u64,
-}
-
-impl Specs {
-    fn next(&mut self, task: &str) -> ResetSpec {
-        self.episode += 1;
-        ResetSpec {
-            task: task.to_string(),
-            init_state: None,
-            seed: self.seed.wrapping_mul(1_000_000).wrapping_add(self.episode),
-        }
-    }
-}
-
-/// The Rust loops: (mode name, breakdown column, overlapped, `ppo.rollout_dtype`).
-const MODES: [(&str, &str, bool, &str); 6] = [
-    ("sequential", "vla-rl sequential", false, "f32"),
-    ("overlapped", "vla-rl overlapped", true, "f32"),
-    ("sequential-bf16", "vla-rl sequential bf16", false, "bf16"),
-    ("overlapped-bf16", "vla-rl overlapped bf16", true, "bf16"),
-    ("sequential-mixed", "vla-rl sequential mixed", false, "mixed"),
-    ("overlapped-mixed", "vla-rl overlapped mixed", true, "mixed"),
+/// The Rust runs: (mode name, breakdown column, `env.overlap`, `ppo.rollout_dtype`).
+const MODES: [(&str, &str, bool, RolloutDtype); 6] = [
+    ("sequential", "vla-rl sequential", false, RolloutDtype::F32),
+    ("overlapped", "vla-rl overlapped", true, RolloutDtype::F32),
+    ("sequential-bf16", "vla-rl sequential bf16", false, RolloutDtype::Bf16),
+    ("overlapped-bf16", "vla-rl overlapped bf16", true, RolloutDtype::Bf16),
+    ("sequential-mixed", "vla-rl sequential mixed", false, RolloutDtype::Mixed),
+    ("overlapped-mixed", "vla-rl overlapped mixed", true, RolloutDtype::Mixed),
 ];
 
-fn run_rust(
+/// One mode: the trainer's rollout at its defaults (LoRA adapters merged for sampling, vision
+/// frozen, patch embeddings stored) but with `advantage = "gae"` and the bench's sizes; an
+/// untimed warm-up rollout of `--warmup` steps, then the timed one of `--steps`.
+fn run_trainer(
     policy: &mut Policy,
     args: &RolloutBenchArgs,
     names: &[String],
     overlapped: bool,
     column: &'static str,
-    dtype: &str,
+    dtype: RolloutDtype,
 ) -> Result<Run> {
-    let n = args.envs;
-    let count = if overlapped { 2 } else { 1 };
-    ensure!(n >= count, "the overlapped loop needs at least 2 environments");
-    tch::manual_seed(args.seed as i64);
-    let mut specs = Specs { seed: args.seed, episode: 0 };
+    ensure!(
+        !overlapped || (args.envs >= 2 && args.workers >= 2),
+        "the overlapped rollout needs 2 envs and 2 workers"
+    );
     let started = Instant::now();
-    let per = n.div_ceil(count);
-    let mut groups = Vec::with_capacity(count);
-    for g in 0..count {
-        let envs: Vec<String> =
-            (g * per..((g + 1) * per).min(n)).map(|i| names[i % names.len()].clone()).collect();
-        let mut config = VecEnvConfig::new(envs.clone(), args.image_size, (args.workers / count).max(1));
-        config.out_of_range = OutOfRange::Clip;
-        let mut env = VecEnv::new(config)?;
-        let first: Vec<ResetSpec> = envs.iter().map(|t| specs.next(t)).collect();
-        env.reset(&first)?;
-        let layout = env.layout();
-        groups.push(Group {
-            images: vec![0u8; env.num_envs() * layout.image_len()],
-            side: layout.image_size as i64,
-            env,
-            pending: None,
-            buffer: Buffer::default(),
-        });
-    }
+    let mut config = TrainConfig::load(None, &[])?;
+    config.seed = args.seed;
+    config.env.num_envs = args.envs;
+    config.env.workers = args.workers;
+    config.env.image_size = args.image_size;
+    config.env.overlap = overlapped;
+    config.ppo.advantage = Advantage::Gae;
+    config.ppo.temperature = args.temperature;
+    config.ppo.rollout_dtype = dtype;
+    config.ppo.rollout_steps = args.warmup.max(1);
+    policy.prepare_for_rl(&config.ppo, config.seed)?;
+    let mut env = trainer::run::make_env(&config, names)?;
+    let mut trainer = PpoTrainer::new(
+        &*policy,
+        config.ppo.clone(),
+        config.actor_lr(),
+        Curriculum::new(config.curriculum),
+        trainer::run::rl_candidates(&config, names),
+        config.seed,
+    )?;
+    trainer.overlap = overlapped;
     let setup = started.elapsed().as_secs_f64();
-    let mut stages = Stages::default();
-    let mut episodes = 0usize;
-    let mut clock = Instant::now();
-    for t in 0..args.warmup + args.steps {
-        if t == args.warmup {
-            stages = Stages::default();
-            episodes = 0;
-            for g in &mut groups {
-                g.buffer = Buffer::default();
-            }
-            clock = Instant::now();
-        }
-        for g in &mut groups {
-            if let Some(h) = g.pending.take() {
-                episodes += join_step(g, h, policy, &mut stages)?;
-            }
-            let timer = Instant::now();
-            let (batch, instructions) = g.observe()?;
-            stages.observe += timer.elapsed().as_secs_f64();
-            let acted = policy.act_timed(&batch, &instructions, args.temperature, Some(&mut stages.act))?;
-            let timer = Instant::now();
-            let actions = policy.decode_actions(&acted.out.tokens)?;
-            stages.unnormalize += timer.elapsed().as_secs_f64();
-            let timer = Instant::now();
-            let buf = &mut g.buffer;
-            buf.patches.push(acted.patches.shallow_clone());
-            buf.tokens.extend(Vec::<i64>::try_from(acted.out.tokens.flatten(0, -1))?);
-            buf.logp.extend(Vec::<f32>::try_from(&acted.logp)?);
-            buf.values.extend(Vec::<f32>::try_from(&acted.values)?);
-            buf.instructions.extend(instructions);
-            stages.store += timer.elapsed().as_secs_f64();
-            let next: Vec<ResetSpec> = {
-                let env = &g.env;
-                (0..env.num_envs()).map(|i| specs.next(env.task(i))).collect()
-            };
-            let env = &mut g.env;
-            if overlapped {
-                // The trainer's overlapped rollout: send, infer the other group, collect.
-                env.send_step(0, &actions, &next)?;
-                g.pending = Some(Instant::now());
-            } else {
-                let timer = Instant::now();
-                let steps = env.step(&actions, &next);
-                stages.env_step += timer.elapsed().as_secs_f64();
-                episodes += finish_step(g, &steps?, policy, &mut stages)?;
-            }
-        }
-    }
-    for g in &mut groups {
-        if let Some(h) = g.pending.take() {
-            episodes += join_step(g, h, policy, &mut stages)?;
-        }
-        // V(s_T), which GAE bootstraps the rollout's last step from.
-        let timer = Instant::now();
-        let (batch, instructions) = g.observe()?;
-        let v = Vec::<f32>::try_from(policy.values(&batch, &instructions)?)?;
-        ensure!(v.len() == instructions.len(), "{} values for {} envs", v.len(), instructions.len());
-        stages.bootstrap += timer.elapsed().as_secs_f64();
-    }
+    trainer.seed_iteration();
+    trainer.rollout(policy, &mut env, None)?;
+    trainer.config.rollout_steps = args.steps;
+    trainer.seed_iteration();
+    let before = trainer.env_steps;
+    let mut timings = RolloutTimings::default();
+    policy.time_stages(true);
+    let clock = Instant::now();
+    let rollout = trainer.rollout(policy, &mut env, Some(&mut timings))?;
     let wall = clock.elapsed().as_secs_f64();
-    let stored: usize = groups.iter().map(|g| g.buffer.logp.len()).sum();
-    ensure!(stored == n * args.steps, "the buffer holds {stored} steps, expected {}", n * args.steps);
+    let stages = stage_seconds(&timings, policy);
+    policy.time_stages(false);
+    let env_steps = (trainer.env_steps - before) as usize;
+    ensure!(
+        env_steps == args.envs * args.steps,
+        "{env_steps} env steps, expected {}",
+        args.envs * args.steps
+    );
+    ensure!(
+        rollout.lost_episodes == 0,
+        "{} episodes lost to env faults during the benchmark",
+        rollout.lost_episodes
+    );
+    let workers = env.groups().len();
+    let schedule = if overlapped {
+        format!("vla-rl, overlapped (the trainer's default; {workers} worker blocks stepping while the others infer")
+    } else {
+        format!("vla-rl, sequential (env.overlap = false; {workers} workers")
+    };
+    let sampler = match dtype {
+        RolloutDtype::Bf16 => "; bf16 sampler",
+        RolloutDtype::Mixed => "; mixed sampler: bf16 towers and prefill, f32 decode",
+        RolloutDtype::F32 => "",
+    };
     Ok(Run {
         column,
-        label: {
-            let schedule = if overlapped {
-                format!(
-                    "vla-rl, overlapped (the trainer's default; 2 env groups of {per}, {} worker(s) each",
-                    (args.workers / 2).max(1)
-                )
-            } else {
-                format!("vla-rl, sequential (env.overlap = false; {} workers", args.workers.min(n))
-            };
-            let sampler = match dtype {
-                "bf16" => "; bf16 sampler",
-                "mixed" => "; mixed sampler: bf16 towers and prefill, f32 decode",
-                _ => "",
-            };
-            format!("{schedule}{sampler})")
-        },
-        env_steps: n * args.steps,
+        label: format!("{schedule}{sampler})"),
+        env_steps,
         wall,
         setup,
-        stages: stages.by_key(),
-        hidden_env: overlapped.then_some(stages.env_hidden - stages.env_step),
-        episodes,
+        stages,
+        hidden_env: overlapped.then_some(timings.env_in_flight - timings.env_step),
+        episodes: rollout.episodes.len() + rollout.lost_episodes as usize,
     })
-}
-
-/// Waits for a group's step in flight and takes its engine back.
-fn join_step(g: &mut Group, sent: InFlight, policy: &mut Policy, stages: &mut Stages) -> Result<usize> {
-    let timer = Instant::now();
-    let steps = g.env.recv_step(0);
-    stages.env_step += timer.elapsed().as_secs_f64();
-    // Send to reply: the stepping plus whatever the worker idled before the collect (an upper
-    // bound on the stepping that ran hidden).
-    stages.env_hidden += sent.elapsed().as_secs_f64();
-    finish_step(g, &steps?, policy, stages)
-}
-
-/// After a step: values of the truncated episodes' final observations (as the trainer
-/// bootstraps them) and the rewards into the buffer; returns the episodes that ended.
-fn finish_step(g: &mut Group, steps: &[EnvStep], policy: &mut Policy, stages: &mut Stages) -> Result<usize> {
-    let timer = Instant::now();
-    let env = &g.env;
-    let truncated: Vec<usize> =
-        (0..steps.len()).filter(|&i| steps[i].truncated && steps[i].fault.is_none()).collect();
-    if !truncated.is_empty() {
-        let finals: Vec<u8> = truncated.iter().flat_map(|&i| env.final_obs(i).image.to_vec()).collect();
-        let finals = Tensor::from_slice(&finals).view([truncated.len() as i64, g.side, g.side, 3]);
-        let instr: Vec<String> = truncated.iter().map(|&i| env.instruction(i).to_string()).collect();
-        let v = Vec::<f32>::try_from(policy.values(&finals, &instr)?)?;
-        ensure!(v.len() == truncated.len(), "{} values for {} truncated episodes", v.len(), truncated.len());
-    }
-    g.buffer.rewards.extend(steps.iter().map(|s| s.reward));
-    stages.bootstrap += timer.elapsed().as_secs_f64();
-    if let Some(fault) = steps.iter().find_map(|s| s.fault.as_ref()) {
-        bail!("an environment failed during the benchmark: {fault}");
-    }
-    Ok(steps.iter().filter(|s| s.reset).count())
 }
 
 fn run_baseline(
@@ -473,7 +337,7 @@ fn run_baseline(
         .stderr(Stdio::inherit())
         .output()
         .with_context(|| format!("running {} {}", python.display(), script.display()))?;
-    let v = crate::model_cmd::baseline_json(&out, &script)?;
+    let v = baseline_json(&out, &script)?;
     let line = v.to_string();
     let num =
         |key: &str| v[key].as_f64().with_context(|| format!("baseline JSON: no number `{key}` in {line}"));

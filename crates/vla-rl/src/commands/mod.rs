@@ -1,0 +1,11 @@
+//! One file per command of `vla-rl` (benchmarks under `bench/`).
+
+pub mod bench;
+pub mod curves;
+pub mod envs;
+pub mod init_model;
+pub mod model_configs;
+pub mod predict;
+pub mod rprm;
+pub mod sweep;
+pub mod train;
