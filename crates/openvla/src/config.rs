@@ -182,6 +182,26 @@ pub struct DatasetStats {
     pub extra: BTreeMap<String, Value>,
 }
 
+/// Each entry's q01/q99/mask have one value per action dimension (`key` names the map in errors:
+/// `norm_stats` or dataset_statistics.json).
+pub fn validate_norm_stats(key: &str, stats: &BTreeMap<String, DatasetStats>) -> Result<()> {
+    for (name, s) in stats {
+        let a = &s.action;
+        let n = a.q01.len();
+        if n == 0 || a.q99.len() != n || a.mask.as_ref().is_some_and(|m| m.len() != n) {
+            bail!(
+                "{key}.{name}.action: q01 has {n} values, q99 {}, mask {} (one per action dimension needed)",
+                a.q99.len(),
+                a.mask.as_ref().map_or("absent".to_string(), |m| m.len().to_string())
+            );
+        }
+        if let Some((i, v)) = a.q01.iter().chain(&a.q99).enumerate().find(|(_, v)| !v.is_finite()) {
+            bail!("{key}.{name}.action: value {i} of q01 ++ q99 is {v}, not finite");
+        }
+    }
+    Ok(())
+}
+
 fn d_bins() -> i64 {
     256
 }
@@ -234,10 +254,107 @@ pub struct ModelDims {
     pub vision_dim: i64,
 }
 
+/// Upper bounds of config.json's sizes. Generous (the released 7B is far inside them, and so is
+/// a 70B Llama), but they keep every count computed from a config inside an i64 and turn a typo
+/// (a stray sign, three extra zeros) into an error before anything is allocated.
+pub mod limits {
+    /// `hidden_size`, ViT `width`.
+    pub const MAX_WIDTH: i64 = 1 << 16;
+    /// `intermediate_size`, ViT `mlp_dim`.
+    pub const MAX_FFN: i64 = 1 << 20;
+    /// `num_hidden_layers`, ViT `depth`.
+    pub const MAX_LAYERS: i64 = 1024;
+    pub const MAX_VOCAB: i64 = 1 << 24;
+    pub const MAX_POSITIONS: i64 = 1 << 20;
+    /// `image_sizes` (pixels per side).
+    pub const MAX_IMAGE_SIZE: i64 = 4096;
+    pub const MAX_REGISTERS: i64 = 1024;
+}
+
+/// `value` if `lo <= value <= hi`, else an error naming the key and the value.
+fn in_range(key: &str, value: i64, lo: i64, hi: i64) -> Result<i64> {
+    if value < lo || value > hi {
+        bail!("config: {key} = {value} is out of range (expected {lo}..={hi})");
+    }
+    Ok(value)
+}
+
+/// A positive, finite float (eps, RoPE theta): 0, negatives and inf make NaNs at run time.
+fn positive(key: &str, value: f64) -> Result<f64> {
+    if !(value.is_finite() && value > 0.0) {
+        bail!("config: {key} = {value} must be a positive finite number");
+    }
+    Ok(value)
+}
+
+impl VitDims {
+    /// The tower's own sizes (`key` names it in errors, e.g. `vision_config.featurizer`).
+    fn validate(&self, key: &str, image_size: i64) -> Result<()> {
+        use limits::*;
+        let width = in_range(&format!("{key}.width"), self.width, 1, MAX_WIDTH)?;
+        in_range(&format!("{key}.depth"), self.depth, 1, MAX_LAYERS)?;
+        let heads = in_range(&format!("{key}.heads"), self.heads, 1, width)?;
+        in_range(&format!("{key}.mlp_dim"), self.mlp_dim, 1, MAX_FFN)?;
+        in_range(&format!("{key}.num_registers"), self.num_registers, 0, MAX_REGISTERS)?;
+        let patch = in_range(&format!("{key}.patch_size"), self.patch_size, 1, image_size)?;
+        if image_size % patch != 0 {
+            bail!(
+                "config: image size {image_size} is not a multiple of patch size {patch} ({key}.patch_size)"
+            );
+        }
+        if width % heads != 0 {
+            bail!("config: ViT width {width} not divisible by heads {heads} ({key})");
+        }
+        Ok(())
+    }
+}
+
+impl TextConfig {
+    /// Every size and id of `text_config` (errors name the key and the value).
+    pub fn validate(&self) -> Result<()> {
+        use limits::*;
+        let h = in_range("text_config.hidden_size", self.hidden_size, 2, MAX_WIDTH)?;
+        in_range("text_config.intermediate_size", self.intermediate_size, 1, MAX_FFN)?;
+        in_range("text_config.num_hidden_layers", self.num_hidden_layers, 1, MAX_LAYERS)?;
+        let heads = in_range("text_config.num_attention_heads", self.num_attention_heads, 1, h)?;
+        if let Some(kv) = self.num_key_value_heads {
+            in_range("text_config.num_key_value_heads", kv, 1, heads)?;
+        }
+        if h % heads != 0 || heads % self.kv_heads() != 0 {
+            bail!(
+                "config: text_config hidden_size {h} / heads {heads} / kv heads {} are inconsistent",
+                self.kv_heads()
+            );
+        }
+        if self.head_dim() % 2 != 0 {
+            bail!("config: RoPE needs an even head_dim, got {}", self.head_dim());
+        }
+        positive("text_config.rms_norm_eps", self.rms_norm_eps)?;
+        positive("text_config.rope_theta", self.rope_theta)?;
+        let vocab = in_range("text_config.vocab_size", self.vocab_size, 1, MAX_VOCAB)?;
+        in_range("text_config.max_position_embeddings", self.max_position_embeddings, 1, MAX_POSITIONS)?;
+        in_range("text_config.bos_token_id", self.bos_token_id, 0, vocab - 1)?;
+        in_range("text_config.eos_token_id", self.eos_token_id, 0, vocab - 1)?;
+        if let Some(pad) = self.pad_token_id {
+            in_range("text_config.pad_token_id", pad, 0, vocab - 1)?;
+        }
+        if self.hidden_act != "silu" {
+            bail!("config: text_config.hidden_act `{}` not supported (only silu, as Llama)", self.hidden_act);
+        }
+        Ok(())
+    }
+}
+
 impl OpenVlaConfig {
+    /// Parses and validates a config.json (`validate`), naming the key of a field of the wrong
+    /// type or a missing one.
     pub fn from_json_str(s: &str) -> Result<Self> {
-        let cfg: OpenVlaConfig = serde_json::from_str(s).context("parsing OpenVLA config.json")?;
-        cfg.dims()?;
+        let mut de = serde_json::Deserializer::from_str(s);
+        let cfg: OpenVlaConfig = serde_path_to_error::deserialize(&mut de)
+            .map_err(|e| anyhow::anyhow!("{e}"))
+            .context("parsing OpenVLA config.json")?;
+        de.end().context("parsing OpenVLA config.json: trailing characters")?;
+        cfg.validate()?;
         Ok(cfg)
     }
 
@@ -251,8 +368,48 @@ impl OpenVlaConfig {
         Ok(serde_json::to_string_pretty(self)?)
     }
 
-    /// Tower dimensions: explicit `vision_config` first, then the known timm ids.
+    /// Checks every size, id and tower of the config before anything is built from it: each
+    /// dimension within `limits`, heads dividing widths, token ids inside the vocabulary and
+    /// outside the action tokens, the image's patches within the LLM's positions. Errors name
+    /// the key and its value. `dims` (and so `OpenVla::new`) calls it.
+    pub fn validate(&self) -> Result<()> {
+        self.dims().map(|_| ())
+    }
+
+    /// Tower dimensions (explicit `vision_config` first, then the known timm ids), after the
+    /// checks of `validate`.
     pub fn dims(&self) -> Result<ModelDims> {
+        let t = &self.text_config;
+        t.validate()?;
+        let vocab = t.vocab_size;
+        let bins = self.n_action_bins;
+        if bins < 2 {
+            bail!("config: n_action_bins = {bins} is out of range (expected at least 2)");
+        }
+        if self.pad_token_id >= vocab || self.pad_token_id < bins {
+            bail!(
+                "config: pad_token_id = {} with n_action_bins = {bins} and text_config.vocab_size = {vocab}: \
+                 the action tokens are the ids [pad_token_id - n_action_bins, pad_token_id) and the pad \
+                 token an embedding row, so n_action_bins <= pad_token_id < vocab_size is needed",
+                self.pad_token_id
+            );
+        }
+        let actions = self.pad_token_id - bins..self.pad_token_id;
+        for (key, id) in
+            [("text_config.bos_token_id", t.bos_token_id), ("text_config.eos_token_id", t.eos_token_id)]
+        {
+            if actions.contains(&id) {
+                bail!(
+                    "config: {key} = {id} falls inside the action token ids {}..{}",
+                    actions.start,
+                    actions.end
+                );
+            }
+        }
+        in_range("pad_to_multiple_of", self.pad_to_multiple_of, 0, limits::MAX_VOCAB)?;
+        if let Some(stats) = &self.norm_stats {
+            validate_norm_stats("norm_stats", stats)?;
+        }
         let n_towers = if self.use_fused_vision_backbone { 2 } else { 1 };
         if self.timm_model_ids.len() < n_towers {
             bail!(
@@ -278,38 +435,31 @@ impl OpenVlaConfig {
         let fused =
             if self.use_fused_vision_backbone { Some(tower(1, explicit.fused_featurizer)?) } else { None };
         let image_size = *self.image_sizes.first().context("config: image_sizes is empty")?;
+        for (i, &s) in self.image_sizes.iter().enumerate() {
+            in_range(&format!("image_sizes[{i}]"), s, 1, limits::MAX_IMAGE_SIZE)?;
+        }
         if self.image_sizes.iter().any(|&s| s != image_size) {
             bail!("config: towers with different image_sizes {:?} are not supported", self.image_sizes);
         }
-        let grid = |d: &VitDims| -> Result<i64> {
-            if d.patch_size <= 0 || image_size % d.patch_size != 0 {
-                bail!("config: image size {image_size} is not a multiple of patch size {}", d.patch_size);
-            }
-            if d.heads <= 0 || d.width % d.heads != 0 {
-                bail!("config: ViT width {} not divisible by heads {}", d.width, d.heads);
-            }
-            Ok((image_size / d.patch_size).pow(2))
-        };
-        let num_patches = grid(&featurizer)?;
+        featurizer.validate("vision_config.featurizer", image_size)?;
         if let Some(f) = &fused {
-            if grid(f)? != num_patches {
+            f.validate("vision_config.fused_featurizer", image_size)?;
+        }
+        let grid = |d: &VitDims| (image_size / d.patch_size).pow(2);
+        let num_patches = grid(&featurizer);
+        if let Some(f) = &fused {
+            if grid(f) != num_patches {
                 bail!("config: the two towers give different patch counts");
             }
         }
-        let t = &self.text_config;
-        if t.num_attention_heads <= 0
-            || t.hidden_size % t.num_attention_heads != 0
-            || t.num_attention_heads % t.kv_heads() != 0
-        {
+        // BOS, the patches and at least one action token must have positions.
+        if num_patches + 2 > t.max_position_embeddings {
             bail!(
-                "config: text_config hidden_size {} / heads {} / kv heads {} are inconsistent",
-                t.hidden_size,
-                t.num_attention_heads,
-                t.kv_heads()
+                "config: image_sizes {image_size} / patch_size {} give {num_patches} patches, more than \
+                 text_config.max_position_embeddings = {} leaves room for (with BOS and an action token)",
+                featurizer.patch_size,
+                t.max_position_embeddings
             );
-        }
-        if t.head_dim() % 2 != 0 {
-            bail!("config: RoPE needs an even head_dim, got {}", t.head_dim());
         }
         if !self.arch_specifier.ends_with("fused-gelu-mlp") {
             bail!("config: arch_specifier `{}` not supported (only *fused-gelu-mlp)", self.arch_specifier);
@@ -342,9 +492,16 @@ impl OpenVlaConfig {
         let ph = self.projector_hidden()?;
         n += v * ph + ph + ph * h + h + h * h + h;
         let kv = t.kv_heads() * t.head_dim();
-        let layer = h * h * 2 + h * kv * 2 + 3 * h * t.intermediate_size + 2 * h;
-        n += t.vocab_size * h * 2 + t.num_hidden_layers * layer + h;
+        let bias = if t.attention_bias { 2 * h + 2 * kv } else { 0 };
+        let layer = h * h * 2 + h * kv * 2 + bias + 3 * h * t.intermediate_size + 2 * h;
+        n += self.embedding_parameters() + t.num_hidden_layers * layer + h;
         Ok(n as u64)
+    }
+
+    /// `embed_tokens` and `lm_head` (one matrix when `tie_word_embeddings`).
+    fn embedding_parameters(&self) -> i64 {
+        let t = &self.text_config;
+        t.vocab_size * t.hidden_size * if t.tie_word_embeddings { 1 } else { 2 }
     }
 
     /// Parameters one RL action step reads, from the dimensions: both towers up to the
@@ -355,7 +512,7 @@ impl OpenVlaConfig {
         let d = self.dims()?;
         let t = &self.text_config;
         let h = t.hidden_size;
-        let mut n = self.num_parameters()? as i64 - 2 * t.vocab_size * h;
+        let mut n = self.num_parameters()? as i64 - self.embedding_parameters();
         n += (prompt_tokens + self.n_action_bins) * h;
         for tower in std::iter::once(&d.featurizer).chain(d.fused_featurizer.as_ref()) {
             n -= tower.unused_parameters();
