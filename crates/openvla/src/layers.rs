@@ -1,8 +1,21 @@
 //! Small building blocks shared by the towers and the LLM. Each creates its tensors under the
 //! given `nn::Path` with the checkpoint's names (`weight`, `bias`), so a loaded checkpoint is a
 //! walk over the VarStore's names.
+use std::collections::BTreeMap;
+
 use tch::nn::{self, Init};
 use tch::Tensor;
+
+/// Checkpoint name -> shape of every variable a module creates, from the dimensions alone
+/// (nothing allocated): what a checkpoint's headers are checked against before the model is
+/// built (`OpenVla::tensor_shapes`). Each module's `shapes` mirrors its `new`; a test compares
+/// the two on several configs.
+pub type Shapes = BTreeMap<String, Vec<i64>>;
+
+/// Records `{path}.{name}` (the name `nn::Path::var` gives) with `shape`.
+pub(crate) fn record(out: &mut Shapes, path: &str, name: &str, shape: &[i64]) {
+    out.insert(format!("{path}.{name}"), shape.to_vec());
+}
 
 /// How fresh variables are filled: `Zeros` when a checkpoint will overwrite them (cheapest),
 /// `Random` for `init_random` (normal(0, 0.02) weights as in HF `_init_weights`, zero biases).
@@ -50,6 +63,13 @@ impl Linear {
         let bias = bias.then(|| p.var("bias", &[out_dim], init.zeros()));
         Linear { weight, bias, lora: None }
     }
+    /// The shapes `new` creates under `p`.
+    pub(crate) fn shapes(out: &mut Shapes, p: &str, in_dim: i64, out_dim: i64, bias: bool) {
+        record(out, p, "weight", &[out_dim, in_dim]);
+        if bias {
+            record(out, p, "bias", &[out_dim]);
+        }
+    }
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let y = x.linear(&self.weight, self.bias.as_ref());
         match &self.lora {
@@ -85,6 +105,11 @@ impl LayerNorm {
             eps,
         }
     }
+    /// The shapes `new` creates under `p`.
+    pub(crate) fn shapes(out: &mut Shapes, p: &str, dim: i64) {
+        record(out, p, "weight", &[dim]);
+        record(out, p, "bias", &[dim]);
+    }
     pub fn forward(&self, x: &Tensor) -> Tensor {
         x.layer_norm(
             [*self.weight.size().last().unwrap()],
@@ -106,6 +131,10 @@ pub struct RmsNorm {
 impl RmsNorm {
     pub fn new(p: nn::Path, dim: i64, eps: f64, init: WeightInit) -> RmsNorm {
         RmsNorm { weight: p.var("weight", &[dim], init.ones()), eps }
+    }
+    /// The shapes `new` creates under `p`.
+    pub(crate) fn shapes(out: &mut Shapes, p: &str, dim: i64) {
+        record(out, p, "weight", &[dim]);
     }
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let kind = x.kind();

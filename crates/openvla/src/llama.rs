@@ -6,7 +6,7 @@ use tch::nn;
 use tch::{Kind, Tensor};
 
 use crate::config::TextConfig;
-use crate::layers::{Linear, RmsNorm, WeightInit};
+use crate::layers::{record, Linear, RmsNorm, Shapes, WeightInit};
 
 /// Per-layer cached keys/values, for inference (under `no_grad`: new positions are copied into
 /// the buffers in place).
@@ -255,6 +255,31 @@ impl Llama {
         };
         let inv_freq = inv_freq(hd, c.rope_theta, p.device());
         Llama { config: c.clone(), embed_tokens, layers, norm, lm_head, inv_freq }
+    }
+
+    /// The shapes `new` creates under `p` (the `language_model` path).
+    pub fn shapes(out: &mut Shapes, p: &str, c: &TextConfig) {
+        let (h, i, hd) = (c.hidden_size, c.intermediate_size, c.head_dim());
+        let (q, kv) = (c.num_attention_heads * hd, c.kv_heads() * hd);
+        let m = format!("{p}.model");
+        record(out, &format!("{m}.embed_tokens"), "weight", &[c.vocab_size, h]);
+        for l in 0..c.num_hidden_layers {
+            let lp = format!("{m}.layers.{l}");
+            RmsNorm::shapes(out, &format!("{lp}.input_layernorm"), h);
+            for (name, i_dim, o_dim) in
+                [("q_proj", h, q), ("k_proj", h, kv), ("v_proj", h, kv), ("o_proj", q, h)]
+            {
+                Linear::shapes(out, &format!("{lp}.self_attn.{name}"), i_dim, o_dim, c.attention_bias);
+            }
+            RmsNorm::shapes(out, &format!("{lp}.post_attention_layernorm"), h);
+            Linear::shapes(out, &format!("{lp}.mlp.gate_proj"), h, i, false);
+            Linear::shapes(out, &format!("{lp}.mlp.up_proj"), h, i, false);
+            Linear::shapes(out, &format!("{lp}.mlp.down_proj"), i, h, false);
+        }
+        RmsNorm::shapes(out, &format!("{m}.norm"), h);
+        if !c.tie_word_embeddings {
+            Linear::shapes(out, &format!("{p}.lm_head"), h, c.vocab_size, false);
+        }
     }
 
     pub fn embed(&self, ids: &Tensor) -> Tensor {

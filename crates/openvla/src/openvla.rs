@@ -10,7 +10,7 @@ use tch::nn;
 use tch::{Device, Kind, Tensor};
 
 use crate::config::{ModelDims, OpenVlaConfig};
-use crate::layers::WeightInit;
+use crate::layers::{Shapes, WeightInit};
 use crate::llama::{KvCache, Llama};
 use crate::preprocess::PromptBatch;
 use crate::projector::Projector;
@@ -101,6 +101,18 @@ impl OpenVla {
             Projector::new(root / "projector", dims.vision_dim, config.text_config.hidden_size, init);
         let language_model = Llama::new(root / "language_model", &config.text_config, init);
         Ok(OpenVla { config: config.clone(), dims, vision_backbone, projector, language_model })
+    }
+
+    /// Every variable `new` creates, name -> shape, from the config alone (validated first;
+    /// nothing allocated): `checkpoint::load` compares the files' headers with it before it
+    /// builds the model, so a config that disagrees with the weights costs no allocation.
+    pub fn tensor_shapes(config: &OpenVlaConfig) -> Result<Shapes> {
+        let dims = config.dims()?;
+        let mut out = Shapes::new();
+        VisionBackbone::shapes(&mut out, "vision_backbone", &dims);
+        Projector::shapes(&mut out, "projector", dims.vision_dim, config.text_config.hidden_size);
+        Llama::shapes(&mut out, "language_model", &config.text_config);
+        Ok(out)
     }
 
     pub fn device(&self) -> Device {

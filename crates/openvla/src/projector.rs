@@ -2,7 +2,7 @@
 use tch::nn;
 use tch::Tensor;
 
-use crate::layers::{gelu, Linear, WeightInit};
+use crate::layers::{gelu, Linear, Shapes, WeightInit};
 
 #[derive(Debug)]
 pub struct Projector {
@@ -20,6 +20,13 @@ impl Projector {
             fc2: Linear::new(&p / "fc2", h, llm_dim, true, init),
             fc3: Linear::new(&p / "fc3", llm_dim, llm_dim, true, init),
         }
+    }
+    /// The shapes `new` creates under `p`.
+    pub fn shapes(out: &mut Shapes, p: &str, vision_dim: i64, llm_dim: i64) {
+        let h = 4 * vision_dim;
+        Linear::shapes(out, &format!("{p}.fc1"), vision_dim, h, true);
+        Linear::shapes(out, &format!("{p}.fc2"), h, llm_dim, true);
+        Linear::shapes(out, &format!("{p}.fc3"), llm_dim, llm_dim, true);
     }
     pub fn forward(&self, x: &Tensor) -> Tensor {
         self.fc3.forward(&gelu(&self.fc2.forward(&gelu(&self.fc1.forward(x)))))

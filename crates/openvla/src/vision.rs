@@ -11,7 +11,7 @@ use tch::nn;
 use tch::Tensor;
 
 use crate::config::VitDims;
-use crate::layers::{gelu, LayerNorm, Linear, WeightInit};
+use crate::layers::{gelu, record, LayerNorm, Linear, Shapes, WeightInit};
 
 const LN_EPS: f64 = 1e-6;
 
@@ -47,6 +47,10 @@ impl Mlp {
             fc2: Linear::new(&p / "fc2", hidden, w, true, init),
         }
     }
+    fn shapes(out: &mut Shapes, p: &str, w: i64, hidden: i64) {
+        Linear::shapes(out, &format!("{p}.fc1"), w, hidden, true);
+        Linear::shapes(out, &format!("{p}.fc2"), hidden, w, true);
+    }
     fn forward(&self, x: &Tensor) -> Tensor {
         self.fc2.forward(&gelu(&self.fc1.forward(x)))
     }
@@ -80,6 +84,18 @@ impl Block {
             mlp: Mlp::new(&p / "mlp", w, d.mlp_dim, init),
             ls2: ls("ls2"),
         }
+    }
+    fn shapes(out: &mut Shapes, p: &str, d: &VitDims) {
+        let w = d.width;
+        LayerNorm::shapes(out, &format!("{p}.norm1"), w);
+        Linear::shapes(out, &format!("{p}.attn.qkv"), w, 3 * w, true);
+        Linear::shapes(out, &format!("{p}.attn.proj"), w, w, true);
+        if d.layer_scale {
+            record(out, &format!("{p}.ls1"), "scale_factor", &[w]);
+            record(out, &format!("{p}.ls2"), "scale_factor", &[w]);
+        }
+        LayerNorm::shapes(out, &format!("{p}.norm2"), w);
+        Mlp::shapes(out, &format!("{p}.mlp"), w, d.mlp_dim);
     }
     fn forward(&self, x: &Tensor) -> Tensor {
         let scale = |y: Tensor, ls: &Option<Tensor>| match ls {
@@ -126,6 +142,33 @@ impl VisionTransformer {
             Mlp::new(&ap / "mlp", w, d.mlp_dim, init);
         }
         VisionTransformer { dims: d.clone(), patch_w, patch_b, cls_token, reg_token, pos_embed, blocks }
+    }
+
+    /// The shapes `new` creates under `p`.
+    pub fn shapes(out: &mut Shapes, p: &str, d: &VitDims, num_patches: i64) {
+        let w = d.width;
+        record(out, &format!("{p}.patch_embed.proj"), "weight", &[w, 3, d.patch_size, d.patch_size]);
+        record(out, &format!("{p}.patch_embed.proj"), "bias", &[w]);
+        if d.class_token {
+            record(out, p, "cls_token", &[1, 1, w]);
+        }
+        if d.num_registers > 0 {
+            record(out, p, "reg_token", &[1, d.num_registers, w]);
+        }
+        record(out, p, "pos_embed", &[1, num_patches, w]);
+        for i in 0..d.depth {
+            Block::shapes(out, &format!("{p}.blocks.{i}"), d);
+        }
+        LayerNorm::shapes(out, &format!("{p}.norm"), w);
+        if d.attn_pool {
+            let ap = format!("{p}.attn_pool");
+            record(out, &ap, "latent", &[1, 1, w]);
+            Linear::shapes(out, &format!("{ap}.q"), w, w, true);
+            Linear::shapes(out, &format!("{ap}.kv"), w, 2 * w, true);
+            Linear::shapes(out, &format!("{ap}.proj"), w, w, true);
+            LayerNorm::shapes(out, &format!("{ap}.norm"), w);
+            Mlp::shapes(out, &format!("{ap}.mlp"), w, d.mlp_dim);
+        }
     }
 
     /// Patch features from the second-to-last block: [B,3,H,W] -> [B, num_patches, width].
@@ -182,6 +225,14 @@ impl VisionBackbone {
                 .fused_featurizer
                 .as_ref()
                 .map(|d| VisionTransformer::new(&p / "fused_featurizer", d, dims.num_patches, init)),
+        }
+    }
+
+    /// The shapes `new` creates under `p`.
+    pub fn shapes(out: &mut Shapes, p: &str, dims: &crate::config::ModelDims) {
+        VisionTransformer::shapes(out, &format!("{p}.featurizer"), &dims.featurizer, dims.num_patches);
+        if let Some(d) = &dims.fused_featurizer {
+            VisionTransformer::shapes(out, &format!("{p}.fused_featurizer"), d, dims.num_patches);
         }
     }
 
