@@ -265,7 +265,7 @@ fn bad_checkpoints_give_documented_errors() {
         &vec![("language_model.model.layers.9.mlp.up_proj.weight".to_string(), vec![2, 3])]
     );
     assert_eq!(wrong_shape, &vec![("language_model.model.norm.weight".to_string(), vec![128], vec![7])]);
-    let msg = e.to_string();
+    let msg = format!("{e:#}");
     assert!(
         msg.contains("missing projector.fc3.bias: expected [128]")
             && msg.contains("found [2, 3]")
