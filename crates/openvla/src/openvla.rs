@@ -161,25 +161,61 @@ impl OpenVla {
         input_ids: &Tensor,
         attention_mask: &Tensor,
     ) -> Result<MultimodalInputs> {
+        self.assemble(patches, input_ids, attention_mask, 0)
+    }
+
+    /// `multimodal_inputs_from_patches` for a sequence that `appended` action tokens will
+    /// extend. Checks, before anything sequence-sized is allocated, that the prompt, the patches
+    /// and those tokens fit `max_position_embeddings` (a 100 KB instruction would otherwise
+    /// build a multi-GB attention mask) and, in the one device-to-host copy this already made,
+    /// that every prompt id is an embedding row.
+    fn assemble(
+        &self,
+        patches: &Tensor,
+        input_ids: &Tensor,
+        attention_mask: &Tensor,
+        appended: i64,
+    ) -> Result<MultimodalInputs> {
         let dev = self.device();
         let (b, t) = input_ids.size2().context("input_ids must be [B, T]")?;
+        ensure!(b > 0 && t > 0, "empty prompt batch: input_ids are [{b}, {t}]");
         ensure!(
             attention_mask.size() == [b, t],
             "attention_mask {:?} does not match input_ids [{b}, {t}]",
             attention_mask.size()
         );
-        let hidden = self.config.text_config.hidden_size;
+        let tc = &self.config.text_config;
+        let hidden = tc.hidden_size;
         let (pb, p, ph) = patches.size3().context("patch embeddings must be [B, P, hidden]")?;
         ensure!(
             pb == b && ph == hidden,
             "patch embeddings [{pb}, {p}, {ph}] do not match the prompt batch {b} and hidden size {hidden}"
         );
+        let positions = t + p + appended;
+        ensure!(
+            positions <= tc.max_position_embeddings,
+            "prompt too long: {t} prompt tokens (padded) + {p} image patches + {appended} action tokens = \
+             {positions} positions, more than text_config.max_position_embeddings = {}; shorten the \
+             instruction",
+            tc.max_position_embeddings
+        );
         let ids = input_ids.to_device(dev);
         let mask = attention_mask.to_device(dev).to_kind(Kind::Bool);
         let patches = patches.to_device(dev).to_kind(self.kind());
+        // Each row's first real position, then the smallest and largest id, in one copy (an id
+        // outside the embedding would be a libtorch panic on the CPU, a device assert on a GPU).
+        let ends = Tensor::stack(&[ids.min(), ids.max()], 0).to_kind(Kind::Int64);
+        let host: Vec<i64> = Vec::try_from(
+            Tensor::cat(&[mask.to_kind(Kind::Int64).argmax(1, false), ends], 0).to_device(Device::Cpu),
+        )?;
+        let (first, lo, hi) = (&host[..b as usize], host[b as usize], host[b as usize + 1]);
+        ensure!(
+            lo >= 0 && hi < tc.vocab_size,
+            "prompt token ids span {lo}..={hi}, outside the embedding rows 0..{} (text_config.vocab_size): \
+             does the tokenizer fit the checkpoint?",
+            tc.vocab_size
+        );
         let emb = self.language_model.embed(&ids);
-        let first: Vec<i64> =
-            Vec::try_from(mask.to_kind(Kind::Int64).argmax(1, false).to_device(Device::Cpu))?;
         let ones = Tensor::ones([p], (Kind::Bool, dev));
         let mut es = Vec::with_capacity(b as usize);
         let mut ms = Vec::with_capacity(b as usize);
@@ -288,9 +324,10 @@ impl OpenVla {
                 "the decoder's config differs from the prefill model's (it must hold the same weights)"
             );
         }
+        ensure!(opts.action_dim > 0, "action_dim must be at least 1, got {}", opts.action_dim);
         tch::no_grad(|| {
             let mm = time_stage(timings.as_deref_mut().map(|t| &mut t.assemble), dev, || {
-                self.multimodal_inputs_from_patches(patches, &prompts.input_ids, &prompts.attention_mask)
+                self.assemble(patches, &prompts.input_ids, &prompts.attention_mask, opts.action_dim - 1)
             })?;
             let mut cache = KvCache::with_reserve(self.language_model.num_layers(), opts.action_dim - 1);
             let last = last_real_index(&mm.mask);
@@ -311,16 +348,18 @@ impl OpenVla {
             let decode_mask =
                 Tensor::cat(&[&mm.mask, &Tensor::ones([b, opts.action_dim - 1], (Kind::Bool, dev))], 1);
             let mut cur = first_hidden.shallow_clone();
-            let (mut toks, mut lps, mut ents) = (vec![], vec![], vec![]);
+            let (mut toks, mut lps, mut ents, mut finite) = (vec![], vec![], vec![], vec![]);
             let offset = if opts.restrict_to_actions { self.action_token_range().0 } else { 0 };
             for step in 0..opts.action_dim {
-                let (idx, lp, ent) = time_stage(timings.as_deref_mut().map(|t| &mut t.sampling), dev, || {
-                    choose(&decoder.head_logits(&cur, opts), opts.temperature)
-                });
+                let (idx, lp, ent, ok) =
+                    time_stage(timings.as_deref_mut().map(|t| &mut t.sampling), dev, || {
+                        choose(&decoder.head_logits(&cur, opts), opts.temperature)
+                    });
                 let tok = &idx + offset;
                 toks.push(tok.shallow_clone());
                 lps.push(lp);
                 ents.push(ent);
+                finite.push(ok);
                 if step + 1 == opts.action_dim {
                     break;
                 }
@@ -330,6 +369,12 @@ impl OpenVla {
                     let emb = decoder.language_model.embed(&tok.view([-1, 1]));
                     decoder.language_model.forward_embeds(&emb, &pos, &mask, Some(&mut cache)).squeeze_dim(1)
                 });
+            }
+            // One reduction and copy per call, not per step: on a GPU a check inside the loop
+            // would wait for every step.
+            let finite = Tensor::stack(&finite, 1);
+            if finite.all().int64_value(&[]) == 0 {
+                return Err(non_finite_logits(&finite, opts));
             }
             Ok(ActionOutput {
                 tokens: Tensor::stack(&toks, 1),
@@ -372,22 +417,24 @@ impl OpenVla {
         let dev = self.device();
         let (b, a) = tokens.size2().context("action tokens must be [B, action_dim]")?;
         ensure!(a == opts.action_dim, "action tokens have {a} columns, action_dim is {}", opts.action_dim);
+        ensure!(a > 0, "action_dim must be at least 1, got {a}");
         let tokens = tokens.to_device(dev).to_kind(Kind::Int64);
-        let (start, n) = self.action_token_range();
-        let idx = if opts.restrict_to_actions {
-            let i = &tokens - start;
-            let bad = i.lt(0).logical_or(&i.ge(n)).any().int64_value(&[]);
-            if bad != 0 {
-                bail!(
-                    "score: tokens outside the action range [{start}, {}) with restrict_to_actions",
-                    start + n
-                );
-            }
-            i
+        let (start, n) = if opts.restrict_to_actions {
+            self.action_token_range()
         } else {
-            tokens.shallow_clone()
+            (0, self.config.text_config.vocab_size)
         };
-        let mm = self.multimodal_inputs_from_patches(patches, &prompts.input_ids, &prompts.attention_mask)?;
+        let i = &tokens - start;
+        let bad = i.lt(0).logical_or(&i.ge(n)).any().int64_value(&[]);
+        if bad != 0 {
+            bail!(
+                "score: tokens outside the {} [{start}, {})",
+                if opts.restrict_to_actions { "action range (restrict_to_actions)" } else { "vocabulary" },
+                start + n
+            );
+        }
+        let idx = if opts.restrict_to_actions { i } else { tokens.shallow_clone() };
+        let mm = self.assemble(patches, &prompts.input_ids, &prompts.attention_mask, a - 1)?;
         let l = mm.embeds.size()[1];
         let last = last_real_index(&mm.mask);
         let prev = tokens.narrow(1, 0, a - 1);
@@ -437,10 +484,39 @@ fn distribution(logits: &Tensor, temperature: f64) -> (Tensor, Tensor, Tensor) {
 }
 
 /// Picks an index per row of [B, V] logits: greedy (temperature <= 0) or a temperature sample.
-fn choose(logits: &Tensor, temperature: f64) -> (Tensor, Tensor, Tensor) {
+/// Also returns, per row, whether its log-probabilities are finite (NaN/inf logits, or a
+/// temperature so small that the scaled logits overflow, make them NaN): such a row is drawn
+/// from uniform weights instead, since `multinomial` rejects NaN on the CPU and asserts on the
+/// GPU, and the caller turns the flags into an error once all steps are done. Rows that are
+/// finite are drawn exactly as before.
+fn choose(logits: &Tensor, temperature: f64) -> (Tensor, Tensor, Tensor, Tensor) {
     let (logp, probs, ent) = distribution(logits, temperature);
-    let idx =
-        if temperature > 0.0 { probs.multinomial(1, true).squeeze_dim(1) } else { logits.argmax(-1, false) };
+    let finite = logp.isfinite().all_dim(-1, false);
+    let idx = if temperature > 0.0 {
+        probs.where_scalarother(&finite.unsqueeze(-1), 1.0).multinomial(1, true).squeeze_dim(1)
+    } else {
+        logits.argmax(-1, false)
+    };
     let lp = logp.gather(1, &idx.view([-1, 1]), false).squeeze_dim(1);
-    (idx, lp, ent)
+    (idx, lp, ent, finite)
+}
+
+/// The error for non-finite logits, from the sampler's [B, action_dim] flags: the first token
+/// position at fault and its batch rows.
+fn non_finite_logits(finite: &Tensor, opts: &SampleOptions) -> anyhow::Error {
+    let (b, a) = finite.size2().unwrap_or((0, 0));
+    let ok: Vec<i64> =
+        Vec::try_from(finite.to_kind(Kind::Int64).flatten(0, -1).to_device(Device::Cpu)).unwrap_or_default();
+    let bad = |row: i64, step: i64| ok.get((row * a + step) as usize) == Some(&0);
+    let step = (0..a).find(|&s| (0..b).any(|r| bad(r, s))).unwrap_or(0);
+    let rows: Vec<i64> = (0..b).filter(|&r| bad(r, step)).collect();
+    let at =
+        if step == 0 { "the prefill's last position".to_string() } else { format!("decode step {step}") };
+    anyhow::anyhow!(
+        "sampling: the logits of action token {} of {a} ({at}) are not finite (NaN or inf) in batch \
+         row(s) {rows:?}: the model's weights or its inputs (pixel values, patch embeddings) hold \
+         NaN/inf, or temperature {:?} overflows them",
+        step + 1,
+        opts.temperature
+    )
 }
