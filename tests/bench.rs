@@ -1,6 +1,6 @@
-//! `vla-rl bench rollout` and `vla-rl envs bench --out` end to end, at sizes that take seconds:
-//! the reports have their sections and every figure in them is a positive, finite number. No
-//! speed is asserted (the machine is shared; docs/BENCHMARKS.md has the measurements).
+//! `vla-rl bench rollout` (the trainer's own rollout, timed) and `vla-rl envs bench --out` end to
+//! end, at sizes that take seconds: the reports have their sections and every figure in them is
+//! a positive, finite number. No speed is asserted (the machine is shared; docs/BENCHMARKS.md has the measurements).
 
 use std::path::Path;
 use std::process::{Command, Output};
@@ -80,9 +80,9 @@ fn rollout_bench_reports_every_runner_and_stage() {
     assert_eq!(printed, written, "--out differs from what was printed");
     let runners = [
         "vla-rl, sequential",
-        "vla-rl, overlapped (the trainer's default; 2 env groups of 1, 1 worker(s) each)",
-        "vla-rl, overlapped (the trainer's default; 2 env groups of 1, 1 worker(s) each; bf16 sampler)",
-        "vla-rl, overlapped (the trainer's default; 2 env groups of 1, 1 worker(s) each; mixed sampler",
+        "vla-rl, overlapped (the trainer's default; 2 worker blocks of 1 env(s), each stepping while the next block's actions are inferred)",
+        "vla-rl, overlapped (the trainer's default; 2 worker blocks of 1 env(s), each stepping while the next block's actions are inferred; bf16 sampler)",
+        "vla-rl, overlapped (the trainer's default; 2 worker blocks of 1 env(s), each stepping while the next block's actions are inferred; mixed sampler",
         "baseline: PyTorch + HF transformers/timm, AsyncVectorEnv (2 processes) ",
         "baseline: PyTorch + HF transformers/timm, AsyncVectorEnv (2 processes), model in bf16",
     ];
@@ -105,6 +105,7 @@ fn rollout_bench_reports_every_runner_and_stage() {
     ];
     assert_eq!(&header[1..], columns, "{header:?}");
     let stages = [
+        "episode draws + env resets",
         "env step",
         "gather images",
         "preprocess",
@@ -116,6 +117,7 @@ fn rollout_bench_reports_every_runner_and_stage() {
         "action head + sampling",
         "value head",
         "tokens -> env actions",
+        "actor: conversions",
         "buffer",
         "V(final obs)",
         "other",

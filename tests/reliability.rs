@@ -3,60 +3,21 @@
 //! must end in the results of an uninterrupted run (or say what was lost), never in a run
 //! folder that later runs trust but cannot use.
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::path::Path;
+use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
-const EXE: &str = env!("CARGO_BIN_EXE_vla-rl");
+mod common;
 
-/// One task, 4 envs in 2 workers, 3 PPO iterations with a checkpoint each, a few seconds a stage.
+use common::{command, read, text, tiny_args_with, vla_rl, with};
+
+/// The tiny run with 4 envs in 2 workers (an overlapped rollout).
 fn tiny_args(runs: &Path, run_name: &str) -> Vec<String> {
-    let sets = [
-        "tasks=\"tabletop_goal/lift_blue_can\"".to_string(),
-        format!("runs_dir={:?}", runs.to_str().unwrap()),
-        format!("run_name={run_name:?}"),
-        "env.num_envs=4".into(),
-        "env.workers=2".into(),
-        "env.image_size=64".into(),
-        "demos.episodes_per_task=2".into(),
-        "sft.steps=4".into(),
-        "sft.batch_size=4".into(),
-        "ppo.iterations=3".into(),
-        "ppo.group_size=2".into(),
-        "ppo.rollout_steps=37".into(),
-        "ppo.minibatch_size=8".into(),
-        "ppo.critic_warmup_iterations=1".into(),
-        "ppo.checkpoint_every=1".into(),
-        "eval.episodes_per_task=4".into(),
-    ];
-    sets.iter().flat_map(|s| ["--set".to_string(), s.clone()]).collect()
-}
-
-fn command(args: &[String]) -> Command {
-    let mut c = Command::new(EXE);
-    c.args(args).env("MUJOCO_GL", "egl");
-    c
-}
-
-fn vla_rl(args: &[String]) -> Output {
-    command(args).output().expect("running vla-rl")
+    tiny_args_with(runs, run_name, 4, 2)
 }
 
 fn spawn(args: &[String]) -> Child {
     command(args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("starting vla-rl")
-}
-
-fn text(out: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
-}
-
-fn read(path: PathBuf) -> String {
-    std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()))
-}
-
-fn with(mut args: Vec<String>, extra: &[&str]) -> Vec<String> {
-    args.extend(extra.iter().map(|s| s.to_string()));
-    args
 }
 
 /// Waits until `ready()` (polling every millisecond), then kills `child` with SIGKILL.

@@ -2,53 +2,17 @@
 //! middle of RL and resumed gives exactly the uninterrupted run's numbers; bad input gives one
 //! clear error each.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::path::Path;
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-const EXE: &str = env!("CARGO_BIN_EXE_vla-rl");
+mod common;
 
-/// A run of a few seconds per stage: one task, 2 envs, 3 PPO iterations, a checkpoint each.
+use common::{read, text, tiny_args_with, vla_rl, EXE};
+
+/// The tiny run with 2 envs in 1 worker.
 fn tiny_args(runs: &Path, run_name: &str) -> Vec<String> {
     tiny_args_with(runs, run_name, 2, 1)
-}
-
-/// `tiny_args` with `envs` envs in `workers` worker processes (with 2 workers the rollout
-/// overlaps: one worker's envs step while the other's actions are inferred).
-fn tiny_args_with(runs: &Path, run_name: &str, envs: usize, workers: usize) -> Vec<String> {
-    let sets = [
-        "tasks=\"tabletop_goal/lift_blue_can\"".to_string(),
-        format!("runs_dir={:?}", runs.to_str().unwrap()),
-        format!("run_name={run_name:?}"),
-        format!("env.num_envs={envs}"),
-        format!("env.workers={workers}"),
-        "env.image_size=64".into(),
-        "demos.episodes_per_task=2".into(),
-        "sft.steps=4".into(),
-        "sft.batch_size=4".into(),
-        "ppo.iterations=3".into(),
-        // Group advantages (the default) with groups of 2; 37 steps cover a whole lift episode.
-        "ppo.group_size=2".into(),
-        "ppo.rollout_steps=37".into(),
-        "ppo.minibatch_size=8".into(),
-        "ppo.critic_warmup_iterations=1".into(),
-        "ppo.checkpoint_every=1".into(),
-        "ppo.keep_checkpoints=2".into(),
-        "eval.episodes_per_task=2".into(),
-    ];
-    sets.iter().flat_map(|s| ["--set".to_string(), s.clone()]).collect()
-}
-
-fn vla_rl(args: &[String]) -> Output {
-    Command::new(EXE).args(args).env("MUJOCO_GL", "egl").output().expect("running vla-rl")
-}
-
-fn text(out: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
-}
-
-fn read(path: PathBuf) -> String {
-    std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()))
 }
 
 /// With 2 workers, so the overlapped rollout (two env blocks) is what resumes exactly.

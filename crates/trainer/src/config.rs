@@ -576,6 +576,11 @@ mod tests {
         assert_eq!(c.ppo.iterations, TrainConfig::load(None, &[]).unwrap().ppo.iterations);
     }
 
+    /// The whole error of loading the defaults with `--set set`.
+    fn refused(set: &str) -> String {
+        format!("{:#}", TrainConfig::load(None, &[set.into()]).unwrap_err())
+    }
+
     /// The run-config values a hostile but realistic user tried: each is refused before any
     /// stage runs, with the field named (NaN and negative numbers used to slip through).
     #[test]
@@ -595,7 +600,7 @@ mod tests {
             ("curriculum.decay=0.0", "curriculum.decay"),
             ("reward.coef=-1.0", "reward.coef"),
         ] {
-            let err = format!("{:#}", TrainConfig::load(None, &[set.into()]).unwrap_err());
+            let err = refused(set);
             assert!(err.contains(field), "{set}: {err}");
         }
     }
@@ -615,7 +620,7 @@ mod tests {
             ("reward.schedule=\"cosine\"", "linear_decay"),
             ("curriculum.rule=\"hard_first\"", "target50"),
         ] {
-            let err = format!("{:#}", TrainConfig::load(None, &[set.into()]).unwrap_err());
+            let err = refused(set);
             assert!(err.contains(allowed), "{set}: {err}");
         }
         let c = TrainConfig::load(None, &["model.device=\"cuda:1\"".into()]).unwrap();

@@ -291,7 +291,11 @@ fn run_trainer(
     );
     let workers = env.groups().len();
     let schedule = if overlapped {
-        format!("vla-rl, overlapped (the trainer's default; {workers} worker blocks stepping while the others infer")
+        format!(
+            "vla-rl, overlapped (the trainer's default; {workers} worker blocks of {} env(s), each stepping while \
+             the next block's actions are inferred",
+            args.envs.div_ceil(workers)
+        )
     } else {
         format!("vla-rl, sequential (env.overlap = false; {workers} workers")
     };

@@ -1,0 +1,58 @@
+//! What the main-job tests share: the tiny run's settings and running the real program.
+#![allow(dead_code)] // each test file uses its own part
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+pub const EXE: &str = env!("CARGO_BIN_EXE_vla-rl");
+
+/// A run of a few seconds per stage: one task, `envs` envs in `workers` worker processes (with 2
+/// workers the rollout overlaps: one worker's envs step while the other's actions are
+/// inferred), 3 PPO iterations with a checkpoint each.
+pub fn tiny_args_with(runs: &Path, run_name: &str, envs: usize, workers: usize) -> Vec<String> {
+    let sets = [
+        "tasks=\"tabletop_goal/lift_blue_can\"".to_string(),
+        format!("runs_dir={:?}", runs.to_str().unwrap()),
+        format!("run_name={run_name:?}"),
+        format!("env.num_envs={envs}"),
+        format!("env.workers={workers}"),
+        "env.image_size=64".into(),
+        "demos.episodes_per_task=2".into(),
+        "sft.steps=4".into(),
+        "sft.batch_size=4".into(),
+        "ppo.iterations=3".into(),
+        // Group advantages (the default) with groups of 2; 37 steps cover a whole lift episode.
+        "ppo.group_size=2".into(),
+        "ppo.rollout_steps=37".into(),
+        "ppo.minibatch_size=8".into(),
+        "ppo.critic_warmup_iterations=1".into(),
+        "ppo.checkpoint_every=1".into(),
+        "ppo.keep_checkpoints=2".into(),
+        "eval.episodes_per_task=2".into(),
+    ];
+    sets.iter().flat_map(|s| ["--set".to_string(), s.clone()]).collect()
+}
+
+/// `args` followed by `extra`.
+pub fn with(mut args: Vec<String>, extra: &[&str]) -> Vec<String> {
+    args.extend(extra.iter().map(|s| s.to_string()));
+    args
+}
+
+pub fn command(args: &[String]) -> Command {
+    let mut c = Command::new(EXE);
+    c.args(args).env("MUJOCO_GL", "egl");
+    c
+}
+
+pub fn vla_rl(args: &[String]) -> Output {
+    command(args).output().expect("running vla-rl")
+}
+
+pub fn text(out: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
+}
+
+pub fn read(path: PathBuf) -> String {
+    std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()))
+}
