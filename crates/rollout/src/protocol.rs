@@ -6,7 +6,7 @@
 
 use std::io::{Read, Write};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 
 /// How an environment starts its next episode.
@@ -131,10 +131,22 @@ impl SlotLayout {
 /// Largest message accepted: a bound so a corrupted stream fails cleanly instead of allocating.
 const MAX_MESSAGE: usize = 64 << 20;
 
+/// One message as it goes on the wire: its length (u32, little-endian), then its JSON.
+pub fn encode_message<T: Serialize>(message: &T) -> Result<Vec<u8>> {
+    let json = serde_json::to_vec(message)?;
+    ensure!(
+        json.len() <= MAX_MESSAGE,
+        "message of {} bytes exceeds the {MAX_MESSAGE}-byte limit",
+        json.len()
+    );
+    let mut bytes = Vec::with_capacity(4 + json.len());
+    bytes.extend_from_slice(&(json.len() as u32).to_le_bytes());
+    bytes.extend_from_slice(&json);
+    Ok(bytes)
+}
+
 pub fn write_message<T: Serialize>(out: &mut impl Write, message: &T) -> Result<()> {
-    let bytes = serde_json::to_vec(message)?;
-    out.write_all(&(bytes.len() as u32).to_le_bytes())?;
-    out.write_all(&bytes)?;
+    out.write_all(&encode_message(message)?)?;
     out.flush()?;
     Ok(())
 }

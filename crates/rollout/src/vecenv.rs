@@ -7,7 +7,8 @@
 //! breaks the protocol is killed and started again; the episodes it was running end as truncated
 //! with the reason in [`EnvStep::fault`], and the run goes on.
 
-use std::io::{BufReader, BufWriter};
+use std::io::{BufReader, ErrorKind, Write};
+use std::os::fd::AsRawFd;
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -16,7 +17,7 @@ use anyhow::{anyhow, bail, ensure, Context, Result};
 use crossbeam_channel::{Receiver, RecvTimeoutError};
 
 use crate::protocol::{
-    read_message, write_message, Request, ResetSpec, Response, SlotInfo, SlotLayout, SlotStep,
+    encode_message, read_message, Request, ResetSpec, Response, SlotInfo, SlotLayout, SlotStep,
 };
 use crate::shm::{ObsRef, SharedObs};
 use crate::worker::WORKER_ENV;
@@ -35,7 +36,8 @@ pub struct VecEnvConfig {
     pub image_size: u32,
     pub wrist_camera: bool,
     pub workers: usize,
-    /// Longest a worker may take to step all its environments before it is declared hung.
+    /// Longest a worker may take to step all its environments before it is declared hung. The
+    /// clock starts when the request is sent, and covers writing it.
     pub step_timeout: Duration,
     /// Longest a worker may take to start and create its environments.
     pub start_timeout: Duration,
@@ -90,7 +92,8 @@ pub struct FaultStats {
 
 struct WorkerProc {
     child: Child,
-    stdin: BufWriter<ChildStdin>,
+    /// Non-blocking: every write has a deadline ([`write_bounded`]).
+    stdin: ChildStdin,
     replies: Receiver<Result<Response>>,
     slots: std::ops::Range<usize>,
     failed_restarts: usize,
@@ -293,8 +296,10 @@ impl VecEnv {
         }
         let checked = self.checked_actions(envs.iter().copied(), actions)?;
         let batch = envs.iter().zip(checked).zip(next).map(|((&s, a), n)| (s, a, n.clone())).collect();
-        let sent = self.send(g, &Request::Step { actions: batch });
-        let deadline = Instant::now() + self.config.step_timeout;
+        // The deadline covers writing the request: a worker that stopped reading (hung or stopped
+        // between steps) cannot block this call on a full pipe.
+        let deadline = deadline_after(self.config.step_timeout);
+        let sent = self.send(g, &Request::Step { actions: batch }, deadline);
         self.pending[g] = Some(PendingStep { envs: envs.to_vec(), next: next.to_vec(), deadline, sent });
         Ok(())
     }
@@ -401,8 +406,8 @@ impl VecEnv {
 
     fn restart(&mut self, w: usize, reason: &str) -> Result<()> {
         let slots = self.workers[w].slots.clone();
-        let _ = self.workers[w].child.kill();
-        let _ = self.workers[w].child.wait();
+        // SIGKILL ends a hung or a stopped (SIGSTOP) process alike.
+        kill_and_reap(&mut self.workers[w].child);
         self.stats.worker_restarts += 1;
         let failed_before = self.workers[w].failed_restarts;
         match self.start_worker(slots.clone()) {
@@ -421,6 +426,8 @@ impl VecEnv {
         }
     }
 
+    /// Starts a worker process for envs `slots` and creates their environments, within
+    /// `start_timeout`; a worker that fails to start is killed, never left behind.
     fn start_worker(&self, slots: std::ops::Range<usize>) -> Result<(WorkerProc, Vec<SlotInfo>)> {
         let tasks: Vec<String> = slots.clone().map(|s| self.tasks[s].clone()).collect();
         let mut worker = spawn_worker(&self.config, slots.clone())?;
@@ -431,18 +438,33 @@ impl VecEnv {
             slots: slots.clone().collect(),
             tasks,
         };
-        write_message(&mut worker.stdin, &init).context("sending Init to a new worker")?;
-        match recv(&worker.replies, Instant::now() + self.config.start_timeout) {
-            Ok(Response::Ready { infos, .. }) => Ok((worker, infos)),
-            Ok(Response::Failed { message }) => bail!("creating envs {slots:?}: {message}"),
-            Ok(other) => bail!("worker answered {other:?} to Init"),
-            Err(reason) => bail!("worker for envs {slots:?} {reason}"),
-        }
+        let deadline = deadline_after(self.config.start_timeout);
+        let reply = encode_message(&init)
+            .map_err(|e| format!("could not be sent Init ({e:#})"))
+            .and_then(|bytes| write_bounded(&worker.stdin, &bytes, deadline))
+            .and_then(|()| recv(&worker.replies, deadline));
+        let result = match reply {
+            Ok(Response::Ready { infos, .. }) => return Ok((worker, infos)),
+            Ok(Response::Failed { message }) => anyhow!("creating envs {slots:?}: {message}"),
+            Ok(other) => anyhow!("worker answered {other:?} to Init"),
+            Err(reason) => {
+                anyhow!(
+                    "worker for envs {slots:?} {reason} while starting (start_timeout {:?})",
+                    self.config.start_timeout
+                )
+            }
+        };
+        kill_and_reap(&mut worker.child);
+        Err(result)
     }
 
-    fn send(&mut self, w: usize, request: &Request) -> Result<(), String> {
-        write_message(&mut self.workers[w].stdin, request)
-            .map_err(|e| format!("could not be written to ({e})"))
+    /// Writes `request` to worker `w` by `deadline`.
+    fn send(&mut self, w: usize, request: &Request, deadline: Instant) -> Result<(), String> {
+        let bytes = encode_message(request).map_err(|e| format!("could not be sent its request ({e:#})"))?;
+        match write_bounded(&self.workers[w].stdin, &bytes, deadline) {
+            Err(e) if e == TIMED_OUT => Err("did not read its request in time (hung)".into()),
+            result => result,
+        }
     }
 
     fn receive(&mut self, w: usize, deadline: Instant) -> Result<Response, String> {
@@ -457,20 +479,25 @@ impl VecEnv {
     }
 
     fn request(&mut self, w: usize, request: Request, timeout: Duration) -> Result<Response, String> {
-        self.send(w, &request)?;
-        self.receive(w, Instant::now() + timeout)
+        let deadline = deadline_after(timeout);
+        self.send(w, &request, deadline)?;
+        self.receive(w, deadline)
     }
 
     /// Fault injection for tests: the worker stops answering, as a hung simulator would.
     pub fn inject_hang(&mut self, w: usize) -> Result<()> {
-        self.send(w, &Request::Hang).map_err(|e| anyhow!("worker {w} {e}"))
+        let deadline = deadline_after(self.config.step_timeout);
+        self.send(w, &Request::Hang, deadline).map_err(|e| anyhow!("worker {w} {e}"))
     }
 }
 
 impl Drop for VecEnv {
     fn drop(&mut self) {
-        for w in &mut self.workers {
-            let _ = write_message(&mut w.stdin, &Request::Close);
+        if let Ok(close) = encode_message(&Request::Close) {
+            for w in &self.workers {
+                // No waiting: a worker that cannot take it now is killed below.
+                let _ = write_bounded(&w.stdin, &close, Instant::now());
+            }
         }
         let deadline = Instant::now() + Duration::from_secs(2);
         for w in &mut self.workers {
@@ -502,9 +529,67 @@ fn recv(replies: &Receiver<Result<Response>>, deadline: Instant) -> Result<Respo
     match replies.recv_deadline(deadline) {
         Ok(Ok(response)) => Ok(response),
         Ok(Err(e)) => Err(format!("broke the protocol ({e:#})")),
-        Err(RecvTimeoutError::Timeout) => Err("did not answer in time (hung)".into()),
+        Err(RecvTimeoutError::Timeout) => Err(format!("{TIMED_OUT} (hung)")),
         Err(RecvTimeoutError::Disconnected) => Err("closed its output (crashed)".into()),
     }
+}
+
+/// The reason [`write_bounded`] gives for a missed deadline (callers name the kind).
+const TIMED_OUT: &str = "did not answer in time";
+
+/// `timeout` from now; a timeout too large for an `Instant` (say `Duration::MAX`) means a
+/// century, not a panic.
+fn deadline_after(timeout: Duration) -> Instant {
+    let now = Instant::now();
+    now.checked_add(timeout).unwrap_or_else(|| now + Duration::from_secs(100 * 365 * 86_400))
+}
+
+/// Writes all of `bytes` to a worker's non-blocking stdin, waiting for room in the pipe until
+/// `deadline`: a worker that stopped reading (hung, or stopped by `SIGSTOP`) cannot block the
+/// engine once the pipe is full. Errors are [`TIMED_OUT`] or why the pipe cannot be written.
+fn write_bounded(pipe: &ChildStdin, bytes: &[u8], deadline: Instant) -> Result<(), String> {
+    let mut rest = bytes;
+    while !rest.is_empty() {
+        match (&*pipe).write(rest) {
+            Ok(0) => return Err("could not be written to (pipe closed)".into()),
+            Ok(n) => rest = &rest[n..],
+            Err(e) if e.kind() == ErrorKind::Interrupted => {}
+            Err(e) if e.kind() == ErrorKind::WouldBlock => {
+                let left = deadline.saturating_duration_since(Instant::now());
+                if left.is_zero() {
+                    return Err(TIMED_OUT.into());
+                }
+                let ms = left.as_nanos().div_ceil(1_000_000).min(i32::MAX as u128) as i32;
+                let mut fd = libc::pollfd { fd: pipe.as_raw_fd(), events: libc::POLLOUT, revents: 0 };
+                // SAFETY: one valid pollfd for the duration of the call. A timeout, EINTR or
+                // POLLERR (reader gone) all lead back to `write`, which says which it was.
+                unsafe { libc::poll(&mut fd, 1, ms) };
+            }
+            Err(e) => return Err(format!("could not be written to ({e})")),
+        }
+    }
+    Ok(())
+}
+
+fn set_nonblocking(pipe: &ChildStdin) -> std::io::Result<()> {
+    let fd = pipe.as_raw_fd();
+    // SAFETY: fcntl on a descriptor owned by `pipe`; it only changes the write end's flags (the
+    // worker's read end is another open file description, still blocking).
+    let ok = unsafe {
+        let flags = libc::fcntl(fd, libc::F_GETFL);
+        flags >= 0 && libc::fcntl(fd, libc::F_SETFL, flags | libc::O_NONBLOCK) >= 0
+    };
+    if ok {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
+}
+
+/// SIGKILL (which ends a stopped process too) and reap, so no worker outlives its use.
+fn kill_and_reap(child: &mut Child) {
+    let _ = child.kill();
+    let _ = child.wait();
 }
 
 /// Starts a worker process and a thread that turns its stdout into a channel of replies, so
@@ -524,7 +609,11 @@ fn spawn_worker(config: &VecEnvConfig, slots: std::ops::Range<usize>) -> Result<
         .stderr(Stdio::inherit())
         .spawn()
         .with_context(|| format!("starting env worker {}", exe.display()))?;
-    let stdin = BufWriter::new(child.stdin.take().expect("piped stdin"));
+    let stdin = child.stdin.take().expect("piped stdin");
+    if let Err(e) = set_nonblocking(&stdin) {
+        kill_and_reap(&mut child);
+        bail!("making a worker's stdin non-blocking: {e}");
+    }
     let mut stdout = BufReader::new(child.stdout.take().expect("piped stdout"));
     let (tx, replies) = crossbeam_channel::bounded(1);
     std::thread::Builder::new().name(format!("env-worker-{}", child.id())).spawn(move || loop {
@@ -548,14 +637,25 @@ fn spawn_worker(config: &VecEnvConfig, slots: std::ops::Range<usize>) -> Result<
 fn probe_proprio_dim(config: &VecEnvConfig) -> Result<usize> {
     let mut worker = spawn_worker(config, 0..0)?;
     let probe = Request::Probe { task: config.tasks[0].clone(), image_size: config.image_size };
-    write_message(&mut worker.stdin, &probe)?;
-    let reply = recv(&worker.replies, Instant::now() + config.start_timeout);
-    let _ = write_message(&mut worker.stdin, &Request::Close);
-    let _ = worker.child.wait();
+    let deadline = deadline_after(config.start_timeout);
+    let reply = encode_message(&probe)
+        .map_err(|e| format!("could not be sent Probe ({e:#})"))
+        .and_then(|bytes| write_bounded(&worker.stdin, &bytes, deadline))
+        .and_then(|()| recv(&worker.replies, deadline));
+    // A worker that answered is asked to leave (and given a moment); any other is killed.
+    if reply.is_ok() {
+        if let Ok(close) = encode_message(&Request::Close) {
+            let _ = write_bounded(&worker.stdin, &close, Instant::now());
+            let _ = recv(&worker.replies, deadline_after(Duration::from_secs(2)));
+        }
+    }
+    kill_and_reap(&mut worker.child);
     match reply {
         Ok(Response::Probed { proprio_dim }) => Ok(proprio_dim),
         Ok(Response::Failed { message }) => Err(anyhow!("{message}")),
         Ok(other) => bail!("worker answered {other:?} to Probe"),
-        Err(reason) => bail!("the probe worker {reason}"),
+        Err(reason) => {
+            bail!("the probe worker {reason} (start_timeout {:?})", config.start_timeout)
+        }
     }
 }
