@@ -1,6 +1,6 @@
 //! The rollout engine against the built-in suite: batched stepping, auto-reset, faults, bad input.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use rollout::{OutOfRange, ResetSpec, VecEnv, VecEnvConfig};
 
@@ -183,6 +183,116 @@ fn a_hung_worker_is_killed_at_the_deadline_and_restarted() {
     assert!(reason.contains("did not answer in time"), "{reason}");
     assert_eq!(env.stats().worker_restarts, 1);
     assert!(env.step(&[[0.0; 7]; 2], &specs).unwrap().iter().all(|s| s.fault.is_none()));
+}
+
+/// The step timeout of the tests below: short, yet ample for a step of two small envs on a busy
+/// 2-core machine.
+const STEP_TIMEOUT: Duration = Duration::from_secs(2);
+/// What a restart (a new worker process: Python, MuJoCo, its envs) may add on a busy machine.
+const RESTART_ALLOWANCE: Duration = Duration::from_secs(20);
+
+fn signal(pid: u32, sig: i32) {
+    // SAFETY: plain syscall on a child process id.
+    unsafe { libc::kill(pid as i32, sig) };
+}
+
+/// Resumes a stopped `pid` if the test is still running `after` from now, so a wait that is not
+/// bounded fails the test's timing assertions instead of hanging it. Dropping the guard (at the
+/// end of the test, or when it panics) calls it off.
+fn watchdog(pid: u32, after: Duration) -> std::sync::mpsc::Sender<()> {
+    let (guard, called_off) = std::sync::mpsc::channel::<()>();
+    std::thread::spawn(move || {
+        if called_off.recv_timeout(after) == Err(std::sync::mpsc::RecvTimeoutError::Timeout) {
+            signal(pid, libc::SIGCONT);
+        }
+    });
+    guard
+}
+
+/// Kills a worker while the engine is not waiting on it, and waits until it is dead: all its
+/// threads gone and its pipes closed, yet not reaped (the engine's `Child` reaps it).
+fn kill_idle(pid: u32) {
+    signal(pid, libc::SIGKILL);
+    // SAFETY: waitid on a child of this process; WNOWAIT leaves it to be reaped by its owner.
+    let mut info: libc::siginfo_t = unsafe { std::mem::zeroed() };
+    let r = unsafe { libc::waitid(libc::P_PID, pid, &mut info, libc::WEXITED | libc::WNOWAIT) };
+    assert_eq!(r, 0, "waiting for worker {pid}: {}", std::io::Error::last_os_error());
+}
+
+/// A worker stopped (SIGSTOP) between steps is a hang: the next step returns at the step
+/// timeout with its episode a truncated fault, and the worker is replaced, counted and logged.
+#[test]
+fn a_worker_stopped_between_steps_times_out_and_is_restarted() {
+    let mut config = config(&[LIFT, PLACE], 2);
+    config.step_timeout = STEP_TIMEOUT;
+    let mut env = VecEnv::new(config).unwrap();
+    let specs = [spec(LIFT, 0), spec(PLACE, 0)];
+    env.reset(&specs).unwrap();
+    let still = [[0.0f32; 7]; 2];
+    assert!(env.step(&still, &specs).unwrap().iter().all(|s| s.fault.is_none()));
+    let victim = env.worker_pids()[1];
+    signal(victim, libc::SIGSTOP);
+    let _watchdog = watchdog(victim, Duration::from_secs(30));
+    let started = Instant::now();
+    let out = env.step(&still, &specs).unwrap();
+    let took = started.elapsed();
+    assert!(took >= STEP_TIMEOUT && took < STEP_TIMEOUT + RESTART_ALLOWANCE, "the step took {took:?}");
+    assert!(out[0].fault.is_none() && out[0].episode_step == 2, "the other worker goes on: {:?}", out[0]);
+    let reason = out[1].fault.as_deref().expect("the stopped worker's env reports a fault");
+    assert!(reason.contains("worker 1 did not answer in time (stopped by a signal"), "{reason}");
+    assert!(out[1].truncated && out[1].reset && !out[1].terminated, "{:?}", out[1]);
+    assert_eq!((env.restarts(), env.stats().lost_episodes), (1, 1));
+    let restart = env.recent_restarts()[0].clone();
+    assert_eq!((restart.worker, restart.envs.clone(), restart.old_pid), (1, 1..2, victim));
+    assert_eq!(restart.new_pid, env.worker_pids()[1]);
+    assert!(restart.to_string().starts_with("worker 1 (envs 1..2) restarted (did not answer"), "{restart}");
+    // The new worker runs env 1 from its next spec; env 0's episode goes on.
+    let out = env.step(&still, &specs).unwrap();
+    assert!(out.iter().all(|s| s.fault.is_none()), "{out:?}");
+    assert_eq!((out[0].episode_step, out[1].episode_step), (3, 1));
+}
+
+/// A worker killed while idle is found dead at the next step (or reset): restarted, logged and
+/// counted, its episode a fault, the other worker untouched.
+#[test]
+fn a_worker_killed_while_idle_is_restarted_logged_and_counted() {
+    let mut config = config(&[LIFT, PLACE], 2);
+    config.step_timeout = STEP_TIMEOUT;
+    let mut env = VecEnv::new(config).unwrap();
+    let specs = [spec(LIFT, 1), spec(PLACE, 1)];
+    env.reset(&specs).unwrap();
+    let act = [[0.2f32, 0.0, -0.2, 0.0, 0.0, 0.0, 1.0]; 2];
+    assert!(env.step(&act, &specs).unwrap().iter().all(|s| s.fault.is_none()));
+    let victim = env.worker_pids()[0];
+    kill_idle(victim);
+    let out = env.step(&act, &specs).unwrap();
+    let reason = out[0].fault.as_deref().expect("the killed worker's env reports a fault");
+    assert!(
+        reason.contains("worker 0 exited (signal: 9") && reason.contains("before its request was sent"),
+        "{reason}"
+    );
+    assert!(out[0].truncated && out[0].reset, "{:?}", out[0]);
+    assert!(out[1].fault.is_none() && out[1].episode_step == 2, "{:?}", out[1]);
+    assert_eq!((env.restarts(), env.stats().lost_episodes), (1, 1));
+    let restart = env.recent_restarts()[0].clone();
+    assert!(
+        restart.to_string().starts_with("worker 0 (envs 0..1) restarted (exited (signal: 9"),
+        "{restart}"
+    );
+    assert_ne!(env.worker_pids()[0], victim);
+    let out = env.step(&act, &specs).unwrap();
+    assert!(out.iter().all(|s| s.fault.is_none()), "{out:?}");
+    assert_eq!((out[0].episode_step, out[1].episode_step), (1, 3));
+
+    // Killed while idle again, and found by a reset this time: the same.
+    let victim = env.worker_pids()[0];
+    kill_idle(victim);
+    env.reset(&specs).unwrap();
+    assert_eq!((env.restarts(), env.stats().lost_episodes), (2, 1));
+    let restart = &env.recent_restarts()[1];
+    assert!(restart.reason.contains("signal: 9") && restart.old_pid == victim, "{restart}");
+    let out = env.step(&act, &specs).unwrap();
+    assert!(out.iter().all(|s| s.fault.is_none() && s.episode_step == 1), "{out:?}");
 }
 
 #[test]

@@ -11,4 +11,4 @@ pub mod vecenv;
 pub mod worker;
 
 pub use protocol::ResetSpec;
-pub use vecenv::{EnvStep, FaultStats, OutOfRange, VecEnv, VecEnvConfig};
+pub use vecenv::{EnvStep, FaultStats, OutOfRange, VecEnv, VecEnvConfig, WorkerRestart};

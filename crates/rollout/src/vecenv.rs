@@ -3,11 +3,20 @@
 //! Each worker serves a contiguous block of environments. A step sends every worker its actions,
 //! then collects the replies against a deadline. A rollout may also step the workers' blocks one
 //! at a time (`groups`, `send_step`, `recv_step`): while one block steps, the caller infers the
-//! next actions of another, so env stepping hides behind inference. A worker that dies, hangs past the deadline, or
-//! breaks the protocol is killed and started again; the episodes it was running end as truncated
-//! with the reason in [`EnvStep::fault`], and the run goes on.
+//! next actions of another, so env stepping hides behind inference.
+//!
+//! # Faults
+//! Every wait on a worker is bounded: a step (its request written to the worker's pipe and its
+//! reply) by [`VecEnvConfig::step_timeout`], the start of a worker process by
+//! [`VecEnvConfig::start_timeout`]. A worker that dies, misses its deadline
+//! (hung, or stopped by `SIGSTOP`), or breaks the protocol is killed and started again, whether
+//! the fault happened mid-step or while it sat idle between steps; the episodes it was running end
+//! as truncated with the reason in [`EnvStep::fault`], and the run goes on. Every restart is
+//! logged on stderr (`[rollout] worker W (envs ..) restarted (reason): ...`), counted in
+//! [`FaultStats::worker_restarts`] ([`VecEnv::restarts`]) and kept in [`VecEnv::recent_restarts`].
 
 use std::io::{BufReader, ErrorKind, Write};
+use std::ops::Range;
 use std::os::fd::AsRawFd;
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdin, Command, Stdio};
@@ -44,7 +53,8 @@ pub struct VecEnvConfig {
     pub out_of_range: OutOfRange,
     /// Executable run as a worker (with `VLA_RL_ENV_WORKER=1`); default: this program.
     pub worker_exe: Option<PathBuf>,
-    /// Consecutive failed restarts of one worker after which the engine gives up.
+    /// Attempts in a row to restart one worker (start it and reset its envs) after which the
+    /// engine gives up and returns the error.
     pub max_restarts: usize,
 }
 
@@ -82,21 +92,50 @@ pub struct EnvStep {
     pub fault: Option<String>,
 }
 
-/// Counters a run reports.
+/// Counters a run reports ([`VecEnv::stats`]); they only grow.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct FaultStats {
+    /// Workers replaced after a fault (crash, hang, stop, protocol break), mid-step or idle:
+    /// one per fault, counted once the new worker runs. The trainer logs it as `env/restarts`.
     pub worker_restarts: u64,
     /// Episodes ended by a worker fault or an exception in the environment.
     pub lost_episodes: u64,
+    /// Restart attempts that failed (the new worker did not start or could not reset its envs);
+    /// after [`VecEnvConfig::max_restarts`] in a row the engine returns the error.
+    pub failed_restarts: u64,
 }
+
+/// One worker restart, as logged on stderr ([`VecEnv::recent_restarts`]).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct WorkerRestart {
+    /// The worker (= the group of [`VecEnv::groups`]) and the envs it serves.
+    pub worker: usize,
+    pub envs: Range<usize>,
+    /// What went wrong, e.g. `did not answer in time (stopped by a signal, e.g. SIGSTOP)`.
+    pub reason: String,
+    pub old_pid: u32,
+    pub new_pid: u32,
+}
+
+impl std::fmt::Display for WorkerRestart {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let WorkerRestart { worker, envs, reason, old_pid, new_pid } = self;
+        write!(f, "worker {worker} (envs {envs:?}) restarted ({reason}): pid {old_pid} -> {new_pid}")
+    }
+}
+
+/// What a restart during [`VecEnv::reset`] does to the envs' episodes (for the log line).
+const RESTARTED_IN_RESET: &str = "its envs start the episodes of this reset";
+
+/// How many restarts [`VecEnv::recent_restarts`] keeps.
+pub const RECENT_RESTARTS: usize = 32;
 
 struct WorkerProc {
     child: Child,
     /// Non-blocking: every write has a deadline ([`write_bounded`]).
     stdin: ChildStdin,
     replies: Receiver<Result<Response>>,
-    slots: std::ops::Range<usize>,
-    failed_restarts: usize,
+    slots: Range<usize>,
 }
 
 /// A step sent to a worker and not yet collected: the envs stepped and the specs they restart
@@ -116,6 +155,8 @@ pub struct VecEnv {
     tasks: Vec<String>,
     infos: Vec<SlotInfo>,
     stats: FaultStats,
+    /// The latest restarts, oldest first (at most [`RECENT_RESTARTS`]).
+    recent_restarts: Vec<WorkerRestart>,
     /// Per worker: its step in flight, if any.
     pending: Vec<Option<PendingStep>>,
 }
@@ -141,6 +182,7 @@ impl VecEnv {
             workers: Vec::new(),
             shm,
             stats: FaultStats::default(),
+            recent_restarts: Vec::new(),
             pending: (0..workers).map(|_| None).collect(),
             config: VecEnvConfig { workers, ..config },
         };
@@ -169,8 +211,18 @@ impl VecEnv {
     pub fn max_steps(&self, env: usize) -> u32 {
         self.infos[env].max_steps
     }
+    /// Fault counters so far: worker restarts, lost episodes, failed restart attempts.
     pub fn stats(&self) -> FaultStats {
         self.stats
+    }
+    /// Workers restarted so far (`stats().worker_restarts`): what the trainer logs as
+    /// `env/restarts`.
+    pub fn restarts(&self) -> u64 {
+        self.stats.worker_restarts
+    }
+    /// The latest worker restarts, oldest first (the last [`RECENT_RESTARTS`]), as logged.
+    pub fn recent_restarts(&self) -> &[WorkerRestart] {
+        &self.recent_restarts
     }
     /// Process ids of the workers (for monitoring, and for fault tests).
     pub fn worker_pids(&self) -> Vec<u32> {
@@ -191,7 +243,7 @@ impl VecEnv {
     }
 
     /// Copies the current images of envs `envs` into `dst` ([len, H, W, 3] uint8).
-    pub fn copy_images_of(&self, envs: std::ops::Range<usize>, dst: &mut [u8]) {
+    pub fn copy_images_of(&self, envs: Range<usize>, dst: &mut [u8]) {
         let len = self.shm.layout().image_len();
         assert!(envs.end <= self.num_envs(), "envs {envs:?} of {}", self.num_envs());
         assert_eq!(dst.len(), len * envs.len(), "destination is not [{}, H, W, 3]", envs.len());
@@ -202,7 +254,8 @@ impl VecEnv {
         }
     }
 
-    /// Starts a new episode in every environment.
+    /// Starts a new episode in every environment. A worker that fails is restarted (logged and
+    /// counted) and resets its envs to `specs` as a new worker.
     pub fn reset(&mut self, specs: &[ResetSpec]) -> Result<()> {
         self.check_len(specs.len(), "reset specs")?;
         ensure!(
@@ -217,16 +270,10 @@ impl VecEnv {
                 Ok(Response::Reset { infos }) => infos,
                 Ok(Response::Failed { message }) => bail!("resetting envs {slots:?}: {message}"),
                 Ok(other) => bail!("worker {w} answered {other:?} to Reset"),
-                Err(fault) => {
-                    self.restart(w, &fault)?;
-                    match self.request(w, Request::Reset { resets }, self.config.start_timeout) {
-                        Ok(Response::Reset { infos }) => infos,
-                        other => bail!("resetting envs {slots:?} after a restart: {other:?}"),
-                    }
-                }
+                Err(reason) => self.restart(w, &reason, resets, RESTARTED_IN_RESET)?,
             };
-            for (s, spec) in slots.zip(specs[self.workers[w].slots.clone()].iter()) {
-                self.tasks[s] = spec.task.clone();
+            for s in slots {
+                self.tasks[s] = specs[s].task.clone();
             }
             for info in infos {
                 let slot = info.slot;
@@ -256,7 +303,7 @@ impl VecEnv {
     }
 
     /// The env index ranges that step together: one per worker, in order, covering 0..N.
-    pub fn groups(&self) -> Vec<std::ops::Range<usize>> {
+    pub fn groups(&self) -> Vec<Range<usize>> {
         self.workers.iter().map(|w| w.slots.clone()).collect()
     }
 
@@ -305,8 +352,9 @@ impl VecEnv {
     }
 
     /// Waits for group `g`'s step sent by [`VecEnv::send_step`] (or `send_step_of`): one
-    /// [`EnvStep`] per env stepped, in order. A worker that died, hung or broke the protocol is
-    /// restarted and its episodes end as truncated faults.
+    /// [`EnvStep`] per env stepped, in order. Waits at most until the step's deadline
+    /// ([`VecEnvConfig::step_timeout`] after it was sent). A worker that died (mid-step or before),
+    /// hung, was stopped or broke the protocol is restarted and its episodes end as truncated faults.
     pub fn recv_step(&mut self, g: usize) -> Result<Vec<EnvStep>> {
         let slots = self.group_slots(g)?;
         let pending = self.pending[g].take().with_context(|| format!("group {g}: no step in flight"))?;
@@ -333,7 +381,7 @@ impl VecEnv {
         Ok(out)
     }
 
-    fn group_slots(&self, g: usize) -> Result<std::ops::Range<usize>> {
+    fn group_slots(&self, g: usize) -> Result<Range<usize>> {
         self.workers
             .get(g)
             .map(|w| w.slots.clone())
@@ -378,23 +426,22 @@ impl VecEnv {
     /// fresh episode of their task.
     fn fault(&mut self, w: usize, reason: &str, pending: &PendingStep, out: &mut [EnvStep]) -> Result<()> {
         let slots = self.workers[w].slots.clone();
-        self.restart(w, reason)?;
         let spec = |s: usize| match pending.envs.iter().position(|&e| e == s) {
             Some(k) => pending.next[k].clone(),
             None => ResetSpec { task: self.tasks[s].clone(), init_state: None, seed: 0 },
         };
         let resets: Vec<_> = slots.clone().map(|s| (s, spec(s))).collect();
-        match self.request(w, Request::Reset { resets }, self.config.start_timeout) {
-            Ok(Response::Reset { infos }) => {
-                for info in infos {
-                    let slot = info.slot;
-                    self.infos[slot] = info;
-                }
-            }
-            other => bail!("worker {w} could not reset envs {slots:?} after a restart: {other:?}"),
+        let idle: Vec<usize> = slots.filter(|s| !pending.envs.contains(s)).collect();
+        let mut what = format!("episodes of envs {:?} truncated", pending.envs);
+        if !idle.is_empty() {
+            what += &format!(", envs {idle:?} (not stepped) start a fresh episode");
+        }
+        let infos = self.restart(w, reason, resets, &what)?;
+        for info in infos {
+            let slot = info.slot;
+            self.infos[slot] = info;
         }
         let message = format!("worker {w} {reason}; restarted");
-        eprintln!("[rollout] {message} (envs {:?}: episodes truncated)", pending.envs);
         for (k, &s) in pending.envs.iter().enumerate() {
             self.tasks[s] = pending.next[k].task.clone();
             self.stats.lost_episodes += 1;
@@ -404,31 +451,75 @@ impl VecEnv {
         Ok(())
     }
 
-    fn restart(&mut self, w: usize, reason: &str) -> Result<()> {
+    /// Kills worker `w` (for `reason`), starts a new one for its envs and resets them with
+    /// `resets`, trying up to `max_restarts` times. Logs the restart on stderr (`what`: what
+    /// became of the envs' episodes), counts it and records it; returns the envs' infos.
+    fn restart(
+        &mut self,
+        w: usize,
+        reason: &str,
+        resets: Vec<(usize, ResetSpec)>,
+        what: &str,
+    ) -> Result<Vec<SlotInfo>> {
         let slots = self.workers[w].slots.clone();
-        // SIGKILL ends a hung or a stopped (SIGSTOP) process alike.
-        kill_and_reap(&mut self.workers[w].child);
-        self.stats.worker_restarts += 1;
-        let failed_before = self.workers[w].failed_restarts;
-        match self.start_worker(slots.clone()) {
-            Ok((proc_, _)) => {
+        let old_pid = self.workers[w].child.id();
+        let attempts = self.config.max_restarts.max(1);
+        for attempt in 1..=attempts {
+            // SIGKILL ends a hung or a stopped (SIGSTOP) process alike.
+            kill_and_reap(&mut self.workers[w].child);
+            let started = self.start_worker(slots.clone()).and_then(|(proc_, _)| {
                 self.workers[w] = proc_;
-                Ok(())
-            }
-            Err(e) if failed_before + 1 < self.config.max_restarts => {
-                self.workers[w].failed_restarts = failed_before + 1;
-                eprintln!("[rollout] restarting worker {w} failed ({e:#}); trying again");
-                self.restart(w, reason)
-            }
-            Err(e) => {
-                Err(e.context(format!("worker {w} (envs {slots:?}) {reason}, and could not be restarted")))
+                let deadline = deadline_after(self.config.step_timeout);
+                let reply = self
+                    .send(w, &Request::Reset { resets: resets.clone() }, deadline)
+                    .and_then(|()| self.receive(w, deadline));
+                match reply {
+                    Ok(Response::Reset { infos }) => Ok(infos),
+                    Ok(Response::Failed { message }) => bail!("resetting its envs failed: {message}"),
+                    Ok(other) => bail!("it answered {other:?} to Reset"),
+                    Err(e) => bail!("resetting its envs, it {e}"),
+                }
+            });
+            match started {
+                Ok(infos) => {
+                    self.stats.worker_restarts += 1;
+                    let restart = WorkerRestart {
+                        worker: w,
+                        envs: slots.clone(),
+                        reason: reason.to_string(),
+                        old_pid,
+                        new_pid: self.workers[w].child.id(),
+                    };
+                    eprintln!(
+                        "[rollout] {restart}; {what} ({} worker restarts in this run)",
+                        self.stats.worker_restarts
+                    );
+                    if self.recent_restarts.len() == RECENT_RESTARTS {
+                        self.recent_restarts.remove(0);
+                    }
+                    self.recent_restarts.push(restart);
+                    return Ok(infos);
+                }
+                Err(e) => {
+                    self.stats.failed_restarts += 1;
+                    if attempt == attempts {
+                        kill_and_reap(&mut self.workers[w].child);
+                        return Err(e.context(format!(
+                            "worker {w} (envs {slots:?}) {reason}, and could not be restarted ({attempts} attempts)"
+                        )));
+                    }
+                    eprintln!(
+                        "[rollout] restarting worker {w} (envs {slots:?}; {reason}) failed, attempt {attempt} of {attempts} ({e:#}); trying again"
+                    );
+                }
             }
         }
+        unreachable!("the last attempt returns")
     }
 
     /// Starts a worker process for envs `slots` and creates their environments, within
     /// `start_timeout`; a worker that fails to start is killed, never left behind.
-    fn start_worker(&self, slots: std::ops::Range<usize>) -> Result<(WorkerProc, Vec<SlotInfo>)> {
+    fn start_worker(&self, slots: Range<usize>) -> Result<(WorkerProc, Vec<SlotInfo>)> {
         let tasks: Vec<String> = slots.clone().map(|s| self.tasks[s].clone()).collect();
         let mut worker = spawn_worker(&self.config, slots.clone())?;
         let init = Request::Init {
@@ -448,6 +539,7 @@ impl VecEnv {
             Ok(Response::Failed { message }) => anyhow!("creating envs {slots:?}: {message}"),
             Ok(other) => anyhow!("worker answered {other:?} to Init"),
             Err(reason) => {
+                let reason = exit_reason(&mut worker.child).unwrap_or(reason);
                 anyhow!(
                     "worker for envs {slots:?} {reason} while starting (start_timeout {:?})",
                     self.config.start_timeout
@@ -462,20 +554,27 @@ impl VecEnv {
     fn send(&mut self, w: usize, request: &Request, deadline: Instant) -> Result<(), String> {
         let bytes = encode_message(request).map_err(|e| format!("could not be sent its request ({e:#})"))?;
         match write_bounded(&self.workers[w].stdin, &bytes, deadline) {
-            Err(e) if e == TIMED_OUT => Err("did not read its request in time (hung)".into()),
-            result => result,
+            Ok(()) => Ok(()),
+            Err(e) if e == TIMED_OUT => {
+                Err(format!("did not read its request in time ({})", stall_kind(self.workers[w].child.id())))
+            }
+            // Its end of the pipe is closed: it died, most likely while idle.
+            Err(e) => Err(exit_reason(&mut self.workers[w].child)
+                .map_or(e, |exit| format!("{exit} before its request was sent"))),
         }
     }
 
+    /// Waits for worker `w`'s reply until `deadline`; the error says what became of the worker.
     fn receive(&mut self, w: usize, deadline: Instant) -> Result<Response, String> {
-        let result = recv(&self.workers[w].replies, deadline);
-        if result.is_err() {
-            // Say how it died when it did.
-            if let Ok(Some(status)) = self.workers[w].child.try_wait() {
-                return Err(format!("exited ({status})"));
+        let proc_ = &mut self.workers[w];
+        match recv(&proc_.replies, deadline) {
+            Ok(response) => Ok(response),
+            Err(reason) if reason == TIMED_OUT => {
+                Err(format!("did not answer in time ({})", stall_kind(proc_.child.id())))
             }
+            // Say how it died when it did.
+            Err(reason) => Err(exit_reason(&mut proc_.child).unwrap_or(reason)),
         }
-        result
     }
 
     fn request(&mut self, w: usize, request: Request, timeout: Duration) -> Result<Response, String> {
@@ -525,17 +624,17 @@ fn from_slot_step(s: SlotStep) -> EnvStep {
     }
 }
 
+/// The reason [`recv`] and [`write_bounded`] give for a missed deadline (callers name the kind).
+const TIMED_OUT: &str = "did not answer in time";
+
 fn recv(replies: &Receiver<Result<Response>>, deadline: Instant) -> Result<Response, String> {
     match replies.recv_deadline(deadline) {
         Ok(Ok(response)) => Ok(response),
         Ok(Err(e)) => Err(format!("broke the protocol ({e:#})")),
-        Err(RecvTimeoutError::Timeout) => Err(format!("{TIMED_OUT} (hung)")),
+        Err(RecvTimeoutError::Timeout) => Err(TIMED_OUT.into()),
         Err(RecvTimeoutError::Disconnected) => Err("closed its output (crashed)".into()),
     }
 }
-
-/// The reason [`write_bounded`] gives for a missed deadline (callers name the kind).
-const TIMED_OUT: &str = "did not answer in time";
 
 /// `timeout` from now; a timeout too large for an `Instant` (say `Duration::MAX`) means a
 /// century, not a panic.
@@ -586,6 +685,37 @@ fn set_nonblocking(pipe: &ChildStdin) -> std::io::Result<()> {
     }
 }
 
+/// How a worker that dropped its pipes ended, if it did: `exited (signal: 9 (SIGKILL))`. A
+/// process closes its pipes a moment before it can be reaped, so this waits up to 200 ms for it
+/// (only on a fault path).
+fn exit_reason(child: &mut Child) -> Option<String> {
+    let until = Instant::now() + Duration::from_millis(200);
+    loop {
+        match child.try_wait() {
+            Ok(Some(status)) => return Some(format!("exited ({status})")),
+            Ok(None) if Instant::now() < until => std::thread::sleep(Duration::from_millis(5)),
+            _ => return None,
+        }
+    }
+}
+
+/// Why a live worker misses its deadline, from its state in /proc.
+fn stall_kind(pid: u32) -> &'static str {
+    match proc_state(pid) {
+        Some('T') => "stopped by a signal, e.g. SIGSTOP",
+        Some('t') => "stopped by a debugger",
+        Some('D') => "hung in uninterruptible I/O",
+        _ => "hung",
+    }
+}
+
+/// The state letter of process `pid` (`R`, `S`, `D`, `T` stopped, `t` traced, `Z` zombie...).
+fn proc_state(pid: u32) -> Option<char> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name (field 2) may hold spaces and parentheses: the state follows the last ')'.
+    stat.rsplit_once(')')?.1.trim_start().chars().next()
+}
+
 /// SIGKILL (which ends a stopped process too) and reap, so no worker outlives its use.
 fn kill_and_reap(child: &mut Child) {
     let _ = child.kill();
@@ -594,7 +724,7 @@ fn kill_and_reap(child: &mut Child) {
 
 /// Starts a worker process and a thread that turns its stdout into a channel of replies, so
 /// that the engine can wait for any worker with a deadline.
-fn spawn_worker(config: &VecEnvConfig, slots: std::ops::Range<usize>) -> Result<WorkerProc> {
+fn spawn_worker(config: &VecEnvConfig, slots: Range<usize>) -> Result<WorkerProc> {
     let exe = match &config.worker_exe {
         Some(exe) => exe.clone(),
         // /proc/self/exe is this very program even after its file was replaced or deleted (a
@@ -630,7 +760,7 @@ fn spawn_worker(config: &VecEnvConfig, slots: std::ops::Range<usize>) -> Result<
             }
         }
     })?;
-    Ok(WorkerProc { child, stdin, replies, slots, failed_restarts: 0 })
+    Ok(WorkerProc { child, stdin, replies, slots })
 }
 
 /// Asks a short-lived worker for the proprio size of the first task (it sizes shared memory).

@@ -120,5 +120,22 @@ fn a_worker_that_stops_reading_cannot_block_a_step_larger_than_its_pipe() {
     let reason = out[0].fault.as_deref().expect("the deaf worker's envs end as faults");
     assert!(reason.contains("did not read its request in time (hung)"), "{reason}");
     assert!(out.iter().all(|s| s.fault.is_some() && s.truncated));
-    assert_eq!(env.stats().worker_restarts, 1);
+    assert_eq!(env.restarts(), 1);
+}
+
+#[test]
+fn restart_attempts_are_bounded_counted_and_end_in_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = config(dir.path(), "crash_then_fail_restarts", 1, 1);
+    config.max_restarts = 2;
+    let mut env = VecEnv::new(config).unwrap();
+    env.reset(&specs(1)).unwrap();
+    let err = env.step(&[[0.0; 7]], &specs(1)).unwrap_err();
+    let err = format!("{err:#}");
+    assert!(err.contains("worker 0 (envs 0..1) exited (exit status: 3)"), "{err}");
+    assert!(
+        err.contains("could not be restarted (2 attempts)") && err.contains("no more envs today"),
+        "{err}"
+    );
+    assert_eq!((env.stats().failed_restarts, env.restarts()), (2, 0));
 }
