@@ -252,6 +252,28 @@ fn a_worker_stopped_between_steps_times_out_and_is_restarted() {
     assert_eq!((out[0].episode_step, out[1].episode_step), (3, 1));
 }
 
+/// A reset waits for a stopped worker at most the step timeout (not the 120 s start timeout),
+/// then resets its envs in a new worker.
+#[test]
+fn a_reset_waits_for_a_stopped_worker_at_most_the_step_timeout() {
+    let mut config = config(&[LIFT, LIFT], 2);
+    config.step_timeout = STEP_TIMEOUT;
+    let mut env = VecEnv::new(config).unwrap();
+    env.reset(&[spec(LIFT, 3), spec(LIFT, 3)]).unwrap();
+    let victim = env.worker_pids()[0];
+    signal(victim, libc::SIGSTOP);
+    let _watchdog = watchdog(victim, Duration::from_secs(30));
+    let started = Instant::now();
+    env.reset(&[spec(LIFT, 5), spec(LIFT, 5)]).unwrap();
+    let took = started.elapsed();
+    assert!(took >= STEP_TIMEOUT && took < STEP_TIMEOUT + RESTART_ALLOWANCE, "the reset took {took:?}");
+    assert_eq!(env.obs(0).image, env.obs(1).image, "the new worker's env 0 starts init state 5 too");
+    assert_eq!((env.restarts(), env.stats().lost_episodes), (1, 0));
+    let restart = &env.recent_restarts()[0];
+    assert!(restart.reason.contains("did not answer in time (stopped by a signal"), "{restart}");
+    assert_eq!((restart.worker, restart.old_pid), (0, victim));
+}
+
 /// A worker killed while idle is found dead at the next step (or reset): restarted, logged and
 /// counted, its episode a fault, the other worker untouched.
 #[test]

@@ -7,8 +7,8 @@
 //!
 //! # Faults
 //! Every wait on a worker is bounded: a step (its request written to the worker's pipe and its
-//! reply) by [`VecEnvConfig::step_timeout`], the start of a worker process by
-//! [`VecEnvConfig::start_timeout`]. A worker that dies, misses its deadline
+//! reply) and a reset of running workers by [`VecEnvConfig::step_timeout`], the start of a
+//! worker process by [`VecEnvConfig::start_timeout`]. A worker that dies, misses its deadline
 //! (hung, or stopped by `SIGSTOP`), or breaks the protocol is killed and started again, whether
 //! the fault happened mid-step or while it sat idle between steps; the episodes it was running end
 //! as truncated with the reason in [`EnvStep::fault`], and the run goes on. Every restart is
@@ -45,10 +45,12 @@ pub struct VecEnvConfig {
     pub image_size: u32,
     pub wrist_camera: bool,
     pub workers: usize,
-    /// Longest a worker may take to step all its environments before it is declared hung. The
-    /// clock starts when the request is sent, and covers writing it.
+    /// Longest a running worker may take to answer a step of all its environments (auto-resets
+    /// included) or a reset of all of them ([`VecEnv::reset`]) before it is declared hung, killed
+    /// and restarted. The clock starts when the request is sent, and covers writing it.
     pub step_timeout: Duration,
-    /// Longest a worker may take to start and create its environments.
+    /// Longest a new worker process may take to start (Python imports, MuJoCo loads) and create
+    /// its environments. Only process starts wait this long; see `step_timeout` for the rest.
     pub start_timeout: Duration,
     pub out_of_range: OutOfRange,
     /// Executable run as a worker (with `VLA_RL_ENV_WORKER=1`); default: this program.
@@ -254,7 +256,8 @@ impl VecEnv {
         }
     }
 
-    /// Starts a new episode in every environment. A worker that fails is restarted (logged and
+    /// Starts a new episode in every environment. All workers reset at once, each within
+    /// [`VecEnvConfig::step_timeout`]; one that dies, hangs or is stopped is restarted (logged and
     /// counted) and resets its envs to `specs` as a new worker.
     pub fn reset(&mut self, specs: &[ResetSpec]) -> Result<()> {
         self.check_len(specs.len(), "reset specs")?;
@@ -262,15 +265,37 @@ impl VecEnv {
             self.pending.iter().all(Option::is_none),
             "reset while a step is in flight (recv_step first)"
         );
-        for w in 0..self.workers.len() {
+        let resets_of = |slots: Range<usize>| -> Vec<(usize, ResetSpec)> {
+            slots.map(|s| (s, specs[s].clone())).collect()
+        };
+        // Every worker gets its request before any reply is awaited, under one deadline.
+        let deadline = deadline_after(self.config.step_timeout);
+        let sent: Vec<Result<(), String>> = (0..self.workers.len())
+            .map(|w| {
+                let request = Request::Reset { resets: resets_of(self.workers[w].slots.clone()) };
+                self.send(w, &request, deadline)
+            })
+            .collect();
+        // Every reply is collected (none left behind to answer a later request) before any error.
+        let replies: Vec<Result<Response, String>> = sent
+            .into_iter()
+            .enumerate()
+            .map(|(w, sent)| sent.and_then(|()| self.receive(w, deadline)))
+            .collect();
+        let mut failed = None;
+        for (w, reply) in replies.into_iter().enumerate() {
             let slots = self.workers[w].slots.clone();
-            let resets: Vec<_> = slots.clone().map(|s| (s, specs[s].clone())).collect();
-            let reply = self.request(w, Request::Reset { resets: resets.clone() }, self.config.start_timeout);
             let infos = match reply {
                 Ok(Response::Reset { infos }) => infos,
-                Ok(Response::Failed { message }) => bail!("resetting envs {slots:?}: {message}"),
-                Ok(other) => bail!("worker {w} answered {other:?} to Reset"),
-                Err(reason) => self.restart(w, &reason, resets, RESTARTED_IN_RESET)?,
+                Ok(Response::Failed { message }) => {
+                    failed.get_or_insert_with(|| anyhow!("resetting envs {slots:?}: {message}"));
+                    continue;
+                }
+                Ok(other) => {
+                    let reason = format!("broke the protocol (answered {other:?} to Reset)");
+                    self.restart(w, &reason, resets_of(slots.clone()), RESTARTED_IN_RESET)?
+                }
+                Err(reason) => self.restart(w, &reason, resets_of(slots.clone()), RESTARTED_IN_RESET)?,
             };
             for s in slots {
                 self.tasks[s] = specs[s].task.clone();
@@ -280,7 +305,7 @@ impl VecEnv {
                 self.infos[slot] = info;
             }
         }
-        Ok(())
+        failed.map_or(Ok(()), Err)
     }
 
     /// Steps every environment with its action. `next[i]` is how env i starts over if its
@@ -575,12 +600,6 @@ impl VecEnv {
             // Say how it died when it did.
             Err(reason) => Err(exit_reason(&mut proc_.child).unwrap_or(reason)),
         }
-    }
-
-    fn request(&mut self, w: usize, request: Request, timeout: Duration) -> Result<Response, String> {
-        let deadline = deadline_after(timeout);
-        self.send(w, &request, deadline)?;
-        self.receive(w, deadline)
     }
 
     /// Fault injection for tests: the worker stops answering, as a hung simulator would.

@@ -124,6 +124,23 @@ fn a_worker_that_stops_reading_cannot_block_a_step_larger_than_its_pipe() {
 }
 
 #[test]
+fn a_reset_of_a_hung_worker_waits_the_step_timeout_not_the_start_timeout() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut env = VecEnv::new(config(dir.path(), "deaf_after_reset", 2, 2)).unwrap();
+    env.reset(&specs(2)).unwrap();
+    // Both workers went deaf after that reset: this one waits for both at once, 1 s, then
+    // restarts them (a new worker answers its first reset).
+    let started = Instant::now();
+    env.reset(&specs(2)).unwrap();
+    assert!(started.elapsed() < Duration::from_secs(15), "took {:?}", started.elapsed());
+    assert_eq!(env.restarts(), 2);
+    for (w, restart) in env.recent_restarts().iter().enumerate() {
+        assert_eq!(restart.worker, w);
+        assert!(restart.reason.contains("did not answer in time (hung)"), "{restart}");
+    }
+}
+
+#[test]
 fn restart_attempts_are_bounded_counted_and_end_in_an_error() {
     let dir = tempfile::tempdir().unwrap();
     let mut config = config(dir.path(), "crash_then_fail_restarts", 1, 1);
