@@ -313,6 +313,10 @@ impl VecEnv {
     pub fn step(&mut self, actions: &[[f32; 7]], next: &[ResetSpec]) -> Result<Vec<EnvStep>> {
         self.check_len(actions.len(), "actions")?;
         self.check_len(next.len(), "next-episode specs")?;
+        ensure!(
+            self.pending.iter().all(Option::is_none),
+            "step while a group's step is in flight (recv_step first)"
+        );
         // Every action checked before any worker gets one.
         let actions = self.checked_actions(0..self.num_envs(), actions)?;
         let groups = self.groups();
@@ -381,27 +385,41 @@ impl VecEnv {
     /// ([`VecEnvConfig::step_timeout`] after it was sent). A worker that died (mid-step or before),
     /// hung, was stopped or broke the protocol is restarted and its episodes end as truncated faults.
     pub fn recv_step(&mut self, g: usize) -> Result<Vec<EnvStep>> {
-        let slots = self.group_slots(g)?;
+        self.group_slots(g)?;
         let pending = self.pending[g].take().with_context(|| format!("group {g}: no step in flight"))?;
         let mut out = vec![EnvStep::default(); pending.envs.len()];
         let reply = pending.sent.clone().and_then(|()| self.receive(g, pending.deadline));
-        match reply {
-            Ok(Response::Step { steps }) => {
-                for s in steps {
-                    let k = pending.envs.iter().position(|&e| e == s.slot).with_context(|| {
-                        format!("worker {g} answered for env {}, which was not stepped ({slots:?})", s.slot)
-                    })?;
-                    if s.reset {
-                        self.tasks[s.slot] = pending.next[k].task.clone();
-                    }
-                    if s.error.is_some() {
-                        self.stats.lost_episodes += 1;
-                    }
-                    out[k] = from_slot_step(s);
-                }
+        let steps = match reply {
+            Ok(Response::Step { steps }) => order_steps(&pending.envs, steps)
+                .map_err(|e| format!("broke the protocol ({e})"))
+                .and_then(|steps| match steps.iter().find(|s| s.error.is_some() && !s.reset) {
+                    // Its episode ended on an error and its next one could not start (the reset
+                    // raised): the env is stuck, and only a new worker (new envs) frees it.
+                    Some(stuck) => Err(format!(
+                        "could not start env {}'s next episode ({})",
+                        stuck.slot,
+                        stuck.error.as_deref().unwrap_or_default().lines().next().unwrap_or_default()
+                    )),
+                    None => Ok(steps),
+                }),
+            Ok(other) => Err(format!("broke the protocol (answered {other:?} to Step)")),
+            Err(reason) => Err(reason),
+        };
+        let steps = match steps {
+            Ok(steps) => steps,
+            Err(reason) => {
+                self.fault(g, &reason, &pending, &mut out)?;
+                return Ok(out);
             }
-            Ok(other) => self.fault(g, &format!("answered {other:?} to Step"), &pending, &mut out)?,
-            Err(reason) => self.fault(g, &reason, &pending, &mut out)?,
+        };
+        for (k, s) in steps.into_iter().enumerate() {
+            if s.reset {
+                self.tasks[s.slot] = pending.next[k].task.clone();
+            }
+            if s.error.is_some() {
+                self.stats.lost_episodes += 1;
+            }
+            out[k] = from_slot_step(s);
         }
         Ok(out)
     }
@@ -629,6 +647,25 @@ impl Drop for VecEnv {
             let _ = w.child.wait();
         }
     }
+}
+
+/// A worker's per-env results in the order of `envs` (ascending): exactly one for each env
+/// stepped, else the reply breaks the protocol (and would lose the fact that an env stepped).
+fn order_steps(envs: &[usize], steps: Vec<SlotStep>) -> Result<Vec<SlotStep>, String> {
+    if steps.len() != envs.len() {
+        return Err(format!("answered for {} envs, {} were stepped", steps.len(), envs.len()));
+    }
+    let mut ordered: Vec<Option<SlotStep>> = vec![None; envs.len()];
+    for s in steps {
+        let k = envs
+            .binary_search(&s.slot)
+            .map_err(|_| format!("answered for env {}, which was not stepped", s.slot))?;
+        if ordered[k].is_some() {
+            return Err(format!("answered twice for env {}", s.slot));
+        }
+        ordered[k] = Some(s);
+    }
+    Ok(ordered.into_iter().map(|s| s.expect("one reply per env, checked above")).collect())
 }
 
 fn from_slot_step(s: SlotStep) -> EnvStep {

@@ -108,6 +108,47 @@ fn a_probe_that_never_answers_fails_within_the_start_timeout() {
 }
 
 #[test]
+fn a_step_reply_missing_an_env_is_a_fault_not_a_default_result() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut env = VecEnv::new(config(dir.path(), "drops_an_env", 2, 1)).unwrap();
+    env.reset(&specs(2)).unwrap();
+    let out = env.step(&[[0.0; 7]; 2], &specs(2)).unwrap();
+    for s in &out {
+        let reason = s.fault.as_deref().expect("both envs of the worker end as faults");
+        assert!(reason.contains("broke the protocol (answered for 1 envs, 2 were stepped)"), "{reason}");
+        assert!(s.truncated && s.reset, "{s:?}");
+    }
+    assert_eq!(env.restarts(), 1);
+    assert_eq!(env.stats().lost_episodes, 2);
+    let restart = &env.recent_restarts()[0];
+    assert_eq!((restart.worker, restart.envs.clone()), (0, 0..2));
+    assert!(
+        restart.to_string().starts_with("worker 0 (envs 0..2) restarted (broke the protocol"),
+        "{restart}"
+    );
+}
+
+#[test]
+fn an_env_whose_next_episode_cannot_start_restarts_its_worker() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut env = VecEnv::new(config(dir.path(), "next_episode_fails", 2, 1)).unwrap();
+    env.reset(&specs(2)).unwrap();
+    let out = env.step(&[[0.0; 7]; 2], &specs(2)).unwrap();
+    // Not a lone error on env 0 with no reset (which would leave it stepping a finished
+    // episode): its worker is replaced and both episodes end as faults.
+    for s in &out {
+        let reason = s.fault.as_deref().expect("both envs of the worker end as faults");
+        assert!(
+            reason.contains("could not start env 0's next episode (resetting env 0: IndexError"),
+            "{reason}"
+        );
+        assert!(!reason.contains("Traceback"), "one line: {reason}");
+        assert!(s.truncated && s.reset, "{s:?}");
+    }
+    assert_eq!((env.restarts(), env.stats().lost_episodes), (1, 2));
+}
+
+#[test]
 fn a_worker_that_stops_reading_cannot_block_a_step_larger_than_its_pipe() {
     let dir = tempfile::tempdir().unwrap();
     // 2000 envs: a step request of ~150 kB, more than a pipe holds (64 kB).
