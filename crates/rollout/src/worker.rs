@@ -41,9 +41,11 @@ pub fn run_if_worker() {
 
 /// The worker's loop: requests on stdin, responses on the original stdout.
 pub fn main() -> Result<()> {
-    // SAFETY: plain descriptor juggling before any other thread exists in this process.
+    // SAFETY: plain descriptor juggling before any other thread exists in this process. The
+    // protocol's descriptor is close-on-exec: a process that Python or a library spawns must not
+    // hold it open, or the engine would not see this worker's output close when it dies.
     let protocol_out = unsafe {
-        let fd = libc::dup(1);
+        let fd = libc::fcntl(1, libc::F_DUPFD_CLOEXEC, 3);
         if fd < 0 || libc::dup2(2, 1) < 0 {
             bail!("redirecting stdout: {}", std::io::Error::last_os_error());
         }
