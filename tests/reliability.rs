@@ -4,39 +4,16 @@
 //! folder that later runs trust but cannot use.
 
 use std::path::Path;
-use std::process::{Child, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
 
 mod common;
 
-use common::{command, read, text, tiny_args_with, vla_rl, with};
+use common::{command, has_entry, kill_when, read, spawn, text, tiny_args_with, vla_rl, with};
 
 /// The tiny run with 4 envs in 2 workers (an overlapped rollout).
 fn tiny_args(runs: &Path, run_name: &str) -> Vec<String> {
     tiny_args_with(runs, run_name, 4, 2)
-}
-
-fn spawn(args: &[String]) -> Child {
-    command(args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("starting vla-rl")
-}
-
-/// Waits until `ready()` (polling every millisecond), then kills `child` with SIGKILL.
-fn kill_when(mut child: Child, what: &str, ready: impl Fn() -> bool) {
-    let deadline = Instant::now() + Duration::from_secs(300);
-    while !ready() {
-        assert!(child.try_wait().unwrap().is_none(), "the job ended before {what}");
-        assert!(Instant::now() < deadline, "no {what} after 300 s");
-        std::thread::sleep(Duration::from_millis(1));
-    }
-    unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
-    child.wait().unwrap();
-}
-
-/// A name in `dir` starting with `prefix`.
-fn has_entry(dir: &Path, prefix: &str) -> bool {
-    std::fs::read_dir(dir)
-        .map(|rd| rd.filter_map(|e| e.ok()).any(|e| e.file_name().to_string_lossy().starts_with(prefix)))
-        .unwrap_or(false)
 }
 
 /// The held-out table of an evaluation JSON: per task and overall (episodes, successes).
@@ -104,6 +81,14 @@ fn kill_9_at_every_stage_boundary_then_rerun_gives_the_uninterrupted_run() {
     for f in ["eval_before.json", "eval_after.json"] {
         assert_eq!(table(&read(dir.join(f))), table(&read(whole_dir.join(f))), "{f}");
     }
+    // A refused job leaves the folder's record as it was: a bad task is refused before anything
+    // is written, and so is a run without --resume over the checkpoints.
+    let record = read(dir.join("config.toml"));
+    let bogus = vla_rl(&with(args.clone(), &["--tasks", "tabletop_goal/bogus_task"]));
+    assert!(!bogus.status.success() && text(&bogus).contains("bogus_task"), "{}", text(&bogus));
+    let fresh = vla_rl(&tiny_args(runs.path(), "killed"));
+    assert!(!fresh.status.success() && text(&fresh).contains("--resume"), "{}", text(&fresh));
+    assert_eq!(read(dir.join("config.toml")), record);
 }
 
 /// The newest checkpoint damaged on disk: `--resume` says so and continues from the one before,

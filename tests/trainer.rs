@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 mod common;
 
-use common::{read, text, tiny_args_with, vla_rl, EXE};
+use common::{has_entry, kill_when, read, spawn, text, tiny_args_with, vla_rl, EXE};
 
 /// The tiny run with 2 envs in 1 worker.
 fn tiny_args(runs: &Path, run_name: &str) -> Vec<String> {
@@ -135,7 +135,8 @@ fn bad_input_gives_one_clear_error_each() {
 }
 
 /// `reward.kind = "rprm_potential"`: the main job records the SFT policy's episodes, trains and
-/// validates an RPRM, and the rollout adds its shaping to the rewards.
+/// validates an RPRM, and the rollout adds its shaping to the rewards. Killed while the RPRM
+/// trains, the rerun keeps the recorded episodes and trains the model again.
 #[test]
 fn the_dense_reward_trains_an_rprm_and_shapes_the_rewards() {
     let runs = tempfile::tempdir().unwrap();
@@ -150,9 +151,11 @@ fn the_dense_reward_trains_an_rprm_and_shapes_the_rewards() {
     ] {
         args.extend(["--set".into(), set.into()]);
     }
+    let dir = runs.path().join("dense");
+    kill_when(spawn(&args), "the RPRM's training", || has_entry(&dir.join("rprm"), ".tmp-model"));
+    assert!(dir.join("rprm/rollouts/index.json").is_file() && !dir.join("rprm/model").exists());
     let out = vla_rl(&args);
     assert!(out.status.success(), "dense-reward run failed:\n{}", text(&out));
-    let dir = runs.path().join("dense");
     let rollouts = read(dir.join("rprm/rollouts/index.json"));
     assert_eq!(rollouts.matches("\"path\"").count(), 4, "{rollouts}");
     for file in ["rprm.json", "progress_head.safetensors", "validation.json", "validation.png", "config.json"]
@@ -208,4 +211,21 @@ fn the_hypervla_actor_trains_end_to_end_and_resumes_exactly() {
         read(runs.path().join("split/eval_after.json")),
         read(runs.path().join("whole/eval_after.json"))
     );
+}
+
+/// The run arguments may stand before the subcommand, after it, or both: every `--set` applies
+/// (clap's global arguments used to keep only the subcommand's, silently running the defaults'
+/// run folder).
+#[test]
+fn run_arguments_before_and_after_the_subcommand_all_apply() {
+    let args: Vec<String> =
+        ["--set", "run_name=\"before\"", "--tasks", "tabletop_spatial", "config", "--set", "seed=7"]
+            .map(String::from)
+            .to_vec();
+    let out = vla_rl(&args);
+    assert!(out.status.success(), "{}", text(&out));
+    let config = String::from_utf8_lossy(&out.stdout).into_owned();
+    for line in ["run_name = \"before\"", "seed = 7", "tasks = \"tabletop_spatial\""] {
+        assert!(config.lines().any(|l| l == line), "{line} missing from:\n{config}");
+    }
 }

@@ -2,7 +2,8 @@
 #![allow(dead_code)] // each test file uses its own part
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
 
 pub const EXE: &str = env!("CARGO_BIN_EXE_vla-rl");
 
@@ -55,4 +56,27 @@ pub fn text(out: &Output) -> String {
 
 pub fn read(path: PathBuf) -> String {
     std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()))
+}
+
+pub fn spawn(args: &[String]) -> Child {
+    command(args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("starting vla-rl")
+}
+
+/// Waits until `ready()` (polling every millisecond), then kills `child` with SIGKILL.
+pub fn kill_when(mut child: Child, what: &str, ready: impl Fn() -> bool) {
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !ready() {
+        assert!(child.try_wait().unwrap().is_none(), "the job ended before {what}");
+        assert!(Instant::now() < deadline, "no {what} after 300 s");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
+    child.wait().unwrap();
+}
+
+/// A name in `dir` starting with `prefix`.
+pub fn has_entry(dir: &Path, prefix: &str) -> bool {
+    std::fs::read_dir(dir)
+        .map(|rd| rd.filter_map(|e| e.ok()).any(|e| e.file_name().to_string_lossy().starts_with(prefix)))
+        .unwrap_or(false)
 }

@@ -28,13 +28,15 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// The main job: demos -> SFT -> eval -> PPO -> eval (the default).
-    Train,
+    Train(TrainArgs),
     /// Stage 1 alone: record the expert demonstrations into the run folder (cached).
-    Demos,
+    Demos(TrainArgs),
     /// Stages 1-2: demonstrations, then SFT into <run>/sft (each cached).
-    Sft,
+    Sft(TrainArgs),
     /// Evaluate one policy of the run folder on held-out init states (the config's `eval`).
     Eval {
+        #[command(flatten)]
+        args: TrainArgs,
         /// latest (newest RL checkpoint, else SFT), sft, an RL checkpoint or a HF checkpoint folder.
         #[arg(long, default_value = "latest")]
         policy: String,
@@ -44,7 +46,7 @@ enum Command {
         save_episodes: Option<PathBuf>,
     },
     /// Print the resolved configuration (defaults + file + overrides) as TOML.
-    Config,
+    Config(TrainArgs),
     /// Environments: list, benchmark, record demonstrations.
     #[command(subcommand)]
     Envs(envs::EnvsCommand),
@@ -72,19 +74,22 @@ fn main() -> Result<()> {
     // A worker process started by the rollout engine runs the worker loop instead of the CLI.
     rollout::worker::run_if_worker();
     let cli = Cli::parse();
-    let args = &cli.train;
+    let top = &cli.train;
     match cli.command {
-        None | Some(Command::Train) => train::run(args, Until::All),
-        Some(Command::Demos) => train::run(args, Until::Demos),
-        Some(Command::Sft) => train::run(args, Until::Sft),
-        Some(Command::Eval { policy, save_episodes }) => train::eval(args, &policy, save_episodes.as_deref()),
-        Some(Command::Config) => train::print_config(args),
+        None => train::run(top, Until::All),
+        Some(Command::Train(args)) => train::run(&top.then(&args), Until::All),
+        Some(Command::Demos(args)) => train::run(&top.then(&args), Until::Demos),
+        Some(Command::Sft(args)) => train::run(&top.then(&args), Until::Sft),
+        Some(Command::Eval { args, policy, save_episodes }) => {
+            train::eval(&top.then(&args), &policy, save_episodes.as_deref())
+        }
+        Some(Command::Config(args)) => train::print_config(&top.then(&args)),
         Some(Command::Envs(command)) => envs::run(command),
         Some(Command::InitModel(a)) => init_model::init_model(a),
         Some(Command::Predict(a)) => predict::predict(a),
         Some(Command::Curves(a)) => curves::run(a),
         Some(Command::Bench(command)) => bench::run(command),
-        Some(Command::Rprm(command)) => rprm::run(command, &train::load_config(args)?),
-        Some(Command::Sweep(command)) => sweep::run(command, args),
+        Some(Command::Rprm(command)) => rprm::run(command, top),
+        Some(Command::Sweep(command)) => sweep::run(command, top),
     }
 }

@@ -74,8 +74,8 @@ pub struct IterationReport {
     /// Mean reward per buffer row, and its shaping part.
     pub reward_per_step: f64,
     pub shaping_per_step: f64,
-    /// The dense reward's λ this iteration and its model's seconds (`None`: sparse).
-    pub shaping: Option<(f64, f64)>,
+    /// The dense reward this iteration (`None`: sparse).
+    pub shaping: Option<DenseReward>,
     /// Rollout wall seconds (episode starts included).
     pub rollout_seconds: f64,
     pub update: UpdateStats,
@@ -85,6 +85,14 @@ pub struct IterationReport {
     pub critic_lr: f64,
     /// The curriculum's sampling distribution over tasks after the iteration.
     pub task_distribution: BTreeMap<String, f64>,
+}
+
+/// What the dense reward did in an iteration.
+pub struct DenseReward {
+    /// λ, the shaping's weight.
+    pub coef: f64,
+    /// Seconds spent in the RPRM.
+    pub rprm_seconds: f64,
 }
 
 impl IterationReport {
@@ -243,7 +251,7 @@ impl PpoTrainer {
             samples_used: e.samples.len(),
             reward_per_step: mean(&b.rewards),
             shaping_per_step: mean(&b.shaping),
-            shaping: rollout.shaping_coef.zip(rollout.rprm_seconds),
+            shaping: rollout.shaping,
             rollout_seconds,
             explained_variance: e.explained_variance,
             actor_lr: if self.iteration <= self.config.critic_warmup_iterations {

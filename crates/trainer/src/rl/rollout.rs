@@ -97,9 +97,8 @@ pub struct Rollout {
     pub last_values: Vec<f32>,
     /// Episodes cut by an env fault (a worker crashed or hung).
     pub lost_episodes: u64,
-    /// The dense reward's λ and the seconds in its model (`None`: sparse reward).
-    pub shaping_coef: Option<f64>,
-    pub rprm_seconds: Option<f64>,
+    /// The dense reward (`None`: sparse).
+    pub shaping: Option<super::DenseReward>,
 }
 
 /// Wall seconds of the rollout's stages, added up (`vla-rl bench rollout`): the timing hook
@@ -305,10 +304,10 @@ impl PpoTrainer {
                 r.buffer.shaping[row] += reward;
             }
         }
-        let rprm_seconds = r.shaping.as_ref().map(|s| s.seconds);
-        let shaping_coef = r.shaping.as_ref().map(|s| s.coef);
-        if let (Some(t), Some(s)) = (r.timings.as_deref_mut(), rprm_seconds) {
-            t.rprm += s;
+        let shaping =
+            r.shaping.as_ref().map(|s| super::DenseReward { coef: s.coef, rprm_seconds: s.seconds });
+        if let (Some(t), Some(s)) = (r.timings.as_deref_mut(), &shaping) {
+            t.rprm += s.rprm_seconds;
         }
         self.shaper = r.shaping.map(|s| s.shaper);
         Ok(Rollout {
@@ -316,8 +315,7 @@ impl PpoTrainer {
             episodes: r.episodes,
             last_values,
             lost_episodes: r.lost_episodes,
-            shaping_coef,
-            rprm_seconds,
+            shaping,
         })
     }
 

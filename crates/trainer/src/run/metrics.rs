@@ -10,8 +10,10 @@ use anyhow::{Context, Result};
 use super::tensorboard::EventWriter;
 use crate::rl::{IterationReport, PpoTrainer};
 
-/// The iteration's TensorBoard scalars, at step = env steps so far.
-pub fn log_iteration(log: &mut EventWriter, r: &IterationReport, step: i64) -> Result<()> {
+/// The iteration's TensorBoard scalars, at step = env steps so far; `env_restarts`: the env
+/// workers restarted after faults since the engine started.
+pub fn log_iteration(log: &mut EventWriter, r: &IterationReport, env_restarts: u64, step: i64) -> Result<()> {
+    log.add_scalar("env/restarts", env_restarts as f32, step)?;
     if r.lost_episodes > 0 {
         log.add_scalar("rollout/lost_episodes", r.lost_episodes as f32, step)?;
     }
@@ -33,9 +35,9 @@ pub fn log_iteration(log: &mut EventWriter, r: &IterationReport, step: i64) -> R
     scalars.insert("reward/total_per_step", r.reward_per_step);
     scalars.insert("reward/shaping_per_step", r.shaping_per_step);
     scalars.insert("reward/success_per_step", r.reward_per_step - r.shaping_per_step);
-    if let Some((coef, seconds)) = r.shaping {
-        scalars.insert("reward/coef", coef);
-        scalars.insert("perf/rprm_seconds", seconds);
+    if let Some(dense) = &r.shaping {
+        scalars.insert("reward/coef", dense.coef);
+        scalars.insert("perf/rprm_seconds", dense.rprm_seconds);
     }
     scalars.insert("perf/env_steps_per_s", r.env_steps_per_s());
     scalars.insert("perf/action_tokens_per_s", 7.0 * r.rows as f64 / r.rollout_seconds);

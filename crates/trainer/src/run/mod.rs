@@ -256,7 +256,7 @@ fn rl_stage(
     let rl_started = Instant::now();
     while trainer.iteration < iterations {
         let report = trainer.iterate(policy, env)?;
-        metrics::log_iteration(log, &report, trainer.env_steps as i64)?;
+        metrics::log_iteration(log, &report, env.restarts(), trainer.env_steps as i64)?;
         metrics::append(&metrics_path, &report, &trainer)?;
         if trainer.iteration % config.ppo.checkpoint_every == 0 || trainer.iteration == iterations {
             checkpoint::save(&checkpoints, trainer.snapshot(&*policy), config.ppo.keep_checkpoints)?;

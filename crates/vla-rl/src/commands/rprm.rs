@@ -9,6 +9,8 @@ use reward_model::{label_episode, EpisodeLabels, LabelConfig};
 use rollout::demos::{DemoEpisode, DemoIndex, IndexEntry};
 use serde::Serialize;
 
+use super::train::{load_config, TrainArgs};
+
 /// `format` of labels.json.
 pub const LABELS_FORMAT: &str = "vla_rl.rprm_labels.v1";
 
@@ -16,13 +18,20 @@ pub const LABELS_FORMAT: &str = "vla_rl.rprm_labels.v1";
 pub enum RprmCommand {
     /// Pseudo-label every episode of a demo folder (the config's `[rprm.labels]`): writes
     /// OUT/labels.json and a figure of a few episodes, OUT/labels.png.
-    Label(LabelArgs),
+    Label {
+        #[command(flatten)]
+        label: LabelArgs,
+        #[command(flatten)]
+        args: TrainArgs,
+    },
     /// Record the run's SFT policy's episodes (`rprm.train.rollout_episodes` per task, sampled
     /// at the RL temperature, layouts no evaluation uses) in the demos format: the RPRM's
     /// negative examples. Default OUT: <run>/rprm/rollouts.
     Collect {
         #[arg(long)]
         out: Option<PathBuf>,
+        #[command(flatten)]
+        args: TrainArgs,
     },
     /// Train the RPRM (`[rprm.train]`) on demos-format folders (default: the run's demos and
     /// <run>/rprm/rollouts), validate it on held-out episodes, save it (default:
@@ -33,6 +42,8 @@ pub enum RprmCommand {
         data: Vec<PathBuf>,
         #[arg(long)]
         out: Option<PathBuf>,
+        #[command(flatten)]
+        args: TrainArgs,
     },
     /// Score every episode of demos-format folders with a trained RPRM: Spearman against labels
     /// and time, failed vs successful episodes (pass folders it did not train on).
@@ -45,6 +56,8 @@ pub enum RprmCommand {
         /// Write the report (JSON) and a figure (PNG) with this path stem.
         #[arg(long)]
         out: Option<PathBuf>,
+        #[command(flatten)]
+        args: TrainArgs,
     },
 }
 
@@ -62,18 +75,24 @@ pub struct LabelArgs {
     episodes_plot: usize,
 }
 
-pub fn run(command: RprmCommand, config: &trainer::config::TrainConfig) -> Result<()> {
+/// `top`: the run arguments given before `rprm`.
+pub fn run(command: RprmCommand, top: &TrainArgs) -> Result<()> {
     match command {
-        RprmCommand::Label(args) => {
-            let summary = label(&args.demos, &args.out, args.episodes_plot, &config.rprm.labels)?;
-            println!("{summary}");
+        RprmCommand::Label { label: a, args } => {
+            let config = load_config(&top.then(&args))?;
+            println!("{}", label(&a.demos, &a.out, a.episodes_plot, &config.rprm.labels)?);
             Ok(())
         }
-        RprmCommand::Collect { out } => trainer::run::rprm::collect_command(config, out.as_deref()),
-        RprmCommand::Train { data, out } => trainer::run::rprm::train_command(config, &data, out.as_deref()),
-        RprmCommand::Eval { model, data, out } => {
-            let model = model.unwrap_or_else(|| trainer::run::rprm::model_dir(config));
-            let v = trainer::run::rprm::eval_command(config, &model, &data)?;
+        RprmCommand::Collect { out, args } => {
+            trainer::run::rprm::collect_command(&load_config(&top.then(&args))?, out.as_deref())
+        }
+        RprmCommand::Train { data, out, args } => {
+            trainer::run::rprm::train_command(&load_config(&top.then(&args))?, &data, out.as_deref())
+        }
+        RprmCommand::Eval { model, data, out, args } => {
+            let config = load_config(&top.then(&args))?;
+            let model = model.unwrap_or_else(|| trainer::run::rprm::model_dir(&config));
+            let v = trainer::run::rprm::eval_command(&config, &model, &data)?;
             if let Some(stem) = out {
                 trainer::run::rprm::write_validation(&v, &stem)?;
             }

@@ -23,6 +23,8 @@ pub enum SweepCommand {
         dry_run: bool,
         #[command(flatten)]
         report: ReportArgs,
+        #[command(flatten)]
+        args: TrainArgs,
     },
     /// Write the report of the sweep's finished runs: summary.csv, summary.md and success.png
     /// in <runs_dir>/sweeps/<name>/ (give the same --set as the sweep had, if any).
@@ -30,6 +32,8 @@ pub enum SweepCommand {
         file: PathBuf,
         #[command(flatten)]
         report: ReportArgs,
+        #[command(flatten)]
+        args: TrainArgs,
     },
 }
 
@@ -68,10 +72,11 @@ fn sweep_plan(file: &std::path::Path, args: &TrainArgs) -> Result<trainer::sweep
     trainer::sweep::Plan::load(file, &extra)
 }
 
-pub fn run(command: SweepCommand, args: &TrainArgs) -> Result<()> {
+/// `top`: the run arguments given before `sweep`.
+pub fn run(command: SweepCommand, top: &TrainArgs) -> Result<()> {
     match command {
-        SweepCommand::Run { file, parallel, dry_run, report } => {
-            let plan = sweep_plan(&file, args)?;
+        SweepCommand::Run { file, parallel, dry_run, report, args } => {
+            let plan = sweep_plan(&file, &top.then(&args))?;
             let report = report.options()?;
             trainer::sweep::check_tasks(&plan)?;
             if dry_run {
@@ -82,8 +87,8 @@ pub fn run(command: SweepCommand, args: &TrainArgs) -> Result<()> {
             let opts = trainer::sweep::RunOptions { parallel: parallel.unwrap_or(plan.parallel), report };
             trainer::sweep::run(&plan, &exe, &opts)
         }
-        SweepCommand::Report { file, report } => {
-            let plan = sweep_plan(&file, args)?;
+        SweepCommand::Report { file, report, args } => {
+            let plan = sweep_plan(&file, &top.then(&args))?;
             let report = report.options()?;
             let summaries = trainer::sweep::write_report(&plan, &report)?;
             println!("{}", trainer::sweep::summary_table(&summaries, &report));

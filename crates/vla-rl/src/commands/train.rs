@@ -1,6 +1,6 @@
 //! The main job and its stages on one run folder: `vla-rl [train]`, `demos`, `sft`, `eval`,
 //! `config`, and the arguments every run command shares (`--config`, `--tasks`, `--actor`,
-//! `--set`, `--resume`).
+//! `--set`, `--resume`), accepted before the subcommand, after it, or both.
 
 use std::path::PathBuf;
 
@@ -12,20 +12,35 @@ use trainer::run::Until;
 #[derive(Args, Clone, Default)]
 pub struct TrainArgs {
     /// A run configuration (TOML); default: the built-in configs/default.toml.
-    #[arg(long, global = true)]
+    #[arg(long)]
     pub config: Option<PathBuf>,
     /// Tasks: a suite, a set (tabletop_40, libero_40) or a comma-separated list (= --set tasks=...).
-    #[arg(long, global = true)]
+    #[arg(long)]
     pub tasks: Option<String>,
     /// The actor SFT and RL train: openvla or hypervla (= --set model.actor=...).
-    #[arg(long, global = true, value_parser = ["openvla", "hypervla"])]
+    #[arg(long, value_parser = ["openvla", "hypervla"])]
     pub actor: Option<String>,
     /// Override a config field, e.g. --set ppo.iterations=5 (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE", global = true)]
+    #[arg(long = "set", value_name = "KEY=VALUE")]
     pub overrides: Vec<String>,
     /// Continue the run folder's RL stage from its newest checkpoint (if it has one).
-    #[arg(long, global = true)]
+    #[arg(long)]
     pub resume: bool,
+}
+
+impl TrainArgs {
+    /// These arguments (given before the subcommand) with `later` (given after it) over them:
+    /// every `--set` in command-line order, the later `--config`, `--tasks` and `--actor`.
+    /// (clap's global arguments would keep only one side's `--set`s, silently.)
+    pub fn then(&self, later: &TrainArgs) -> TrainArgs {
+        TrainArgs {
+            config: later.config.clone().or_else(|| self.config.clone()),
+            tasks: later.tasks.clone().or_else(|| self.tasks.clone()),
+            actor: later.actor.clone().or_else(|| self.actor.clone()),
+            overrides: self.overrides.iter().chain(&later.overrides).cloned().collect(),
+            resume: self.resume || later.resume,
+        }
+    }
 }
 
 /// The run configuration: defaults, `--config`, then `--set`, `--tasks` and `--actor`.
