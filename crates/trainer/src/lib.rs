@@ -14,7 +14,6 @@
 //! command line in `vla-rl`.
 pub mod actors;
 pub mod config;
-pub mod curves;
 pub mod demos;
 /// AdamW lives with the model crate, so the reward model trains with the same optimiser.
 pub use openvla::optim;
@@ -22,4 +21,3 @@ pub mod progress;
 pub mod rl;
 pub mod run;
 pub mod stats;
-pub mod sweep;

@@ -134,19 +134,19 @@ struct ReportArgs {
 }
 
 impl ReportArgs {
-    fn options(&self) -> Result<trainer::sweep::ReportOptions> {
+    fn options(&self) -> Result<experiments::sweep::ReportOptions> {
         anyhow::ensure!(
             (0.0..=1.0).contains(&self.threshold),
             "--threshold {}: a success rate in [0, 1]",
             self.threshold
         );
         anyhow::ensure!(self.window >= 1, "--window must be ≥ 1");
-        Ok(trainer::sweep::ReportOptions { threshold: self.threshold, window: self.window })
+        Ok(experiments::sweep::ReportOptions { threshold: self.threshold, window: self.window })
     }
 }
 
 /// A sweep file's plan, with the command line's `--set` / `--tasks` over every arm.
-fn sweep_plan(file: &std::path::Path, args: &TrainArgs) -> Result<trainer::sweep::Plan> {
+fn sweep_plan(file: &std::path::Path, args: &TrainArgs) -> Result<experiments::sweep::Plan> {
     anyhow::ensure!(
         args.config.is_none(),
         "--config does not apply to a sweep: name the config as `base` in the sweep file"
@@ -155,7 +155,7 @@ fn sweep_plan(file: &std::path::Path, args: &TrainArgs) -> Result<trainer::sweep
     if let Some(tasks) = &args.tasks {
         extra.push(format!("tasks={tasks:?}"));
     }
-    trainer::sweep::Plan::load(file, &extra)
+    experiments::sweep::Plan::load(file, &extra)
 }
 
 fn sweep(command: SweepCommand, args: &TrainArgs) -> Result<()> {
@@ -163,20 +163,20 @@ fn sweep(command: SweepCommand, args: &TrainArgs) -> Result<()> {
         SweepCommand::Run { file, parallel, dry_run, report } => {
             let plan = sweep_plan(&file, args)?;
             let report = report.options()?;
-            trainer::sweep::check_tasks(&plan)?;
+            experiments::sweep::check_tasks(&plan)?;
             if dry_run {
                 print!("{}", plan.describe("vla-rl"));
                 return Ok(());
             }
             let exe = std::env::current_exe().context("locating the vla-rl binary")?;
-            let opts = trainer::sweep::RunOptions { parallel: parallel.unwrap_or(plan.parallel), report };
-            trainer::sweep::run(&plan, &exe, &opts)
+            let opts = experiments::sweep::RunOptions { parallel: parallel.unwrap_or(plan.parallel), report };
+            experiments::sweep::run(&plan, &exe, &opts)
         }
         SweepCommand::Report { file, report } => {
             let plan = sweep_plan(&file, args)?;
             let report = report.options()?;
-            let summaries = trainer::sweep::write_report(&plan, &report)?;
-            println!("{}", trainer::sweep::summary_table(&summaries, &report));
+            let summaries = experiments::sweep::write_report(&plan, &report)?;
+            println!("{}", experiments::sweep::summary_table(&summaries, &report));
             for f in ["summary.csv", "summary.md", "success.png"].map(|f| plan.dir.join(f)) {
                 if f.is_file() {
                     println!("written: {}", f.display());
@@ -218,7 +218,7 @@ fn main() -> Result<()> {
                     Ok((label.to_string(), PathBuf::from(dir)))
                 })
                 .collect::<Result<Vec<_>>>()?;
-            for c in trainer::curves::plot_runs(&runs, window, &out)? {
+            for c in experiments::curves::plot_runs(&runs, window, &out)? {
                 let last = c.points.last().map_or(0.0, |p| p.1);
                 let held: Vec<String> = c.held_out.iter().map(|h| format!("{:.1}%", 100.0 * h.1)).collect();
                 println!("{:<16} last window {:.1}%  held-out {}", c.label, 100.0 * last, held.join(" -> "));

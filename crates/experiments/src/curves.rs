@@ -8,7 +8,7 @@ use anyhow::{ensure, Context, Result};
 use plot::{Panel, Series, Style};
 use serde::{Deserialize, Serialize};
 
-use crate::stats::wilson_interval;
+use trainer::stats::wilson_interval;
 
 /// One line of a run's `metrics.jsonl` (the fields curves use).
 #[derive(Clone, Debug, Deserialize)]

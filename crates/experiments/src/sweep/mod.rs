@@ -24,8 +24,8 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, ensure, Context, Result};
 use serde::Deserialize;
 
-use crate::config::TrainConfig;
 use crate::curves::{self, Curve, Held, RunRecord};
+use trainer::config::TrainConfig;
 
 /// Sweeps live in `<runs_dir>/sweeps/<name>/`.
 pub const SWEEPS_DIR: &str = "sweeps";
@@ -849,7 +849,7 @@ pub fn run(plan: &Plan, exe: &Path, opts: &RunOptions) -> Result<()> {
     let slots = (opts.parallel > 1).then(|| split_cpus(&allowed_cpus(), opts.parallel));
     let cpus_of = |slot: usize| slots.as_ref().map(|s| s[slot].as_slice());
     let mut free = vec![true; opts.parallel];
-    let bar = crate::progress::progress(plan.runs.len() as u64, "runs");
+    let bar = trainer::progress::progress(plan.runs.len() as u64, "runs");
     bar.set_position(finished_before as u64);
     let mut ended = finished_before;
     let total = plan.runs.len();
@@ -1437,7 +1437,10 @@ set = ["ppo.iterations=3", RUNS_DIR]
         let r = &plan.runs[13];
         assert_eq!((plan.arms[r.arm].name.as_str(), r.seed), ("sparse-uniform-8", 1));
         let c = &r.config;
-        assert_eq!((c.reward.kind.as_str(), c.curriculum.rule), ("sparse", crate::rl::curriculum::Rule::Uniform));
+        assert_eq!(
+            (c.reward.kind.as_str(), c.curriculum.rule),
+            ("sparse", trainer::rl::curriculum::Rule::Uniform)
+        );
         assert_eq!((c.ppo.group_size, c.ppo.iterations, c.eval.episodes_per_task, c.seed), (8, 3, 7, 1));
         assert_eq!(c.run_name, "sweeps/rc/sparse-uniform-8-s1");
         assert_eq!(r.dir(), dir.path().join("runs/sweeps/rc/sparse-uniform-8-s1"));
@@ -1471,7 +1474,7 @@ name = "default"
         let fast = &plan.runs[0].config;
         assert_eq!(
             (fast.ppo.actor_lr, fast.curriculum.rule, fast.seed),
-            (1e-3, crate::rl::curriculum::Rule::Uniform, 3)
+            (1e-3, trainer::rl::curriculum::Rule::Uniform, 3)
         );
         assert_eq!(plan.runs[1].config.ppo.actor_lr, TrainConfig::load(None, &[]).unwrap().ppo.actor_lr);
 
@@ -1678,7 +1681,7 @@ set = ["sft.steps=10"]
         let after = s[0].after.as_ref().unwrap();
         assert_eq!((after.successes, after.episodes), (25, 40));
         assert!((after.mean - 0.625).abs() < 1e-12);
-        assert_eq!((after.low, after.high), crate::stats::wilson_interval(25, 40, 1.959964));
+        assert_eq!((after.low, after.high), trainer::stats::wilson_interval(25, 40, 1.959964));
         let before = s[0].before.as_ref().unwrap();
         assert_eq!((before.successes, before.episodes, before.mean), (8, 40, 0.2));
         assert_eq!(s[0].curve.points.len(), 2);
