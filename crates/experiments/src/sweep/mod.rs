@@ -319,7 +319,7 @@ pub fn stage_key(c: &TrainConfig, kind: StageKind) -> Result<Option<String>> {
         return Ok(None);
     }
     if kind == StageKind::Rprm
-        && (c.reward.kind()? == reward_model::shaping::Kind::Sparse
+        && (c.reward.kind == reward_model::shaping::Kind::Sparse
             || !c.reward.model.is_empty()
             || c.sft.steps == 0)
     {
@@ -574,9 +574,7 @@ fn identity(run_name: &str, seed: u64) -> [String; 2] {
 
 fn resolve(base: Option<&Path>, common: &[String], run_name: &str, seed: u64) -> Result<TrainConfig> {
     let overrides: Vec<String> = common.iter().cloned().chain(identity(run_name, seed)).collect();
-    let config = TrainConfig::load(base, &overrides)?;
-    config.reward.kind()?;
-    Ok(config)
+    TrainConfig::load(base, &overrides)
 }
 
 /// Groups the runs by [`stage_key`]; every key that two or more runs have becomes a shared stage.
@@ -1385,6 +1383,9 @@ pub fn check_tasks(plan: &Plan) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
+    use reward_model::shaping::Kind;
+    use trainer::rl::curriculum::Rule;
+
     use super::*;
 
     /// A sweep file in a temp dir whose runs go to that dir.
@@ -1437,10 +1438,7 @@ set = ["ppo.iterations=3", RUNS_DIR]
         let r = &plan.runs[13];
         assert_eq!((plan.arms[r.arm].name.as_str(), r.seed), ("sparse-uniform-8", 1));
         let c = &r.config;
-        assert_eq!(
-            (c.reward.kind.as_str(), c.curriculum.rule),
-            ("sparse", trainer::rl::curriculum::Rule::Uniform)
-        );
+        assert_eq!((c.reward.kind, c.curriculum.rule), (Kind::Sparse, Rule::Uniform));
         assert_eq!((c.ppo.group_size, c.ppo.iterations, c.eval.episodes_per_task, c.seed), (8, 3, 7, 1));
         assert_eq!(c.run_name, "sweeps/rc/sparse-uniform-8-s1");
         assert_eq!(r.dir(), dir.path().join("runs/sweeps/rc/sparse-uniform-8-s1"));
@@ -1472,10 +1470,7 @@ name = "default"
         .unwrap();
         assert_eq!(plan.arms.len(), 2);
         let fast = &plan.runs[0].config;
-        assert_eq!(
-            (fast.ppo.actor_lr, fast.curriculum.rule, fast.seed),
-            (1e-3, trainer::rl::curriculum::Rule::Uniform, 3)
-        );
+        assert_eq!((fast.ppo.actor_lr, fast.curriculum.rule, fast.seed), (1e-3, Rule::Uniform, 3));
         assert_eq!(plan.runs[1].config.ppo.actor_lr, TrainConfig::load(None, &[]).unwrap().ppo.actor_lr);
 
         let head = "name = \"x\"\nseeds = [0]\nset = [RUNS_DIR]\n";
