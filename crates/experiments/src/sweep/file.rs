@@ -1,7 +1,7 @@
-//! The sweep file (`configs/sweeps/*.toml`): its fields, and its arms expanded from a `[grid]`
-//! or taken from a list of `[[arms]]`, with the checks that need nothing but the file.
+//! The sweep file (`configs/sweeps/*.toml`): its fields, read and checked as far as the file
+//! alone allows, and its arms, expanded from a `[grid]` or taken from a list of `[[arms]]`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, ensure, Context, Result};
 use serde::Deserialize;
@@ -108,6 +108,28 @@ pub struct Arm {
 }
 
 impl SweepFile {
+    /// Reads and parses a sweep file, and checks what needs nothing but the file: the name, the
+    /// seeds (at least one, none twice), `parallel` and the overrides in `set`. The arms are
+    /// checked by [`SweepFile::arms`], the configs they give by the plan.
+    pub fn read(file: &Path) -> Result<SweepFile> {
+        let text = std::fs::read_to_string(file)
+            .with_context(|| format!("reading sweep file {}", file.display()))?;
+        let spec: SweepFile =
+            toml::from_str(&text).with_context(|| format!("parsing sweep file {}", file.display()))?;
+        let at = || format!("sweep file {}", file.display());
+        check_name("name", &spec.name).with_context(at)?;
+        ensure!(!spec.seeds.is_empty(), "{}: seeds is empty", at());
+        let mut seeds = spec.seeds.clone();
+        seeds.sort_unstable();
+        seeds.dedup();
+        ensure!(seeds.len() == spec.seeds.len(), "{}: seeds {:?} repeat a seed", at(), spec.seeds);
+        ensure!(spec.parallel >= 1, "{}: parallel must be ≥ 1", at());
+        for o in &spec.set {
+            check_override(o).with_context(|| format!("{}: set", at()))?;
+        }
+        Ok(spec)
+    }
+
     /// The arms, in order: the grid's product (first field slowest) or the list.
     pub fn arms(&self) -> Result<Vec<Arm>> {
         let arms = match (&self.grid, self.arms.is_empty()) {
@@ -179,7 +201,7 @@ fn name_part(raw: &str) -> String {
     }
 }
 
-pub(super) fn check_name(what: &str, name: &str) -> Result<()> {
+fn check_name(what: &str, name: &str) -> Result<()> {
     ensure!(
         !name.is_empty()
             && !name.starts_with('.')

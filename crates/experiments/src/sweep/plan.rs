@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, ensure, Context, Result};
 use trainer::config::TrainConfig;
 
-use super::file::{check_name, check_override, Arm, SweepFile};
+use super::file::{check_override, Arm, SweepFile};
 use super::stage::{share_stages, Stage, StageKind};
 use super::SWEEPS_DIR;
 
@@ -59,21 +59,8 @@ impl Plan {
     /// sweep's `set`, the arm's overrides, then `extra` (the command line's `--set`). Any bad
     /// field fails here, naming the file, the arm and the field.
     pub fn load(file: &Path, extra: &[String]) -> Result<Plan> {
-        let text = std::fs::read_to_string(file)
-            .with_context(|| format!("reading sweep file {}", file.display()))?;
-        let spec: SweepFile =
-            toml::from_str(&text).with_context(|| format!("parsing sweep file {}", file.display()))?;
+        let spec = SweepFile::read(file)?;
         let at = || format!("sweep file {}", file.display());
-        check_name("name", &spec.name).with_context(at)?;
-        ensure!(!spec.seeds.is_empty(), "{}: seeds is empty", at());
-        let mut seeds = spec.seeds.clone();
-        seeds.sort_unstable();
-        seeds.dedup();
-        ensure!(seeds.len() == spec.seeds.len(), "{}: seeds {:?} repeat a seed", at(), spec.seeds);
-        ensure!(spec.parallel >= 1, "{}: parallel must be ≥ 1", at());
-        for o in &spec.set {
-            check_override(o).with_context(|| format!("{}: set", at()))?;
-        }
         for o in extra {
             check_override(o).context("--set")?;
         }
