@@ -284,22 +284,21 @@ fn start(
 /// A job's outcome line (or why it failed); a run's wall time goes into its `sweep.json`.
 fn finish(plan: &Plan, target: Target, status: std::process::ExitStatus, wall: Duration) -> Result<String> {
     let log = log_path(plan, target);
-    let last_line = || {
-        std::fs::read_to_string(&log)
+    // A failed command: its exit status and the last line of its log.
+    let exited_ok = || -> Result<()> {
+        if status.success() {
+            return Ok(());
+        }
+        let last_line = std::fs::read_to_string(&log)
             .ok()
             .and_then(|t| t.lines().rev().find(|l| !l.trim().is_empty()).map(str::to_string))
-            .unwrap_or_default()
+            .unwrap_or_default();
+        bail!("{status} after {}; log {}: {last_line}", duration(wall), log.display())
     };
     match target {
         Target::Stage(s) => {
             let stage = &plan.stages[s];
-            ensure!(
-                status.success(),
-                "{status} after {}; log {}: {}",
-                duration(wall),
-                log.display(),
-                last_line()
-            );
+            exited_ok()?;
             ensure!(
                 stage.done(),
                 "exited 0 but left no output in {} (log {})",
@@ -317,13 +316,7 @@ fn finish(plan: &Plan, target: Target, status: std::process::ExitStatus, wall: D
             let meta = serde_json::json!({ "wall_s": total, "exit": status.code() });
             std::fs::write(&record, serde_json::to_string_pretty(&meta)?)
                 .with_context(|| format!("writing {}", record.display()))?;
-            ensure!(
-                status.success(),
-                "{status} after {}; log {}: {}",
-                duration(wall),
-                log.display(),
-                last_line()
-            );
+            exited_ok()?;
             ensure!(run.finished(), "exited 0 without eval_after.json (log {})", log.display());
             let rec = curves::read_run(&dir)?;
             let rate = |h: Option<Held>| {
