@@ -115,20 +115,19 @@ pub fn run(plan: &Plan, exe: &Path, opts: &RunOptions) -> Result<()> {
             let State::Running { child, slot, started, rest } = &mut job.state else { continue };
             let Some(status) = child.try_wait().context("waiting for a run")? else { continue };
             let (slot, wall) = (*slot, started.elapsed());
-            if status.success() {
-                if let Some(next) = rest.pop_front() {
-                    match spawn(exe, &next, &log_path(plan, job.target), cpus_of(slot)) {
-                        Ok(c) => *child = c,
-                        Err(e) => {
-                            free[slot] = true;
-                            settle(job, Err(e), &mut ended, total, &bar);
-                        }
+            // A stage's next command (after one that succeeded) takes the same slot.
+            let next = if status.success() { rest.pop_front() } else { None };
+            let outcome = match next {
+                Some(next) => match spawn(exe, &next, &log_path(plan, job.target), cpus_of(slot)) {
+                    Ok(c) => {
+                        *child = c;
+                        continue;
                     }
-                    continue;
-                }
-            }
+                    Err(e) => Err(e),
+                },
+                None => finish(plan, job.target, status, wall),
+            };
             free[slot] = true;
-            let outcome = finish(plan, job.target, status, wall);
             settle(job, outcome, &mut ended, total, &bar);
         }
     }
