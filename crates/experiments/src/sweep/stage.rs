@@ -54,17 +54,28 @@ impl Stage {
     }
 }
 
-/// Whether `dir` holds the stage's output: for SFT the demos (unless `demos.dir` gives them) and
-/// the SFT policy (unless `sft.steps` = 0), for the RPRM `rprm/model/rprm.json`. The same markers
-/// the pipeline's cache uses.
-pub(super) fn has_stage(dir: &Path, config: &TrainConfig, kind: StageKind) -> bool {
+/// The folders of a stage's output that a run of `config` takes, each with the file in it that
+/// marks it complete (the same markers the pipeline's cache uses): for SFT the demos (unless
+/// `demos.dir` gives them) and the SFT policy (unless `sft.steps` = 0), for the RPRM its model.
+fn outputs(config: &TrainConfig, kind: StageKind) -> Vec<(&'static str, &'static str)> {
     match kind {
         StageKind::Sft => {
-            (!config.demos.dir.is_empty() || dir.join("demos/index.json").is_file())
-                && (config.sft.steps == 0 || dir.join("sft/config.json").is_file())
+            let demos = config.demos.dir.is_empty().then_some(("demos", "index.json"));
+            let sft = (config.sft.steps > 0).then_some(("sft", "config.json"));
+            demos.into_iter().chain(sft).collect()
         }
-        StageKind::Rprm => dir.join("rprm/model").join(reward_model::model::META_FILE).is_file(),
+        StageKind::Rprm => vec![("rprm/model", reward_model::model::META_FILE)],
     }
+}
+
+/// Whether the output folder `folder` in `dir` is complete (its marker file is there).
+fn has_output(dir: &Path, (folder, marker): (&str, &str)) -> bool {
+    dir.join(folder).join(marker).is_file()
+}
+
+/// Whether `dir` holds the stage's output: every folder of [`outputs`], complete.
+pub(super) fn has_stage(dir: &Path, config: &TrainConfig, kind: StageKind) -> bool {
+    outputs(config, kind).into_iter().all(|output| has_output(dir, output))
 }
 
 /// What a stage's output depends on, as TOML text; runs of equal keys could share it. `None`:
@@ -78,7 +89,7 @@ pub(super) fn has_stage(dir: &Path, config: &TrainConfig, kind: StageKind) -> bo
 /// are sampled at the RL temperature). Only for a dense reward (`reward.kind` not sparse) trained
 /// by the run (`reward.model` empty) from an SFT policy (`sft.steps` > 0).
 pub fn stage_key(c: &TrainConfig, kind: StageKind) -> Result<Option<String>> {
-    if kind == StageKind::Sft && !c.demos.dir.is_empty() && c.sft.steps == 0 {
+    if kind == StageKind::Sft && outputs(c, kind).is_empty() {
         return Ok(None);
     }
     if kind == StageKind::Rprm
@@ -157,7 +168,8 @@ pub(super) fn share_stages(sweep: &str, base: Option<&Path>, runs: &mut [Run]) -
 
 /// Hard-links (copies where linking fails, e.g. across file systems) the tree `src` to `dst`,
 /// through a temporary name and a rename, so a killed sweep never leaves a half-linked stage
-/// that the pipeline would take for cached. A partial `dst` is replaced.
+/// that the pipeline would take for cached. A partial `dst` is replaced; missing parents of
+/// `dst` are created.
 fn link_tree(src: &Path, dst: &Path) -> Result<()> {
     fn walk(src: &Path, dst: &Path) -> Result<()> {
         std::fs::create_dir_all(dst).with_context(|| format!("creating {}", dst.display()))?;
@@ -197,18 +209,9 @@ pub(super) fn link_stage(from: &Path, to: &Path, config: &TrainConfig, kind: Sta
         from.display(),
         to.display()
     );
-    match kind {
-        StageKind::Sft => {
-            if config.demos.dir.is_empty() && !to.join("demos/index.json").is_file() {
-                link_tree(&from.join("demos"), &to.join("demos"))?;
-            }
-            if config.sft.steps > 0 && !to.join("sft/config.json").is_file() {
-                link_tree(&from.join("sft"), &to.join("sft"))?;
-            }
-        }
-        StageKind::Rprm => {
-            std::fs::create_dir_all(to.join("rprm"))?;
-            link_tree(&from.join("rprm/model"), &to.join("rprm/model"))?;
+    for output in outputs(config, kind) {
+        if !has_output(to, output) {
+            link_tree(&from.join(output.0), &to.join(output.0))?;
         }
     }
     Ok(())
