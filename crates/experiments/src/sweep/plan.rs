@@ -33,6 +33,13 @@ impl Run {
     pub fn finished(&self) -> bool {
         self.dir().join("eval_after.json").is_file()
     }
+
+    /// The shared stages it takes output from, (index into [`Plan::stages`], kind), SFT first.
+    pub(super) fn shared_stages(&self) -> impl Iterator<Item = (usize, StageKind)> {
+        [(self.sft, StageKind::Sft), (self.rprm, StageKind::Rprm)]
+            .into_iter()
+            .filter_map(|(stage, kind)| Some((stage?, kind)))
+    }
 }
 
 /// A sweep file expanded into runs and shared stages, every config resolved and validated.

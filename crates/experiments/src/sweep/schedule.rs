@@ -211,8 +211,8 @@ fn schedule(plan: &Plan) -> Vec<Job> {
     }
     for (i, r) in plan.runs.iter().enumerate().filter(|(i, _)| todo[*i]) {
         let mut deps = Vec::new();
-        for (stage, kind) in [(r.sft, StageKind::Sft), (r.rprm, StageKind::Rprm)] {
-            if let Some(job) = stage.and_then(|s| job_of_stage[s]) {
+        for (stage, kind) in r.shared_stages() {
+            if let Some(job) = job_of_stage[stage] {
                 if lacks(r, kind) {
                     deps.push(job);
                 }
@@ -268,10 +268,8 @@ fn start(
             let run = &plan.runs[r];
             let dir = run.dir();
             std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-            for (stage, kind) in [(run.sft, StageKind::Sft), (run.rprm, StageKind::Rprm)] {
-                if let Some(s) = stage {
-                    link_stage(&plan.stages[s].dir(), &dir, &run.config, kind)?;
-                }
+            for (stage, kind) in run.shared_stages() {
+                link_stage(&plan.stages[stage].dir(), &dir, &run.config, kind)?;
             }
             VecDeque::from([plan.run_args(run)])
         }
