@@ -31,7 +31,7 @@ impl Run {
     }
 
     pub fn finished(&self) -> bool {
-        self.dir().join("eval_after.json").is_file()
+        finished(&self.dir())
     }
 
     /// The shared stages it takes output from, (index into [`Plan::stages`], kind), SFT first.
@@ -40,6 +40,12 @@ impl Run {
             .into_iter()
             .filter_map(|(stage, kind)| Some((stage?, kind)))
     }
+}
+
+/// Whether the run folder `dir` holds a finished run (its `eval_after.json`, the pipeline's last
+/// output).
+pub(super) fn finished(dir: &Path) -> bool {
+    dir.join("eval_after.json").is_file()
 }
 
 /// A sweep file expanded into runs and shared stages, every config resolved and validated.

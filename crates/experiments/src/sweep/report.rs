@@ -9,7 +9,7 @@ use std::time::Duration;
 use anyhow::{Context, Result};
 
 use super::file::Arm;
-use super::plan::{Plan, Run};
+use super::plan::{self, Plan, Run};
 use super::schedule::read_wall;
 use crate::curves::{self, Curve, Held, RunRecord};
 
@@ -89,7 +89,7 @@ pub struct ArmSummary {
 /// Aggregates an arm's run folders: only finished runs (eval_after.json) count, so before and
 /// after, the curve and the threshold all describe the same runs.
 pub fn summarize_arm(arm: &Arm, runs: &[PathBuf], opts: &ReportOptions) -> Result<ArmSummary> {
-    let finished: Vec<&PathBuf> = runs.iter().filter(|d| d.join("eval_after.json").is_file()).collect();
+    let finished: Vec<&PathBuf> = runs.iter().filter(|d| plan::finished(d)).collect();
     let records: Vec<RunRecord> = finished.iter().map(|d| curves::read_run(d)).collect::<Result<_>>()?;
     let pick = |f: fn(&RunRecord) -> Option<Held>| -> Vec<Held> { records.iter().filter_map(f).collect() };
     let curve = curves::pool(&arm.name, &records, opts.window);
