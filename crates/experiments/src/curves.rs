@@ -62,11 +62,20 @@ impl Curve {
     }
 }
 
+/// The text of `path`, or `None` where there is no such file (a run still going).
+fn read_if_there(path: &Path) -> Result<Option<String>> {
+    match std::fs::read_to_string(path) {
+        Ok(text) => Ok(Some(text)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
+    }
+}
+
 /// Reads `metrics.jsonl` (absent: no iterations) and the held-out evaluations of a run folder.
 pub fn read_run(run: &Path) -> Result<RunRecord> {
     let path = run.join("metrics.jsonl");
-    let metrics = match std::fs::read_to_string(&path) {
-        Ok(text) => text
+    let metrics = match read_if_there(&path)? {
+        Some(text) => text
             .lines()
             .enumerate()
             .filter(|(_, l)| !l.trim().is_empty())
@@ -74,20 +83,13 @@ pub fn read_run(run: &Path) -> Result<RunRecord> {
                 serde_json::from_str(l).with_context(|| format!("{}: line {}", path.display(), i + 1))
             })
             .collect::<Result<_>>()?,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
-        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+        None => Vec::new(),
     };
     let held = |file: &str| -> Result<Option<Held>> {
         let p = run.join(file);
-        match std::fs::read_to_string(&p) {
-            Ok(text) => {
-                let e: Eval =
-                    serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
-                Ok((e.overall.episodes > 0).then_some(e.overall))
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(e).with_context(|| format!("reading {}", p.display())),
-        }
+        let Some(text) = read_if_there(&p)? else { return Ok(None) };
+        let e: Eval = serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
+        Ok((e.overall.episodes > 0).then_some(e.overall))
     };
     Ok(RunRecord { metrics, before: held("eval_before.json")?, after: held("eval_after.json")? })
 }
