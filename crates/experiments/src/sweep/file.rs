@@ -227,16 +227,15 @@ mod tests {
     use trainer::config::TrainConfig;
     use trainer::rl::curriculum::Rule;
 
-    use super::super::fixtures::{err, sweep_file};
+    use super::super::fixtures::{err, plan, sweep_file};
     use super::super::Plan;
 
     #[test]
     fn a_list_of_arms_and_malformed_files() {
         let dir = tempfile::tempdir().unwrap();
-        let plan = Plan::load(
-            &sweep_file(
-                dir.path(),
-                r#"
+        let plan = plan(
+            dir.path(),
+            r#"
 name = "list"
 seeds = [3]
 set = [RUNS_DIR]
@@ -246,10 +245,7 @@ set = ["ppo.actor_lr=1e-3", "curriculum.rule=uniform"]
 [[arms]]
 name = "default"
 "#,
-            ),
-            &[],
-        )
-        .unwrap();
+        );
         assert_eq!(plan.arms.len(), 2);
         let fast = &plan.runs[0].config;
         assert_eq!((fast.ppo.actor_lr, fast.curriculum.rule, fast.seed), (1e-3, Rule::Uniform, 3));

@@ -13,6 +13,12 @@ pub(super) fn sweep_file(dir: &Path, body: &str) -> PathBuf {
     path
 }
 
+/// The plan of a sweep file made by [`sweep_file`], with no command-line overrides.
+pub(super) fn plan(dir: &Path, body: &str) -> Plan {
+    Plan::load(&sweep_file(dir, body), &[]).unwrap()
+}
+
+/// Why the plan of such a sweep file fails to load.
 pub(super) fn err(dir: &Path, body: &str) -> String {
     format!("{:#}", Plan::load(&sweep_file(dir, body), &[]).unwrap_err())
 }

@@ -303,7 +303,7 @@ pub fn check_tasks(plan: &Plan) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::super::fixtures::{err, sweep_file, write};
+    use super::super::fixtures::{err, plan, sweep_file, write};
     use super::*;
 
     #[test]
@@ -329,7 +329,7 @@ mod tests {
     fn a_run_folder_of_another_config_is_refused_naming_the_field() {
         let dir = tempfile::tempdir().unwrap();
         let body = "name = \"d\"\nseeds = [0]\nset = [RUNS_DIR, \"ppo.iterations=8\"]\n[[arms]]\nname = \"a\"\n[[arms]]\nname = \"b\"\n";
-        let plan = Plan::load(&sweep_file(dir.path(), body), &[]).unwrap();
+        let plan = plan(dir.path(), body);
         plan.check_unchanged().unwrap();
         // As the pipeline writes it when a run starts.
         for r in &plan.runs {

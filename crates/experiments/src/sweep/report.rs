@@ -268,7 +268,7 @@ fn summary_md(plan: &Plan, summaries: &[ArmSummary], opts: &ReportOptions, figur
 
 #[cfg(test)]
 mod tests {
-    use super::super::fixtures::{sweep_file, write};
+    use super::super::fixtures::{plan, write};
     use super::*;
 
     fn eval(successes: u64, episodes: u64) -> String {
@@ -294,14 +294,10 @@ mod tests {
     #[test]
     fn the_report_pools_finished_seeds() {
         let dir = tempfile::tempdir().unwrap();
-        let plan = Plan::load(
-            &sweep_file(
-                dir.path(),
-                "name = \"rep\"\nseeds = [0, 1]\nset = [RUNS_DIR]\n[grid]\n\"curriculum.rule\" = ['\"uniform\"', '\"target50\"']\n",
-            ),
-            &[],
-        )
-        .unwrap();
+        let plan = plan(
+            dir.path(),
+            "name = \"rep\"\nseeds = [0, 1]\nset = [RUNS_DIR]\n[grid]\n\"curriculum.rule\" = ['\"uniform\"', '\"target50\"']\n",
+        );
         let run = |arm: &str, seed: u64| plan.dir.join(format!("{arm}-s{seed}"));
         // uniform: both seeds finished. Windows of 2: (1+3)/(10+10) + (2+2)/(8+12) = 8/40 first,
         // then (5)/(10) + (9)/(10) = 14/20.

@@ -219,17 +219,16 @@ pub(super) fn link_stage(from: &Path, to: &Path, config: &TrainConfig, kind: Sta
 
 #[cfg(test)]
 mod tests {
-    use super::super::fixtures::sweep_file;
+    use super::super::fixtures::plan;
     use super::super::Plan;
     use super::*;
 
     #[test]
     fn runs_with_equal_stage_inputs_share_one_stage() {
         let dir = tempfile::tempdir().unwrap();
-        let plan = Plan::load(
-            &sweep_file(
-                dir.path(),
-                r#"
+        let plan = plan(
+            dir.path(),
+            r#"
 name = "share"
 seeds = [0, 1]
 set = [RUNS_DIR]
@@ -251,10 +250,7 @@ set = ["reward.kind=rprm", "ppo.temperature=1.5"]
 name = "short-sft"
 set = ["sft.steps=10"]
 "#,
-            ),
-            &[],
-        )
-        .unwrap();
+        );
         let kinds: Vec<(StageKind, u64, usize)> =
             plan.stages.iter().map(|s| (s.kind, s.seed, s.users.len())).collect();
         // Per seed: one SFT of the five arms with the default SFT (short-sft has its own, alone),
