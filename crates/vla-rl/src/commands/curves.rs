@@ -29,7 +29,7 @@ pub fn run(args: CurvesArgs) -> Result<()> {
             Ok((label.to_string(), PathBuf::from(dir)))
         })
         .collect::<Result<Vec<_>>>()?;
-    for c in trainer::curves::plot_runs(&runs, args.window, &args.out)? {
+    for c in experiments::curves::plot_runs(&runs, args.window, &args.out)? {
         let last = c.points.last().map_or(0.0, |p| p.1);
         let held: Vec<String> = c.held_out.iter().map(|h| format!("{:.1}%", 100.0 * h.1)).collect();
         println!("{:<16} last window {:.1}%  held-out {}", c.label, 100.0 * last, held.join(" -> "));
