@@ -16,6 +16,19 @@ fn tiny_args(runs: &Path, run_name: &str) -> Vec<String> {
     tiny_args_with(runs, run_name, 4, 2)
 }
 
+/// The uninterrupted tiny run the fault tests compare with, run once for all of them.
+fn whole() -> &'static Path {
+    static WHOLE: std::sync::OnceLock<tempfile::TempDir> = std::sync::OnceLock::new();
+    WHOLE
+        .get_or_init(|| {
+            let runs = tempfile::tempdir().unwrap();
+            let out = vla_rl(&tiny_args(runs.path(), "whole"));
+            assert!(out.status.success(), "{}", text(&out));
+            runs
+        })
+        .path()
+}
+
 /// The held-out table of an evaluation JSON: per task and overall (episodes, successes).
 fn table(json: &str) -> serde_json::Value {
     let v: serde_json::Value = serde_json::from_str(json).unwrap();
@@ -56,9 +69,7 @@ fn a_second_job_on_a_busy_run_folder_is_refused_and_the_first_finishes_clean() {
 #[test]
 fn kill_9_at_every_stage_boundary_then_rerun_gives_the_uninterrupted_run() {
     let runs = tempfile::tempdir().unwrap();
-    let whole = vla_rl(&tiny_args(runs.path(), "whole"));
-    assert!(whole.status.success(), "{}", text(&whole));
-    let (whole_dir, dir) = (runs.path().join("whole"), runs.path().join("killed"));
+    let (whole_dir, dir) = (whole().join("whole"), runs.path().join("killed"));
     let args = with(tiny_args(runs.path(), "killed"), &["--resume"]);
 
     kill_when(spawn(&args), "demos recording", || has_entry(&dir, ".tmp-demos"));
@@ -96,8 +107,6 @@ fn kill_9_at_every_stage_boundary_then_rerun_gives_the_uninterrupted_run() {
 #[test]
 fn a_damaged_newest_checkpoint_falls_back_to_the_previous_one() {
     let runs = tempfile::tempdir().unwrap();
-    let whole = vla_rl(&tiny_args(runs.path(), "whole"));
-    assert!(whole.status.success(), "{}", text(&whole));
     let dir = runs.path().join("damaged");
     let args = with(tiny_args(runs.path(), "damaged"), &["--resume"]);
     kill_when(spawn(&args), "the second checkpoint", || {
@@ -107,7 +116,7 @@ fn a_damaged_newest_checkpoint_falls_back_to_the_previous_one() {
     let out = vla_rl(&args);
     assert!(out.status.success(), "{}", text(&out));
     assert!(text(&out).contains("falling back to") && text(&out).contains("iter-000001"), "{}", text(&out));
-    assert_eq!(read(dir.join("metrics.jsonl")), read(runs.path().join("whole/metrics.jsonl")));
+    assert_eq!(read(dir.join("metrics.jsonl")), read(whole().join("whole/metrics.jsonl")));
 }
 
 /// The pids of the env workers a running `vla-rl` started (its child processes).
