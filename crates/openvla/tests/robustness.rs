@@ -984,7 +984,7 @@ fn with(base: &str, pointer: &str, value: Value) -> String {
     v.to_string()
 }
 
-/// Each bad value of the issue is an error naming its key and value.
+/// Each bad value a user reported is an error naming its key and value.
 #[test]
 fn bad_config_values_name_the_key_and_value() {
     let _g = serial();
@@ -1114,7 +1114,7 @@ fn tensor_shapes_match_the_model_variables() {
     }
 }
 
-/// The issue's example: `hidden_size` 8192 against the tiny checkpoint (37 MB) used to build a
+/// A reported case: `hidden_size` 8192 against the tiny checkpoint (37 MB) used to build a
 /// 4 GB model before the mismatch; now the headers are compared first, naming the tensors.
 #[test]
 fn a_config_that_disagrees_with_the_weights_allocates_nothing() {
