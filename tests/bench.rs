@@ -105,7 +105,6 @@ fn rollout_bench_reports_every_runner_and_stage() {
     ];
     assert_eq!(&header[1..], columns, "{header:?}");
     let stages = [
-        "episode draws + env resets",
         "env step",
         "gather images",
         "preprocess",
@@ -117,7 +116,6 @@ fn rollout_bench_reports_every_runner_and_stage() {
         "action head + sampling",
         "value head",
         "tokens -> env actions",
-        "actor: conversions",
         "buffer",
         "V(final obs)",
         "other",
@@ -126,6 +124,15 @@ fn rollout_bench_reports_every_runner_and_stage() {
         let cells = row(&printed, stage);
         assert_eq!(cells.len(), 1 + columns.len(), "{stage}: {cells:?}");
         for c in &cells[1..] {
+            let us = number(c);
+            assert!(us.is_finite() && us >= 0.0, "{stage}: {c}");
+        }
+    }
+    // What only the trainer's rollout times (its start, the actor's glue between stages).
+    for stage in ["episode draws + env resets", "actor: conversions"] {
+        let cells = row(&printed, stage);
+        assert_eq!(cells.len(), 1 + columns.len(), "{stage}: {cells:?}");
+        for c in &cells[1..5] {
             let us = number(c);
             assert!(us.is_finite() && us >= 0.0, "{stage}: {c}");
         }

@@ -178,16 +178,15 @@ impl Runner {
 // ---------------------------------------------------------------------------------------------
 // A deterministic RNG and JSON mutations.
 
-/// SplitMix64: fixed seeds, the same cases on every run and machine.
-struct Rng(u64);
+/// Fixed seeds (rand's ChaCha8): the same cases on every run and machine.
+struct Rng(rand_chacha::ChaCha8Rng);
 
 impl Rng {
+    fn seeded(seed: u64) -> Self {
+        Rng(rand::SeedableRng::seed_from_u64(seed))
+    }
     fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        rand::RngCore::next_u64(&mut self.0)
     }
     fn below(&mut self, n: usize) -> usize {
         (self.next() % n.max(1) as u64) as usize
@@ -562,7 +561,7 @@ fn fuzz_config_parser() {
         serde_json::from_str::<Value>(openvla::config::OPENVLA_7B_JSON).unwrap(),
         serde_json::from_str::<Value>(&nano_config().to_json_string().unwrap()).unwrap(),
     ];
-    let mut rng = Rng(0x5EED_C0F1);
+    let mut rng = Rng::seeded(0x5EED_C0F1);
     let mut runner = Runner::new();
     let (mut accepted, mut built) = (0, 0);
     let mut cases: Vec<(String, String)> = bases.iter().flat_map(systematic_config_texts).collect();
@@ -620,7 +619,7 @@ fn fuzz_checkpoint_loader() {
     let base_shapes = OpenVla::tensor_shapes(&nano_config()).unwrap();
     let case_dir = root.path().join("case");
     std::fs::create_dir_all(&case_dir).unwrap();
-    let mut rng = Rng(0xC4EC_4901);
+    let mut rng = Rng::seeded(0xC4EC_4901);
     let mut runner = Runner::new();
 
     // Mutated config.json against good weights.

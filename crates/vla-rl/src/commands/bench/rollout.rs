@@ -241,7 +241,9 @@ fn run_trainer(
 ) -> Result<Run> {
     ensure!(
         !overlapped || (args.envs >= 2 && args.workers >= 2),
-        "the overlapped rollout needs 2 envs and 2 workers"
+        "the overlapped rollout needs at least 2 environments and 2 workers (--envs {}, --workers {})",
+        args.envs,
+        args.workers
     );
     let started = Instant::now();
     let mut config = TrainConfig::load(None, &[])?;
