@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use commands::train::TrainArgs;
-use commands::{bench, curves, envs, init_model, predict, rprm, sweep, train};
+use commands::{bench, curves, dist_check, envs, init_model, predict, rprm, sweep, train};
 use trainer::run::Until;
 
 #[derive(Parser)]
@@ -66,6 +66,9 @@ enum Command {
     /// `--set` and `--tasks` apply to every arm, after the sweep file's own.
     #[command(subcommand)]
     Sweep(sweep::SweepCommand),
+    /// Checks of the data-parallel route (tests/distributed.rs runs them under torchrun).
+    #[command(subcommand, hide = true)]
+    DistCheck(dist_check::DistCheckCommand),
 }
 
 fn main() -> Result<()> {
@@ -86,5 +89,6 @@ fn main() -> Result<()> {
         Some(Command::Bench(command)) => bench::run(command),
         Some(Command::Rprm(command)) => rprm::run(command, &train::load_config(args)?),
         Some(Command::Sweep(command)) => sweep::run(command, args),
+        Some(Command::DistCheck(command)) => dist_check::run(command),
     }
 }

@@ -122,14 +122,26 @@ pub fn update_samples(valid: &[bool], advantages: &[f32], skip_zero: bool) -> Ve
 /// a failed episode that runs to the time limit would otherwise outweigh a success that ended
 /// early, and the update would mostly push probability off failed actions.
 pub fn weight_by_episode(advantages: &mut [f32], valid: &[bool], n: usize) {
-    assert!(n > 0 && valid.len() == advantages.len() && valid.len().is_multiple_of(n), "not [T][{n}]");
-    let lengths: Vec<usize> =
-        (0..n).map(|e| valid.iter().skip(e).step_by(n).filter(|&&v| v).count()).collect();
+    let lengths = episode_lengths(valid, n);
     let episodes = lengths.iter().filter(|&&l| l > 0).count();
     if episodes == 0 {
         return;
     }
     let mean = lengths.iter().sum::<usize>() as f32 / episodes as f32;
+    scale_by_episode_length(advantages, valid, &lengths, mean);
+}
+
+/// Per env of `valid` [T][n]: the steps of its first episode (0: none).
+pub fn episode_lengths(valid: &[bool], n: usize) -> Vec<usize> {
+    assert!(n > 0 && valid.len().is_multiple_of(n), "not [T][{n}]");
+    (0..n).map(|e| valid.iter().skip(e).step_by(n).filter(|&&v| v).count()).collect()
+}
+
+/// `weight_by_episode` with the mean length `mean` given (with several ranks: over every
+/// rank's first episodes).
+pub fn scale_by_episode_length(advantages: &mut [f32], valid: &[bool], lengths: &[usize], mean: f32) {
+    let n = lengths.len();
+    assert!(valid.len() == advantages.len() && valid.len().is_multiple_of(n), "not [T][{n}]");
     for (i, a) in advantages.iter_mut().enumerate() {
         if valid[i] {
             *a *= mean / lengths[i % n] as f32;
@@ -145,6 +157,12 @@ pub fn normalize(advantages: &mut [f32]) {
     }
     let mean = advantages.iter().map(|&a| a as f64).sum::<f64>() / n;
     let var = advantages.iter().map(|&a| (a as f64 - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    standardize(advantages, mean, var);
+}
+
+/// (a − mean) / std, std = √var floored at 1e-8 (`normalize` with the moments given: with
+/// several ranks, those of every rank's advantages).
+pub fn standardize(advantages: &mut [f32], mean: f64, var: f64) {
     let std = var.sqrt().max(1e-8);
     for a in advantages {
         *a = ((*a as f64 - mean) / std) as f32;

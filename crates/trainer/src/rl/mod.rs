@@ -16,6 +16,14 @@
 //!    value loss and entropy bonus (`ppo.rs`); only the critic trains during the first
 //!    `critic_warmup_iterations`;
 //! 4. summary: what the iteration did, for the logs.
+//!
+//! With several ranks (`group`, torchrun or srun; docs/DISTRIBUTED.md) each rank runs this on
+//! its own envs, with generators seeded from (seed, iteration, rank); what must be global is
+//! made so by collectives, in the same order on every rank: the rollout's episodes (gathered:
+//! the logs and the curriculum's counts, replayed in rank order, so every rank's curriculum is
+//! the same), its counts and sums; advantage statistics (GAE normalisation, the mean episode
+//! length); and in the update the gradients, the KL early stop and the logged means. With one
+//! process none of this runs: no collective, no extra operation.
 
 pub mod advantages;
 pub mod curriculum;
@@ -25,17 +33,22 @@ pub mod shaping;
 pub mod update;
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 use std::time::Instant;
 
 use ::rollout::VecEnv;
-use anyhow::Result;
+use anyhow::{Context, Result};
+use dist::{ProcessGroup, ReduceOp};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::actors::Actor;
 use crate::config::{Advantage, EpisodeWeighting, PpoSection};
 use crate::optim::AdamW;
-use advantages::{gae, group_advantages, normalize, update_samples, weight_by_episode};
+use advantages::{
+    episode_lengths, gae, group_advantages, normalize, scale_by_episode_length, standardize, update_samples,
+    weight_by_episode,
+};
 use curriculum::{Curriculum, Pair};
 pub use rollout::{Buffer, Episode, Rollout, RolloutTimings};
 pub use shaping::RewardShaper;
@@ -60,6 +73,8 @@ pub struct PpoTrainer {
     pub env_steps: u64,
     /// `env.overlap`: step each worker's envs while the next block's actions are inferred.
     pub overlap: bool,
+    /// The ranks training together (a single process by default: every collective a no-op).
+    pub group: Arc<ProcessGroup>,
 }
 
 /// What one iteration did.
@@ -140,6 +155,35 @@ pub struct Restored {
     pub critic_optimizer: Vec<(String, tch::Tensor)>,
 }
 
+/// A rollout's numbers for the report: this rank's, or with several ranks every rank's.
+struct Totals {
+    episodes: Vec<Episode>,
+    rows: usize,
+    /// Σ reward and Σ shaping over the rows.
+    reward_sum: f64,
+    shaping_sum: f64,
+    lost_episodes: u64,
+    /// Wall seconds (with several ranks, the slowest rank's).
+    rollout_seconds: f64,
+    rprm_seconds: Option<f64>,
+}
+
+impl Totals {
+    fn local(rollout: &Rollout, rollout_seconds: f64) -> Self {
+        let sum = |v: &[f32]| v.iter().map(|&x| f64::from(x)).sum::<f64>();
+        let b = &rollout.buffer;
+        Self {
+            episodes: rollout.episodes.clone(),
+            rows: b.rewards.len(),
+            reward_sum: sum(&b.rewards),
+            shaping_sum: sum(&b.shaping),
+            lost_episodes: rollout.lost_episodes,
+            rollout_seconds,
+            rprm_seconds: rollout.rprm_seconds,
+        }
+    }
+}
+
 /// Advantages, value targets and the samples the update uses.
 struct Estimates {
     advantages: Vec<f32>,
@@ -173,6 +217,7 @@ impl PpoTrainer {
             iteration: 0,
             env_steps: 0,
             overlap: false,
+            group: Arc::new(ProcessGroup::single()),
         })
     }
 
@@ -180,9 +225,14 @@ impl PpoTrainer {
     pub fn iterate(&mut self, policy: &mut dyn Actor, env: &mut VecEnv) -> Result<IterationReport> {
         let started = Instant::now();
         self.seed_iteration();
+        let before = self.group.is_distributed().then(|| (self.curriculum.clone(), self.env_steps));
         let rollout = self.rollout(policy, env, None)?;
         let rollout_seconds = started.elapsed().as_secs_f64();
-        let estimates = self.advantages(&rollout, env.num_envs());
+        let mut totals = Totals::local(&rollout, rollout_seconds);
+        if let Some((curriculum, env_steps)) = before {
+            self.merge_rollouts(&mut totals, curriculum, env_steps)?;
+        }
+        let estimates = self.advantages(&rollout, env.num_envs())?;
         let update = self.update(
             policy,
             &rollout.buffer,
@@ -191,60 +241,153 @@ impl PpoTrainer {
             &estimates.returns,
         )?;
         self.iteration += 1;
-        Ok(self.summary(rollout, estimates, update, rollout_seconds))
+        Ok(self.summary(rollout, totals, estimates, update))
     }
 
     /// Seeds the curriculum's draws, the minibatch order and libtorch's sampling from
-    /// (seed, iteration).
+    /// (seed, iteration), and with several ranks the rank: rank 0's seeds are a single
+    /// process's.
     pub fn seed_iteration(&mut self) {
-        let iteration_seed =
+        let mut iteration_seed =
             self.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(self.iteration as u64);
+        let rank = self.group.rank() as u64;
+        if rank > 0 {
+            iteration_seed ^= rank.wrapping_mul(0xD1B5_4A32_D192_ED03).rotate_left(17);
+        }
         self.rng = ChaCha8Rng::seed_from_u64(iteration_seed);
         tch::manual_seed(iteration_seed as i64);
     }
 
-    /// GAE, or group-relative advantages over first episodes (`ppo.advantage`).
-    fn advantages(&self, rollout: &Rollout, envs: usize) -> Estimates {
+    /// With several ranks: every rank's episodes (in rank order) and totals, the curriculum
+    /// rebuilt from its state before the rollout with every rank's outcomes, the env steps
+    /// counted over the ranks.
+    fn merge_rollouts(&mut self, totals: &mut Totals, curriculum: Curriculum, env_steps: u64) -> Result<()> {
+        let g = &self.group;
+        let mine = serde_json::to_vec(&totals.episodes)?;
+        let mut episodes = Vec::new();
+        for (rank, bytes) in g.all_gather_bytes(&mine)?.iter().enumerate() {
+            let theirs: Vec<Episode> =
+                serde_json::from_slice(bytes).with_context(|| format!("rank {rank}'s episodes"))?;
+            episodes.extend(theirs);
+        }
+        self.curriculum = curriculum;
+        for e in &episodes {
+            self.curriculum.record(&e.task, e.init_state, e.success);
+        }
+        totals.episodes = episodes;
+        let mut sums = [
+            totals.rows as f64,
+            totals.reward_sum,
+            totals.shaping_sum,
+            totals.lost_episodes as f64,
+            (self.env_steps - env_steps) as f64,
+        ];
+        g.all_reduce_f64(&mut sums, ReduceOp::Sum)?;
+        let mut slowest = [totals.rollout_seconds, totals.rprm_seconds.unwrap_or(0.0)];
+        g.all_reduce_f64(&mut slowest, ReduceOp::Max)?;
+        totals.rows = sums[0] as usize;
+        totals.reward_sum = sums[1];
+        totals.shaping_sum = sums[2];
+        totals.lost_episodes = sums[3] as u64;
+        self.env_steps = env_steps + sums[4] as u64;
+        totals.rollout_seconds = slowest[0];
+        totals.rprm_seconds = totals.rprm_seconds.map(|_| slowest[1]);
+        Ok(())
+    }
+
+    /// GAE, or group-relative advantages over first episodes (`ppo.advantage`); with several
+    /// ranks the statistics over envs (normalisation, mean episode length, explained variance)
+    /// are every rank's.
+    fn advantages(&self, rollout: &Rollout, envs: usize) -> Result<Estimates> {
         let cfg = &self.config;
         let b = &rollout.buffer;
+        let distributed = self.group.is_distributed();
         let mut adv =
             gae(&b.rewards, &b.values, &b.ends, &rollout.last_values, cfg.gamma as f32, cfg.lambda as f32);
-        let explained_variance = ppo::explained_variance(&b.values, &adv.returns);
+        let explained_variance = if distributed {
+            self.global_explained_variance(&b.values, &adv.returns)?
+        } else {
+            ppo::explained_variance(&b.values, &adv.returns)
+        };
         let samples = match cfg.advantage {
             Advantage::Group => {
                 let (a, valid) = group_advantages(&b.rewards, &b.ends, envs, cfg.group_size);
                 adv.advantages = a;
                 if cfg.episode_weighting == EpisodeWeighting::Episode {
-                    weight_by_episode(&mut adv.advantages, &valid, envs);
+                    if distributed {
+                        let lengths = episode_lengths(&valid, envs);
+                        let mut s = [
+                            lengths.iter().sum::<usize>() as f64,
+                            lengths.iter().filter(|&&l| l > 0).count() as f64,
+                        ];
+                        self.group.all_reduce_f64(&mut s, ReduceOp::Sum)?;
+                        if s[1] > 0.0 {
+                            let mean = s[0] as usize as f32 / s[1] as usize as f32;
+                            scale_by_episode_length(&mut adv.advantages, &valid, &lengths, mean);
+                        }
+                    } else {
+                        weight_by_episode(&mut adv.advantages, &valid, envs);
+                    }
                 }
                 update_samples(&valid, &adv.advantages, cfg.skip_zero_advantage)
             }
             Advantage::Gae => {
                 if cfg.normalize_advantages {
-                    normalize(&mut adv.advantages);
+                    if distributed {
+                        self.global_normalize(&mut adv.advantages)?;
+                    } else {
+                        normalize(&mut adv.advantages);
+                    }
                 }
                 (0..b.rewards.len()).collect()
             }
         };
-        Estimates { advantages: adv.advantages, returns: adv.returns, samples, explained_variance }
+        Ok(Estimates { advantages: adv.advantages, returns: adv.returns, samples, explained_variance })
     }
 
-    fn summary(
-        &self,
-        rollout: Rollout,
-        e: Estimates,
-        update: UpdateStats,
-        rollout_seconds: f64,
-    ) -> IterationReport {
-        let mean = |v: &[f32]| v.iter().map(|&x| f64::from(x)).sum::<f64>() / v.len().max(1) as f64;
-        let b = &rollout.buffer;
+    /// `normalize` with the mean and variance of every rank's advantages (two passes).
+    fn global_normalize(&self, advantages: &mut [f32]) -> Result<()> {
+        let mut s = [advantages.len() as f64, advantages.iter().map(|&a| a as f64).sum::<f64>()];
+        self.group.all_reduce_f64(&mut s, ReduceOp::Sum)?;
+        let n = s[0];
+        if n < 2.0 {
+            return Ok(());
+        }
+        let mean = s[1] / n;
+        let mut sq = [advantages.iter().map(|&a| (a as f64 - mean).powi(2)).sum::<f64>()];
+        self.group.all_reduce_f64(&mut sq, ReduceOp::Sum)?;
+        standardize(advantages, mean, sq[0] / (n - 1.0));
+        Ok(())
+    }
+
+    /// `ppo::explained_variance` over every rank's rows (from their sums).
+    fn global_explained_variance(&self, values: &[f32], returns: &[f32]) -> Result<f64> {
+        let mut s = [0.0f64; 5];
+        for (&r, &v) in returns.iter().zip(values) {
+            let (r, d) = (r as f64, (r - v) as f64);
+            s[0] += 1.0;
+            s[1] += r;
+            s[2] += r * r;
+            s[3] += d;
+            s[4] += d * d;
+        }
+        self.group.all_reduce_f64(&mut s, ReduceOp::Sum)?;
+        let n = s[0].max(1.0);
+        let var_returns = s[2] / n - (s[1] / n).powi(2);
+        if var_returns <= 0.0 {
+            return Ok(f64::NAN);
+        }
+        Ok(1.0 - (s[4] / n - (s[3] / n).powi(2)) / var_returns)
+    }
+
+    fn summary(&self, rollout: Rollout, t: Totals, e: Estimates, update: UpdateStats) -> IterationReport {
         IterationReport {
-            rows: b.rewards.len(),
-            samples_used: e.samples.len(),
-            reward_per_step: mean(&b.rewards),
-            shaping_per_step: mean(&b.shaping),
-            shaping: rollout.shaping_coef.zip(rollout.rprm_seconds),
-            rollout_seconds,
+            rows: t.rows,
+            samples_used: update.global_samples.unwrap_or(e.samples.len()),
+            reward_per_step: t.reward_sum / t.rows.max(1) as f64,
+            shaping_per_step: t.shaping_sum / t.rows.max(1) as f64,
+            shaping: rollout.shaping_coef.zip(t.rprm_seconds),
+            rollout_seconds: t.rollout_seconds,
             explained_variance: e.explained_variance,
             actor_lr: if self.iteration <= self.config.critic_warmup_iterations {
                 0.0
@@ -253,8 +396,8 @@ impl PpoTrainer {
             },
             critic_lr: self.config.critic_lr,
             task_distribution: self.curriculum.task_distribution(&self.candidates),
-            lost_episodes: rollout.lost_episodes,
-            episodes: rollout.episodes,
+            lost_episodes: t.lost_episodes,
+            episodes: t.episodes,
             update,
         }
     }

@@ -60,6 +60,30 @@ impl Buffer {
         }
     }
 
+    /// A buffer of one acted batch whose rows are all samples (row b: observation b, action b),
+    /// for updates on a fixed batch (`vla-rl dist-check ppo-step`); rewards are zero.
+    pub fn from_batch(
+        observation: Observation,
+        actions: Tensor,
+        instructions: Vec<String>,
+        logp: Vec<f32>,
+        values: Vec<f32>,
+    ) -> Self {
+        let rows = logp.len();
+        Self {
+            observations: vec![observation],
+            actions: vec![actions],
+            stored_row: (0..rows).map(Some).collect(),
+            stored: rows,
+            instructions,
+            logp,
+            values,
+            rewards: vec![0.0; rows],
+            shaping: vec![0.0; rows],
+            ends: vec![StepEnd::Continue; rows],
+        }
+    }
+
     /// An idle env's row at acting time: nothing stored.
     fn push_idle_action(&mut self) {
         self.logp.push(0.0);
@@ -76,8 +100,9 @@ impl Buffer {
     }
 }
 
-/// A finished episode of the rollout.
-#[derive(Clone, Debug)]
+/// A finished episode of the rollout (serialisable: with several ranks, every rank's episodes
+/// are gathered for the logs and the curriculum).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Episode {
     pub task: String,
     pub init_state: u32,

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod curves;
+pub mod dist_check;
 pub mod envs;
 pub mod init_model;
 pub mod model_configs;
