@@ -39,12 +39,14 @@ _OPS = {
 
 # The device small host-side values (statistics) travel on: CPU for Gloo, the rank's GPU for NCCL.
 _device = torch.device("cpu")
+# A Gloo group with the long stage timeout, for waiting while rank 0 works alone.
+_stages = None
 
 
-def init(backend, timeout_s, env, device_index):
+def init(backend, timeout_s, stage_timeout_s, env, device_index):
     """Joins the process group. `env`: RANK, WORLD_SIZE, MASTER_ADDR, MASTER_PORT as the Rust
     side resolved them (torchrun's, or Slurm's mapped), for init_method="env://"."""
-    global _device
+    global _device, _stages
     os.environ.update(env)
     if backend == "nccl":
         torch.cuda.set_device(device_index)
@@ -54,6 +56,7 @@ def init(backend, timeout_s, env, device_index):
         init_method="env://",
         timeout=datetime.timedelta(seconds=timeout_s),
     )
+    _stages = dist.new_group(backend="gloo", timeout=datetime.timedelta(seconds=stage_timeout_s))
     return dist.get_rank(), dist.get_world_size()
 
 
@@ -108,6 +111,11 @@ def barrier():
         dist.barrier(device_ids=[_device.index])
     else:
         dist.barrier()
+
+
+def wait_for_stage():
+    """A barrier with the stage timeout."""
+    dist.barrier(group=_stages)
 
 
 def destroy():

@@ -30,6 +30,8 @@ pub const DEFAULT_TIMEOUT: Duration = Duration::from_secs(300);
 pub struct Options {
     /// A collective that has not completed after this fails, naming itself and this rank.
     pub timeout: Duration,
+    /// The timeout of [`ProcessGroup::wait_for_stage`]: ranks waiting while one works alone.
+    pub stage_timeout: Duration,
     /// The largest flat bucket a tensor list is packed into per collective.
     pub bucket_bytes: usize,
     /// Where this rank's tensors live: CPU (Gloo) or one GPU (NCCL).
@@ -38,7 +40,12 @@ pub struct Options {
 
 impl Default for Options {
     fn default() -> Self {
-        Self { timeout: DEFAULT_TIMEOUT, bucket_bytes: DEFAULT_BUCKET_BYTES, device: Device::Cpu }
+        Self {
+            timeout: DEFAULT_TIMEOUT,
+            stage_timeout: Duration::from_secs(24 * 3600),
+            bucket_bytes: DEFAULT_BUCKET_BYTES,
+            device: Device::Cpu,
+        }
     }
 }
 
@@ -143,7 +150,13 @@ impl ProcessGroup {
             let (got_rank, got_size): (usize, usize) = module
                 .call_method1(
                     "init",
-                    (backend, options.timeout.as_secs_f64(), world.env_vars(), device_index(options.device)),
+                    (
+                        backend,
+                        options.timeout.as_secs_f64(),
+                        options.stage_timeout.as_secs_f64(),
+                        world.env_vars(),
+                        device_index(options.device),
+                    ),
                 )?
                 .extract()?;
             if (got_rank, got_size) != (world.rank, world.world_size) {
@@ -351,6 +364,21 @@ impl ProcessGroup {
             return Ok(());
         }
         self.call(|| "barrier".to_string(), |m| m.call_method0("barrier").map(drop))
+    }
+
+    /// A barrier with the stage timeout (a Gloo group of its own): the other ranks wait here
+    /// while rank 0 runs a stage alone (SFT, evaluation), however long it takes up to
+    /// `stage_timeout`; `what` names the stage in the error. A rank that dies meanwhile makes
+    /// the others fail at once.
+    pub fn wait_for_stage(&self, what: &str) -> Result<()> {
+        if !self.is_distributed() {
+            return Ok(());
+        }
+        let stage_timeout = self.options.stage_timeout.as_secs_f64();
+        self.call(
+            || format!("waiting for {what} (stage timeout {stage_timeout:.0} s)"),
+            |m| m.call_method0("wait_for_stage").map(drop),
+        )
     }
 
     /// Fails unless every rank passed the same `value` (a checksum of weights, a config hash);

@@ -40,7 +40,7 @@ fn text(out: &Output) -> String {
 #[test]
 fn two_ranks_sum_average_broadcast_and_gather_exactly() {
     let out = tempfile::tempdir().unwrap();
-    let run = launch("collectives", out.path(), 60);
+    let run = launch("collectives", out.path(), 15);
     assert!(run.status.success(), "torchrun failed:\n{}", text(&run));
     for rank in 0..2 {
         let report = std::fs::read_to_string(out.path().join(format!("rank-{rank}.txt"))).unwrap();
@@ -75,7 +75,7 @@ fn a_rank_that_dies_makes_the_other_fail_fast_naming_the_collective() {
 
 #[test]
 fn a_rank_that_stalls_makes_the_other_fail_at_the_timeout() {
-    let timeout_s = 5;
+    let timeout_s = 8;
     let (report, secs) = failed_collective("hang", timeout_s);
     assert!(secs >= timeout_s as f64 - 1.0, "failed before the timeout ({secs} s): {report}");
     assert!(secs <= timeout_s as f64 + 10.0, "rank 0 took {secs} s past a {timeout_s} s timeout: {report}");

@@ -31,7 +31,12 @@ fn main() -> Result<()> {
     let timeout_s: u64 =
         std::env::var("DIST_CHECK_TIMEOUT_S").ok().and_then(|v| v.parse().ok()).unwrap_or(10);
     // Small buckets, so a few tensors cross bucket boundaries.
-    let options = Options { timeout: Duration::from_secs(timeout_s), bucket_bytes: 64, device: Device::Cpu };
+    let options = Options {
+        timeout: Duration::from_secs(timeout_s),
+        stage_timeout: Duration::from_secs(4 * timeout_s),
+        bucket_bytes: 64,
+        device: Device::Cpu,
+    };
     let group = ProcessGroup::new(&world, options)?;
     let report = out.join(format!("rank-{}.txt", world.rank));
     match mode {
@@ -128,6 +133,11 @@ fn collectives(group: &ProcessGroup) -> Result<String> {
     let expected: Vec<Vec<u8>> = (0..group.world_size()).map(|k| format!("rank-{k}").into_bytes()).collect();
     ensure!(gathered == expected, "all_gather {gathered:?}");
     group.barrier()?;
+    // Rank 0 works alone for longer than the collectives' timeout; the others wait it out.
+    if group.rank() == 0 {
+        std::thread::sleep(group.options().timeout + Duration::from_secs(1));
+    }
+    group.wait_for_stage("rank 0's long stage")?;
 
     // Checksums: equal seeds agree; a rank with other weights is caught.
     let vs = |seed| {
