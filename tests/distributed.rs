@@ -1,5 +1,7 @@
 //! Data parallelism through the real program, Gloo on loopback, 2 ranks started by torchrun:
-//! one PPO step on a batch split over the ranks is the single process's step on the union.
+//! one PPO step on a batch split over the ranks is the single process's step on the union;
+//! a 2-rank main job keeps the ranks' weights equal and reruns to the same metrics; without
+//! launcher variables the main job is the single process it was (a golden metrics file).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -24,6 +26,10 @@ fn torchrun(ranks: usize) -> Command {
 
 fn text(out: &Output) -> String {
     format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
+}
+
+fn read(path: &Path) -> String {
+    std::fs::read_to_string(path).unwrap_or_else(|e| panic!("reading {}: {e}", path.display()))
 }
 
 fn weights(path: &Path) -> Vec<(String, Tensor)> {
@@ -62,4 +68,118 @@ fn one_step_on_two_ranks_equals_one_process_on_the_union() {
     assert_eq!(max_diff(&r0, &r1), 0.0, "the two ranks took different steps");
     let diff = max_diff(&r0, &union);
     assert!(diff < 1e-5, "2 ranks vs one process on the union: max |Δ| = {diff} (the step moved {moved})");
+}
+
+/// A tiny main job: one task, 4 envs (2 per rank), 2 PPO iterations of GAE (every row a
+/// sample), no SFT.
+fn tiny_job(runs: &Path, run_name: &str, extra: &[&str]) -> Vec<String> {
+    let mut sets = vec![
+        "tasks=\"tabletop_goal/lift_blue_can\"".to_string(),
+        format!("runs_dir={:?}", runs.to_str().unwrap()),
+        format!("run_name={run_name:?}"),
+        "env.num_envs=4".into(),
+        "env.workers=1".into(),
+        "env.image_size=64".into(),
+        "demos.episodes_per_task=1".into(),
+        "sft.steps=0".into(),
+        "ppo.iterations=2".into(),
+        "ppo.advantage=\"gae\"".into(),
+        "ppo.rollout_steps=12".into(),
+        "ppo.minibatch_size=8".into(),
+        "ppo.critic_warmup_iterations=0".into(),
+        "ppo.checkpoint_every=1".into(),
+        "eval.episodes_per_task=1".into(),
+        // No reward without a success: the entropy bonus is what moves the actor.
+        "ppo.entropy_coef=0.01".into(),
+        "dist.timeout_s=120.0".into(),
+    ];
+    sets.extend(extra.iter().map(|s| s.to_string()));
+    sets.iter().flat_map(|s| ["--set".to_string(), s.clone()]).collect()
+}
+
+/// The weight checksums a rank's log reports, iteration by iteration.
+fn checksums(log: &str) -> Vec<String> {
+    log.lines()
+        .filter(|l| l.contains("weights after iteration"))
+        .map(|l| l.split(": ").last().unwrap().to_string())
+        .collect()
+}
+
+#[test]
+fn a_two_rank_run_keeps_equal_weights_and_reruns_to_the_same_metrics() {
+    let runs = tempfile::tempdir().unwrap();
+    let first = torchrun(2).args(tiny_job(runs.path(), "a", &[])).output().unwrap();
+    assert!(first.status.success(), "2-rank run failed:\n{}", text(&first));
+    let a = runs.path().join("a");
+    let (log0, log1) = (read(&a.join("logs/rank-0.log")), read(&a.join("logs/rank-1.log")));
+    let (c0, c1) = (checksums(&log0), checksums(&log1));
+    assert_eq!(c0.len(), 2, "rank 0's log:\n{log0}");
+    assert_eq!(c0, c1, "the ranks' weights differ:\nrank 0:\n{log0}\nrank 1:\n{log1}");
+    assert!(log1.contains("2 of 4 envs") && log0.contains("2 of 4 envs"), "{log1}");
+    // One writer: two metrics lines, not four; one TensorBoard file; rank 0's checkpoints.
+    let metrics = read(&a.join("metrics.jsonl"));
+    assert_eq!(metrics.lines().count(), 2, "{metrics}");
+    assert_eq!(std::fs::read_dir(a.join("tb")).unwrap().count(), 1);
+    assert!(a.join("checkpoints/iter-000002/state.json").is_file());
+    assert!(a.join("eval_after.json").is_file());
+    let line: serde_json::Value = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
+    // Every rank's env steps: 4 envs x 12 steps per iteration.
+    assert_eq!(line["env_steps"], 96, "{metrics}");
+    assert!(line["approx_kl"].as_f64().unwrap() > 0.0, "{metrics}");
+
+    // The same run again (the demos of the first): the same numbers, line for line.
+    let demos = format!("demos.dir={:?}", a.join("demos").to_str().unwrap());
+    let second = torchrun(2).args(tiny_job(runs.path(), "b", &[&demos])).output().unwrap();
+    assert!(second.status.success(), "2-rank rerun failed:\n{}", text(&second));
+    assert_eq!(read(&runs.path().join("b/metrics.jsonl")), metrics);
+    assert_eq!(checksums(&read(&runs.path().join("b/logs/rank-1.log"))), c1);
+}
+
+#[test]
+fn groups_are_never_split_across_ranks() {
+    let runs = tempfile::tempdir().unwrap();
+    let args = tiny_job(runs.path(), "split", &["ppo.advantage=\"group\"", "ppo.group_size=4"]);
+    let out = torchrun(2).args(args).output().unwrap();
+    assert!(!out.status.success());
+    assert!(text(&out).contains("not a whole number of groups of ppo.group_size = 4"), "{}", text(&out));
+}
+
+/// The single-process main job is what it was before distribution: the golden metrics were
+/// written by the binary of the commit before `dist` (reshape, ef024e9) with these settings on
+/// the machine the tests were developed on (x86-64, libtorch 2.11 CPU kernels); a CPU whose
+/// kernels round differently would need the file regenerated with the parent commit's binary.
+#[test]
+fn without_launcher_variables_the_metrics_are_line_for_line_unchanged() {
+    let runs = tempfile::tempdir().unwrap();
+    let sets = [
+        "tasks=\"tabletop_goal/lift_blue_can\"".to_string(),
+        format!("runs_dir={:?}", runs.path().to_str().unwrap()),
+        "run_name=\"gae\"".into(),
+        "env.num_envs=2".into(),
+        "env.workers=1".into(),
+        "env.image_size=64".into(),
+        "demos.episodes_per_task=2".into(),
+        "sft.steps=4".into(),
+        "sft.batch_size=4".into(),
+        "ppo.iterations=2".into(),
+        "ppo.group_size=2".into(),
+        "ppo.rollout_steps=37".into(),
+        "ppo.minibatch_size=8".into(),
+        "ppo.critic_warmup_iterations=0".into(),
+        "ppo.advantage=\"gae\"".into(),
+        "ppo.checkpoint_every=1".into(),
+        "ppo.keep_checkpoints=2".into(),
+        "eval.episodes_per_task=1".into(),
+        // Zero rewards and a zero-initialised critic leave only the entropy bonus to move the
+        // actor: what makes approx_kl a number worth comparing.
+        "ppo.entropy_coef=0.01".into(),
+    ];
+    let args: Vec<String> = sets.iter().flat_map(|s| ["--set".to_string(), s.clone()]).collect();
+    let out = Command::new(EXE).args(&args).env("MUJOCO_GL", "egl").output().unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    assert!(!runs.path().join("gae/logs").exists(), "a single process keeps no rank logs");
+    let golden = read(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/golden/single-process-gae.metrics.jsonl"),
+    );
+    assert_eq!(read(&runs.path().join("gae/metrics.jsonl")), golden);
 }

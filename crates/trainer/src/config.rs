@@ -31,6 +31,36 @@ pub struct TrainConfig {
     /// The process reward model: `[rprm.labels]` are its pseudo-labels, `[rprm.train]` its
     /// training (reward_model/README.md).
     pub rprm: reward_model::RprmConfig,
+    /// Several processes (torchrun, srun): collectives' timeouts and buckets. Left out of a
+    /// written config at its defaults, so run folders and sweeps from before it compare equal.
+    #[serde(default, skip_serializing_if = "DistConfig::is_default")]
+    pub dist: DistConfig,
+}
+
+/// `[dist]`: used only when a launcher started several processes (docs/DISTRIBUTED.md).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DistConfig {
+    /// Seconds a collective waits for the other ranks before it fails, naming itself and the
+    /// rank (a dead or stalled rank never hangs the others).
+    pub timeout_s: f64,
+    /// Seconds the other ranks wait while rank 0 alone runs the stages before RL.
+    pub stage_timeout_s: f64,
+    /// The largest flat bucket of the gradient all-reduce, in MiB.
+    pub bucket_mb: f64,
+}
+
+impl Default for DistConfig {
+    /// As `configs/default.toml` (a test keeps the two equal).
+    fn default() -> Self {
+        Self { timeout_s: 300.0, stage_timeout_s: 86400.0, bucket_mb: 25.0 }
+    }
+}
+
+impl DistConfig {
+    fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -312,6 +342,13 @@ impl TrainConfig {
                 !finite_nonneg(self.reward.coef),
                 format!("reward.coef = {}: expected a finite number ≥ 0", self.reward.coef),
             ),
+            (
+                ![self.dist.timeout_s, self.dist.stage_timeout_s, self.dist.bucket_mb].into_iter().all(finite_pos),
+                format!(
+                    "dist.timeout_s = {}, dist.stage_timeout_s = {}, dist.bucket_mb = {}: expected positive numbers",
+                    self.dist.timeout_s, self.dist.stage_timeout_s, self.dist.bucket_mb
+                ),
+            ),
         ];
         for (bad, message) in checks {
             if bad {
@@ -530,6 +567,19 @@ mod tests {
         assert!(err.contains("speed_window must be odd"), "{err}");
         let err = TrainConfig::load(None, &["rprm.labels.speed_windw=3".into()]).unwrap_err().to_string();
         assert!(err.contains("speed_windw") && err.contains("speed_window"), "{err}");
+    }
+
+    #[test]
+    fn the_dist_section_matches_its_rust_defaults_and_is_written_only_when_set() {
+        let c = TrainConfig::load(None, &[]).unwrap();
+        assert_eq!(c.dist, DistConfig::default());
+        // A run folder's config.toml at the defaults is what it was before `[dist]` existed.
+        let written = toml::to_string_pretty(&c).unwrap();
+        assert!(!written.contains("[dist]"), "{written}");
+        assert_eq!(toml::from_str::<TrainConfig>(&written).unwrap(), c);
+        let c = TrainConfig::load(None, &["dist.timeout_s=30.0".into()]).unwrap();
+        assert!(toml::to_string_pretty(&c).unwrap().contains("timeout_s = 30.0"));
+        assert!(TrainConfig::load(None, &["dist.bucket_mb=0.0".into()]).is_err());
     }
 
     #[test]

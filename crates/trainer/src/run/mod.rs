@@ -6,6 +6,7 @@
 
 pub mod atomic;
 pub mod checkpoint;
+pub mod distributed;
 pub mod eval;
 pub mod lock;
 pub mod metrics;
@@ -14,9 +15,11 @@ pub mod rprm;
 pub mod tensorboard;
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
+use dist::ProcessGroup;
 use rollout::{tasks, OutOfRange, VecEnv, VecEnvConfig};
 use tch::Device;
 
@@ -45,6 +48,11 @@ pub fn run(config: &TrainConfig, resume: bool) -> Result<()> {
 }
 
 pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()> {
+    // Started by torchrun or srun with several processes: the data-parallel job.
+    let world = dist::World::from_env()?;
+    if world.is_distributed() {
+        return distributed::run_until(config, resume, until, &world);
+    }
     let started = Instant::now();
     // Everything that can be checked is checked before the run folder is touched.
     let task_names = tasks::resolve(&config.tasks)?;
@@ -89,18 +97,37 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
         evaluate_and_log(config, &mut *policy, &mut env, &task_names, &run_dir, &mut log, "eval_before", 0)?;
     println!("      success {}", percent(&before.overall));
     let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, &demo_dir, device)?;
-    let env_steps = rl_stage(config, &mut *policy, &mut env, &task_names, rprm, resume, &run_dir, &mut log)?;
-    let after = evaluate_and_log(
+    let group = Arc::new(ProcessGroup::single());
+    let env_steps = rl_stage(
         config,
         &mut *policy,
         &mut env,
         &task_names,
+        rprm,
+        resume,
         &run_dir,
-        &mut log,
-        "eval_after",
-        env_steps,
+        Some(&mut log),
+        &group,
+        device,
     )?;
-    let results = table(&before, &after);
+    finish(config, &mut *policy, &mut env, &task_names, &run_dir, &mut log, &before, env_steps, started)
+}
+
+/// After RL: the held-out evaluation again, the before/after table, where things are.
+#[allow(clippy::too_many_arguments)]
+fn finish(
+    config: &TrainConfig,
+    policy: &mut dyn Actor,
+    env: &mut VecEnv,
+    task_names: &[String],
+    run_dir: &Path,
+    log: &mut EventWriter,
+    before: &EvalReport,
+    env_steps: u64,
+    started: Instant,
+) -> Result<()> {
+    let after = evaluate_and_log(config, policy, env, task_names, run_dir, log, "eval_after", env_steps)?;
+    let results = table(before, &after);
     atomic::write(&run_dir.join("results.md"), &results)?;
     println!("\nSuccess on held-out init states (Wilson 95% intervals), SFT -> after RL:\n\n{results}");
     println!("run folder: {}  ({:.0} s in all)", run_dir.display(), started.elapsed().as_secs_f64());
@@ -207,7 +234,9 @@ pub fn rl_candidates(config: &TrainConfig, task_names: &[String]) -> Vec<Pair> {
 }
 
 /// Stage 4: PPO with checkpoints, continuing from the newest one with `resume`. Returns the
-/// env steps at its end.
+/// env steps at its end. With several ranks (`group`) every rank runs it on its own envs;
+/// rank 0's weights are broadcast first, and only rank 0 writes files (`log` is `None` on the
+/// others); after every iteration the ranks check they hold the same weights.
 #[allow(clippy::too_many_arguments)]
 fn rl_stage(
     config: &TrainConfig,
@@ -217,7 +246,9 @@ fn rl_stage(
     rprm: Option<PathBuf>,
     resume: bool,
     run_dir: &Path,
-    log: &mut EventWriter,
+    mut log: Option<&mut EventWriter>,
+    group: &Arc<ProcessGroup>,
+    device: Device,
 ) -> Result<u64> {
     policy.prepare_for_rl(&config.ppo, config.seed)?;
     let mut trainer = PpoTrainer::new(
@@ -229,8 +260,10 @@ fn rl_stage(
         config.seed,
     )?;
     trainer.overlap = config.env.overlap;
+    trainer.group = group.clone();
+    let main = group.world().is_main();
     if let Some(dir) = rprm {
-        let rprm = reward_model::Rprm::load(&dir, config.model.device.resolve()?)?;
+        let rprm = reward_model::Rprm::load(&dir, device)?;
         trainer.shaper = Some(RewardShaper::new(config.reward.clone(), rprm, &*policy)?);
     }
     let checkpoints = run_dir.join("checkpoints");
@@ -238,28 +271,39 @@ fn rl_stage(
     if resume {
         if let Some((dir, restored)) = checkpoint::load_newest(&checkpoints, policy)? {
             trainer.restore(restored)?;
-            metrics::keep_up_to(&metrics_path, trainer.iteration)?;
+            if main {
+                metrics::keep_up_to(&metrics_path, trainer.iteration)?;
+            }
             println!("      resuming from {} (iteration {})", dir.display(), trainer.iteration);
         }
     }
-    if trainer.iteration == 0 {
+    if trainer.iteration == 0 && main {
         let _ = std::fs::remove_file(&metrics_path);
+    }
+    if group.is_distributed() {
+        distributed::broadcast_weights(policy, group)?;
     }
     let iterations = config.ppo.iterations;
     if trainer.iteration < iterations {
+        let ranks = group.world_size();
         println!(
-            "[4/4] PPO: {iterations} iterations of {} steps x {} envs",
+            "[4/4] PPO: {iterations} iterations of {} steps x {} envs{}",
             config.ppo.rollout_steps,
-            env.num_envs()
+            env.num_envs() * ranks,
+            if ranks > 1 { format!(" ({} per rank, {ranks} ranks)", env.num_envs()) } else { String::new() }
         );
     }
     let rl_started = Instant::now();
     while trainer.iteration < iterations {
         let report = trainer.iterate(policy, env)?;
-        metrics::log_iteration(log, &report, trainer.env_steps as i64)?;
-        metrics::append(&metrics_path, &report, &trainer)?;
-        if trainer.iteration % config.ppo.checkpoint_every == 0 || trainer.iteration == iterations {
-            checkpoint::save(&checkpoints, trainer.snapshot(&*policy), config.ppo.keep_checkpoints)?;
+        if let Some(log) = log.as_deref_mut() {
+            metrics::log_iteration(log, &report, trainer.env_steps as i64)?;
+        }
+        if main {
+            metrics::append(&metrics_path, &report, &trainer)?;
+            if trainer.iteration % config.ppo.checkpoint_every == 0 || trainer.iteration == iterations {
+                checkpoint::save(&checkpoints, trainer.snapshot(&*policy), config.ppo.keep_checkpoints)?;
+            }
         }
         let u = &report.update;
         println!(
@@ -274,6 +318,9 @@ fn rl_stage(
             u.approx_kl,
             rl_started.elapsed().as_secs_f64()
         );
+        if group.is_distributed() {
+            distributed::check_weights(policy, group, trainer.iteration)?;
+        }
     }
     Ok(trainer.env_steps)
 }
@@ -283,8 +330,21 @@ fn percent(r: &eval::TaskResult) -> String {
 }
 
 pub fn make_env(config: &TrainConfig, task_names: &[String]) -> Result<VecEnv> {
+    make_env_shard(config, task_names, 0, 1)
+}
+
+/// Rank `rank`'s share of `env.num_envs` over `ranks` ranks: envs rank·n/W .. (rank+1)·n/W,
+/// env i running task i mod the number of tasks, in its own `env.workers` worker processes.
+pub fn make_env_shard(
+    config: &TrainConfig,
+    task_names: &[String],
+    rank: usize,
+    ranks: usize,
+) -> Result<VecEnv> {
+    let per_rank = config.env.num_envs / ranks;
+    let first = rank * per_rank;
     let mut env_config = VecEnvConfig::new(
-        (0..config.env.num_envs).map(|i| task_names[i % task_names.len()].clone()).collect(),
+        (first..first + per_rank).map(|i| task_names[i % task_names.len()].clone()).collect(),
         config.env.image_size,
         config.env.workers,
     );
@@ -298,6 +358,10 @@ pub fn make_env(config: &TrainConfig, task_names: &[String]) -> Result<VecEnv> {
 /// RL checkpoint folder (`.../checkpoints/iter-NNNNNN`) or a HF checkpoint folder. Writes
 /// `eval-<label>-t<temperature>.json` into the run folder and prints the success table.
 pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option<&Path>) -> Result<()> {
+    anyhow::ensure!(
+        !dist::World::from_env()?.is_distributed(),
+        "`vla-rl eval` runs in one process: start it without torchrun or srun"
+    );
     let run_dir = config.run_dir();
     let task_names = tasks::resolve(&config.tasks)?;
     let device = config.model.device.resolve()?;

@@ -1,0 +1,277 @@
+//! The main job with several ranks (started by torchrun or srun; docs/DISTRIBUTED.md).
+//!
+//! - Rank 0 alone runs the stages before RL (demonstrations, SFT, the evaluation before RL,
+//!   the RPRM) exactly as a single process would, writing the run folder; the other ranks wait
+//!   (`dist.stage_timeout_s`), then load what it wrote: the run folder must be on a file
+//!   system every node sees.
+//! - RL: each rank steps `env.num_envs / W` envs (groups never split) in its own env workers,
+//!   with generators seeded from (seed, iteration, rank); the trained weights are broadcast
+//!   from rank 0 first; the PPO update all-reduces the gradients (`rl::update`), so every rank
+//!   takes the same step, which is checked after every iteration (checksums).
+//! - Files: only rank 0 writes checkpoints, TensorBoard, `metrics.jsonl` and the evaluation
+//!   after RL; every rank copies its console output to `logs/rank-K.log`.
+
+use std::io::Write;
+use std::os::fd::{AsRawFd, FromRawFd};
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, ensure, Context, Result};
+use dist::{Options, ProcessGroup, World};
+use rollout::tasks;
+use tch::{Device, Tensor};
+
+use super::{
+    atomic, checkpoint, demos_stage, evaluate_and_log, finish, lock, make_env_shard, percent, rl_stage,
+    rprm_stage, sft_stage, Until,
+};
+use crate::actors::{self, Actor};
+use crate::config::{Advantage, DeviceChoice, TrainConfig};
+use crate::run::tensorboard::EventWriter;
+
+/// This rank's device: the CPU, or with `model.device = "cuda"` the GPU of its local rank.
+fn rank_device(config: &TrainConfig, world: &World) -> Result<Device> {
+    match config.model.device {
+        DeviceChoice::Cpu => Ok(Device::Cpu),
+        DeviceChoice::Cuda(_) => {
+            let count = tch::Cuda::device_count().max(0) as usize;
+            ensure!(
+                world.local_rank < count,
+                "rank {} (local rank {}) needs GPU {} but this node has {count}: start one process per GPU",
+                world.rank,
+                world.local_rank,
+                world.local_rank
+            );
+            Ok(Device::Cuda(world.local_rank))
+        }
+    }
+}
+
+/// The checks of a data-parallel config: the envs and their groups divide over the ranks.
+fn check_shards(config: &TrainConfig, ranks: usize) -> Result<()> {
+    let (n, p) = (config.env.num_envs, &config.ppo);
+    ensure!(
+        n.is_multiple_of(ranks),
+        "env.num_envs = {n} does not divide over {ranks} ranks: choose a multiple of {ranks}"
+    );
+    if p.advantage == Advantage::Group {
+        ensure!(
+            (n / ranks).is_multiple_of(p.group_size),
+            "env.num_envs = {n} over {ranks} ranks is {} envs each, not a whole number of groups of \
+             ppo.group_size = {} (groups are never split across ranks)",
+            n / ranks,
+            p.group_size
+        );
+    }
+    Ok(())
+}
+
+pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World) -> Result<()> {
+    let started = Instant::now();
+    let (rank, ranks) = (world.rank, world.world_size);
+    let task_names = tasks::resolve(&config.tasks)?;
+    check_shards(config, ranks)?;
+    let device = rank_device(config, world)?;
+    let run_dir = config.run_dir();
+    if until == Until::All && !resume {
+        if let Some(dir) = checkpoint::latest(&run_dir.join("checkpoints")) {
+            bail!(
+                "{} already holds RL checkpoints (newest {}): pass --resume to continue that run, or \
+                 choose another run_name",
+                run_dir.display(),
+                dir.display()
+            );
+        }
+    }
+    let logs = run_dir.join("logs");
+    std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
+    tee_output(&logs.join(format!("rank-{rank}.log")))?;
+    let d = &config.dist;
+    let options = Options {
+        timeout: Duration::from_secs_f64(d.timeout_s),
+        stage_timeout: Duration::from_secs_f64(d.stage_timeout_s),
+        bucket_bytes: (d.bucket_mb * (1 << 20) as f64) as usize,
+        device,
+    };
+    let group = Arc::new(ProcessGroup::new(world, options)?);
+    println!(
+        "rank {rank} of {ranks} ({:?} launcher, {} backend, {}): {} of {} envs",
+        world.launcher,
+        group.backend(),
+        if device == Device::Cpu { "cpu".to_string() } else { format!("{device:?}") },
+        config.env.num_envs / ranks,
+        config.env.num_envs
+    );
+    tch::manual_seed(config.seed as i64);
+
+    // The stages before RL: rank 0 alone, as a single process runs them.
+    let mut lead = None;
+    let mut _lock = None;
+    if world.is_main() {
+        _lock = Some(lock::RunLock::acquire(&run_dir)?);
+        for dir in [run_dir.clone(), run_dir.join("checkpoints"), run_dir.join("rprm")] {
+            atomic::clean(&dir)?;
+        }
+        atomic::write(&run_dir.join("config.toml"), toml::to_string_pretty(config)?)?;
+        let mut log = EventWriter::create(&run_dir.join("tb"))?;
+        let demo_dir = demos_stage(config, &task_names, &run_dir)?;
+        if until > Until::Demos {
+            let mut policy = sft_stage(config, &run_dir, &demo_dir, device, &mut log)?;
+            if until == Until::All {
+                let mut env = make_env_shard(config, &task_names, rank, ranks)?;
+                println!(
+                    "[3/4] evaluating the SFT policy: {} episodes per task from random init states (seeds {}..), on rank 0's {} envs",
+                    config.eval.episodes_per_task,
+                    config.eval.seed,
+                    env.num_envs()
+                );
+                let before = evaluate_and_log(
+                    config,
+                    &mut *policy,
+                    &mut env,
+                    &task_names,
+                    &run_dir,
+                    &mut log,
+                    "eval_before",
+                    0,
+                )?;
+                println!("      success {}", percent(&before.overall));
+                let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, &demo_dir, device)?;
+                lead = Some((log, policy, env, before, rprm));
+            }
+        }
+    }
+    group.wait_for_stage("rank 0's stages before RL (demos, SFT, evaluation, RPRM)")?;
+    if until < Until::All {
+        return Ok(());
+    }
+    let (mut log, mut policy, mut env, before, rprm) = match lead {
+        Some((log, policy, env, before, rprm)) => (Some(log), policy, env, Some(before), rprm),
+        None => {
+            let (policy, env, rprm) = follow(config, &task_names, world, device)?;
+            (None, policy, env, None, rprm)
+        }
+    };
+    let env_steps = rl_stage(
+        config,
+        &mut *policy,
+        &mut env,
+        &task_names,
+        rprm,
+        resume,
+        &run_dir,
+        log.as_mut(),
+        &group,
+        device,
+    )?;
+    match (log.as_mut(), before) {
+        (Some(log), Some(before)) => {
+            finish(config, &mut *policy, &mut env, &task_names, &run_dir, log, &before, env_steps, started)
+        }
+        _ => {
+            println!("rank {rank}: RL done ({:.0} s); rank 0 evaluates", started.elapsed().as_secs_f64());
+            Ok(())
+        }
+    }
+}
+
+/// A rank other than 0 after the stages before RL: the policy, its env shard and the RPRM from
+/// what rank 0 wrote into the run folder.
+fn follow(
+    config: &TrainConfig,
+    task_names: &[String],
+    world: &World,
+    device: Device,
+) -> Result<(Box<dyn Actor>, rollout::VecEnv, Option<std::path::PathBuf>)> {
+    let run_dir = config.run_dir();
+    let unseen = |what: &Path| {
+        anyhow::anyhow!(
+            "rank {} does not see {}, which rank 0 wrote: the run folder ({}) must be on a file system \
+             every node shares",
+            world.rank,
+            what.display(),
+            run_dir.display()
+        )
+    };
+    let sft_dir = run_dir.join("sft");
+    let init = if config.sft.steps > 0 {
+        if !sft_dir.join("config.json").is_file() {
+            return Err(unseen(&sft_dir));
+        }
+        sft_dir.to_string_lossy().into_owned()
+    } else {
+        config.initial_actor().to_string()
+    };
+    let mut policy = actors::create(config, &init, &run_dir, device)?;
+    let mut env = make_env_shard(config, task_names, world.rank, world.world_size)?;
+    let demo_dir =
+        if config.demos.dir.is_empty() { run_dir.join("demos") } else { config.demos.dir.clone().into() };
+    let rprm = if config.reward.kind == reward_model::shaping::Kind::Sparse {
+        None
+    } else {
+        let model = super::rprm::model_dir(config);
+        if !model.join(reward_model::model::META_FILE).is_file() {
+            return Err(unseen(&model));
+        }
+        rprm_stage(config, &mut *policy, &mut env, task_names, &demo_dir, device)?
+    };
+    Ok((policy, env, rprm))
+}
+
+/// The trained variables (actor's, then critic's, each in name order) the ranks keep equal.
+fn trained(policy: &mut dyn Actor) -> Vec<Tensor> {
+    let (actor, critic) = policy.trained_mut();
+    let mut out = Vec::new();
+    for vs in [&*actor, &*critic] {
+        let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        out.extend(vars.into_iter().map(|(_, t)| t));
+    }
+    out
+}
+
+/// The checksum of the trained weights (actor, critic).
+pub fn weights_checksum(policy: &dyn Actor) -> u64 {
+    dist::checksum(policy.actor_vs()) ^ dist::checksum(policy.critic_vs()).rotate_left(1)
+}
+
+/// Rank 0's trained weights to every rank (the frozen rest comes from the same files), checked.
+pub fn broadcast_weights(policy: &mut dyn Actor, group: &ProcessGroup) -> Result<()> {
+    group.broadcast(&trained(policy), 0).context("broadcasting rank 0's initial weights")?;
+    group.ensure_same(weights_checksum(policy), "the trained weights after rank 0's broadcast")
+}
+
+/// Every rank holds the same trained weights after `iteration` (the step is the same on all).
+pub fn check_weights(policy: &dyn Actor, group: &ProcessGroup, iteration: usize) -> Result<()> {
+    let sum = weights_checksum(policy);
+    println!("      rank {} weights after iteration {iteration}: {sum:016x}", group.rank());
+    group.ensure_same(sum, &format!("the trained weights after iteration {iteration}"))
+}
+
+/// Copies this process's stdout and stderr into `path` as well: one `tee -a` child per stream,
+/// so what is written last (an error included) still reaches the file after this process
+/// exits. The env workers inherit the same streams.
+fn tee_output(path: &Path) -> Result<()> {
+    std::io::stdout().flush()?;
+    std::io::stderr().flush()?;
+    for fd in [1, 2] {
+        // SAFETY: dup of a standard stream; the new descriptor is handed to the child below.
+        let console = unsafe { libc::dup(fd) };
+        ensure!(console >= 0, "dup({fd}) failed");
+        // SAFETY: `console` is a fresh descriptor owned by nothing else.
+        let console = unsafe { Stdio::from_raw_fd(console) };
+        let child = Command::new("tee")
+            .arg("-a")
+            .arg(path)
+            .stdin(Stdio::piped())
+            .stdout(console)
+            .spawn()
+            .with_context(|| format!("starting `tee -a {}`", path.display()))?;
+        let pipe = child.stdin.as_ref().context("tee's stdin")?;
+        // SAFETY: both descriptors are open; fd now writes into tee's pipe.
+        ensure!(unsafe { libc::dup2(pipe.as_raw_fd(), fd) } >= 0, "dup2 onto fd {fd} failed");
+    }
+    Ok(())
+}
