@@ -1,7 +1,8 @@
 //! Data parallelism through the real program, Gloo on loopback, 2 ranks started by torchrun:
 //! one PPO step on a batch split over the ranks is the single process's step on the union;
 //! a 2-rank main job keeps the ranks' weights equal and reruns to the same metrics; without
-//! launcher variables the main job is the single process it was (a golden metrics file).
+//! launcher variables the main job is the single process it was (a golden metrics file); the
+//! all-reduce benchmark runs both its sides.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -182,4 +183,25 @@ fn without_launcher_variables_the_metrics_are_line_for_line_unchanged() {
         &Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/golden/single-process-gae.metrics.jsonl"),
     );
     assert_eq!(read(&runs.path().join("gae/metrics.jsonl")), golden);
+}
+
+/// `vla-rl bench allreduce` end to end at its smallest (no speed asserted: the machine is
+/// shared; docs/DISTRIBUTED.md has the measurements): both sides ran and reported a time.
+#[test]
+fn the_allreduce_bench_times_both_sides() {
+    let out = Command::new(EXE)
+        .args(["bench", "allreduce", "--cases", "one,tiny", "--reps", "2", "--rounds", "1"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    let report = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(report.contains("CPU: "), "{report}");
+    for case in ["one", "tiny"] {
+        let line = report.lines().find(|l| l.starts_with(&format!("| {case} |"))).expect(case);
+        let cells: Vec<&str> = line.trim_matches('|').split('|').map(str::trim).collect();
+        for k in [5, 6, 8, 9] {
+            let ms: f64 = cells[k].parse().unwrap_or_else(|_| panic!("{case}: cell {k} of {line}"));
+            assert!(ms.is_finite() && ms > 0.0, "{line}");
+        }
+    }
 }

@@ -2,6 +2,7 @@
 //! share: the case arguments, medians of timed runs, the Python baselines' JSON and paths.
 
 pub mod actor;
+pub mod allreduce;
 pub mod decode;
 pub mod rollout;
 pub mod update;
@@ -25,6 +26,9 @@ pub enum BenchCommand {
     /// Env-steps/s of a full PPO rollout (actor + envs + buffer), per-stage breakdown, and with
     /// --baseline the PyTorch + HF + AsyncVectorEnv loop side by side.
     Rollout(rollout::RolloutBenchArgs),
+    /// The gradient all-reduce per optimiser step on Gloo (tiny LoRA, OpenVLA-7B r32 LoRA),
+    /// through the trainer's torch.distributed route and from plain Python, under torchrun.
+    Allreduce(allreduce::AllreduceBenchArgs),
 }
 
 /// What to measure, for every model benchmark.
@@ -54,6 +58,7 @@ pub fn run(command: BenchCommand) -> Result<()> {
         BenchCommand::Update(args) => update::run(args),
         BenchCommand::Actor(args) => actor::run(args),
         BenchCommand::Rollout(args) => rollout::run(args),
+        BenchCommand::Allreduce(args) => allreduce::run(args),
     }
 }
 
