@@ -89,7 +89,8 @@ fn tiny_job(runs: &Path, run_name: &str, extra: &[&str]) -> Vec<String> {
         "ppo.minibatch_size=8".into(),
         "ppo.critic_warmup_iterations=0".into(),
         "ppo.checkpoint_every=1".into(),
-        "eval.episodes_per_task=1".into(),
+        // 4 episodes: 2 on each rank's 2 envs.
+        "eval.episodes_per_task=4".into(),
         // No reward without a success: the entropy bonus is what moves the actor.
         "ppo.entropy_coef=0.01".into(),
         "dist.timeout_s=120.0".into(),
@@ -134,6 +135,17 @@ fn a_two_rank_run_keeps_equal_weights_and_reruns_to_the_same_metrics() {
     assert!(second.status.success(), "2-rank rerun failed:\n{}", text(&second));
     assert_eq!(read(&runs.path().join("b/metrics.jsonl")), metrics);
     assert_eq!(checksums(&read(&runs.path().join("b/logs/rank-1.log"))), c1);
+
+    // The evaluation the ranks shared is one process's evaluation of the same policy.
+    let single = Command::new(EXE).args(tiny_job(runs.path(), "a", &[])).arg("eval").output().unwrap();
+    assert!(single.status.success(), "single-process eval failed:\n{}", text(&single));
+    let table = |path: &Path| {
+        let v: serde_json::Value = serde_json::from_str(&read(path)).unwrap();
+        (v["tasks"].clone(), v["overall"].clone(), v["rerun"].clone(), v["lost"].clone())
+    };
+    let shared = table(&a.join("eval_after.json"));
+    assert_eq!(shared.1["episodes"], 4, "{shared:?}");
+    assert_eq!(table(&a.join("eval-iter-000002-t0.json")), shared);
 }
 
 #[test]

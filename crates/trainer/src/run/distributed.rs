@@ -1,19 +1,20 @@
 //! The main job with several ranks (started by torchrun or srun; docs/DISTRIBUTED.md).
 //!
-//! - Rank 0 alone runs the stages before RL (demonstrations, SFT, the evaluation before RL,
-//!   the RPRM) exactly as a single process would, writing the run folder; the other ranks wait
-//!   (`dist.stage_timeout_s`), then load what it wrote: the run folder must be on a file
-//!   system every node sees.
+//! - Rank 0 alone runs the demonstrations, SFT and the RPRM exactly as a single process
+//!   would, writing the run folder; the other ranks wait (`dist.stage_timeout_s`), then load
+//!   what it wrote: the run folder must be on a file system every node sees.
+//! - Both evaluations are shared: each rank runs its shard of the held-out episodes
+//!   (`eval::Shard`) on its envs, and rank 0 writes the union's table.
 //! - RL: each rank steps `env.num_envs / W` envs (groups never split) in its own env workers,
 //!   with generators seeded from (seed, iteration, rank); the trained weights are broadcast
 //!   from rank 0 first; the PPO update all-reduces the gradients (`rl::update`), so every rank
 //!   takes the same step, which is checked after every iteration (checksums).
-//! - Files: only rank 0 writes checkpoints, TensorBoard, `metrics.jsonl` and the evaluation
-//!   after RL; every rank copies its console output to `logs/rank-K.log`.
+//! - Files: only rank 0 writes checkpoints, TensorBoard, `metrics.jsonl` and the evaluations;
+//!   every rank copies its console output to `logs/rank-K.log`.
 
 use std::io::Write;
 use std::os::fd::{AsRawFd, FromRawFd};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -106,7 +107,7 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
     );
     tch::manual_seed(config.seed as i64);
 
-    // The stages before RL: rank 0 alone, as a single process runs them.
+    // Demonstrations and SFT: rank 0 alone, as a single process runs them.
     let mut lead = None;
     let mut _lock = None;
     if world.is_main() {
@@ -118,41 +119,44 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
         let mut log = EventWriter::create(&run_dir.join("tb"))?;
         let demo_dir = demos_stage(config, &task_names, &run_dir)?;
         if until > Until::Demos {
-            let mut policy = sft_stage(config, &run_dir, &demo_dir, device, &mut log)?;
-            if until == Until::All {
-                let mut env = make_env_shard(config, &task_names, rank, ranks)?;
-                println!(
-                    "[3/4] evaluating the SFT policy: {} episodes per task from random init states (seeds {}..), on rank 0's {} envs",
-                    config.eval.episodes_per_task,
-                    config.eval.seed,
-                    env.num_envs()
-                );
-                let before = evaluate_and_log(
-                    config,
-                    &mut *policy,
-                    &mut env,
-                    &task_names,
-                    &run_dir,
-                    &mut log,
-                    "eval_before",
-                    0,
-                )?;
-                println!("      success {}", percent(&before.overall));
-                let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, &demo_dir, device)?;
-                lead = Some((log, policy, env, before, rprm));
-            }
+            let policy = sft_stage(config, &run_dir, &demo_dir, device, &mut log)?;
+            lead = Some((log, policy, demo_dir));
         }
     }
-    group.wait_for_stage("rank 0's stages before RL (demos, SFT, evaluation, RPRM)")?;
+    group.wait_for_stage("rank 0's demonstrations and SFT")?;
     if until < Until::All {
         return Ok(());
     }
-    let (mut log, mut policy, mut env, before, rprm) = match lead {
-        Some((log, policy, env, before, rprm)) => (Some(log), policy, env, Some(before), rprm),
-        None => {
-            let (policy, env, rprm) = follow(config, &task_names, world, device)?;
-            (None, policy, env, None, rprm)
-        }
+    let (mut log, mut policy, demo_dir) = match lead {
+        Some((log, policy, demo_dir)) => (Some(log), policy, demo_dir),
+        None => (None, follow_sft(config, world, device)?, demo_dir(config)),
+    };
+    let mut env = make_env_shard(config, &task_names, rank, ranks)?;
+    println!(
+        "[3/4] evaluating the SFT policy: {} episodes per task from random init states (seeds {}..), \
+         shared by {ranks} ranks",
+        config.eval.episodes_per_task, config.eval.seed,
+    );
+    let before = evaluate_and_log(
+        config,
+        &mut *policy,
+        &mut env,
+        &task_names,
+        &run_dir,
+        log.as_mut(),
+        "eval_before",
+        0,
+        &group,
+    )?;
+    println!("      success {}", percent(&before.overall));
+    // The RPRM: rank 0 alone again (on its envs); the others then load it.
+    let rprm = if world.is_main() {
+        let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, &demo_dir, device)?;
+        group.wait_for_stage("rank 0's RPRM")?;
+        rprm
+    } else {
+        group.wait_for_stage("rank 0's RPRM")?;
+        follow_rprm(config, &mut *policy, &mut env, &task_names, &demo_dir, world, device)?
     };
     let env_steps = rl_stage(
         config,
@@ -166,58 +170,71 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
         &group,
         device,
     )?;
-    match (log.as_mut(), before) {
-        (Some(log), Some(before)) => {
-            finish(config, &mut *policy, &mut env, &task_names, &run_dir, log, &before, env_steps, started)
-        }
-        _ => {
-            println!("rank {rank}: RL done ({:.0} s); rank 0 evaluates", started.elapsed().as_secs_f64());
-            Ok(())
-        }
+    finish(
+        config,
+        &mut *policy,
+        &mut env,
+        &task_names,
+        &run_dir,
+        log.as_mut(),
+        &before,
+        env_steps,
+        started,
+        &group,
+    )
+}
+
+fn demo_dir(config: &TrainConfig) -> PathBuf {
+    if config.demos.dir.is_empty() {
+        config.run_dir().join("demos")
+    } else {
+        config.demos.dir.clone().into()
     }
 }
 
-/// A rank other than 0 after the stages before RL: the policy, its env shard and the RPRM from
-/// what rank 0 wrote into the run folder.
-fn follow(
-    config: &TrainConfig,
-    task_names: &[String],
-    world: &World,
-    device: Device,
-) -> Result<(Box<dyn Actor>, rollout::VecEnv, Option<std::path::PathBuf>)> {
+fn unseen(world: &World, run_dir: &Path, what: &Path) -> anyhow::Error {
+    anyhow::anyhow!(
+        "rank {} does not see {}, which rank 0 wrote: the run folder ({}) must be on a file system \
+         every node shares",
+        world.rank,
+        what.display(),
+        run_dir.display()
+    )
+}
+
+/// A rank other than 0 after rank 0's SFT: the policy from what rank 0 wrote.
+fn follow_sft(config: &TrainConfig, world: &World, device: Device) -> Result<Box<dyn Actor>> {
     let run_dir = config.run_dir();
-    let unseen = |what: &Path| {
-        anyhow::anyhow!(
-            "rank {} does not see {}, which rank 0 wrote: the run folder ({}) must be on a file system \
-             every node shares",
-            world.rank,
-            what.display(),
-            run_dir.display()
-        )
-    };
     let sft_dir = run_dir.join("sft");
     let init = if config.sft.steps > 0 {
         if !sft_dir.join("config.json").is_file() {
-            return Err(unseen(&sft_dir));
+            return Err(unseen(world, &run_dir, &sft_dir));
         }
         sft_dir.to_string_lossy().into_owned()
     } else {
         config.initial_actor().to_string()
     };
-    let mut policy = actors::create(config, &init, &run_dir, device)?;
-    let mut env = make_env_shard(config, task_names, world.rank, world.world_size)?;
-    let demo_dir =
-        if config.demos.dir.is_empty() { run_dir.join("demos") } else { config.demos.dir.clone().into() };
-    let rprm = if config.reward.kind == reward_model::shaping::Kind::Sparse {
-        None
-    } else {
-        let model = super::rprm::model_dir(config);
-        if !model.join(reward_model::model::META_FILE).is_file() {
-            return Err(unseen(&model));
-        }
-        rprm_stage(config, &mut *policy, &mut env, task_names, &demo_dir, device)?
-    };
-    Ok((policy, env, rprm))
+    actors::create(config, &init, &run_dir, device)
+}
+
+/// A rank other than 0 after rank 0's RPRM stage: the reward model rank 0 trained.
+fn follow_rprm(
+    config: &TrainConfig,
+    policy: &mut dyn Actor,
+    env: &mut rollout::VecEnv,
+    task_names: &[String],
+    demo_dir: &Path,
+    world: &World,
+    device: Device,
+) -> Result<Option<PathBuf>> {
+    if config.reward.kind == reward_model::shaping::Kind::Sparse {
+        return Ok(None);
+    }
+    let model = super::rprm::model_dir(config);
+    if !model.join(reward_model::model::META_FILE).is_file() {
+        return Err(unseen(world, &config.run_dir(), &model));
+    }
+    rprm_stage(config, policy, env, task_names, demo_dir, device)
 }
 
 /// The trained variables (actor's, then critic's, each in name order) the ranks keep equal.

@@ -5,7 +5,7 @@ use std::collections::VecDeque;
 
 use anyhow::Result;
 use rollout::{ResetSpec, VecEnv};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
 use crate::actors::Actor;
@@ -13,7 +13,7 @@ use crate::progress::progress;
 use crate::run::record::EpisodeRecorder;
 use crate::stats::wilson_interval;
 
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct TaskResult {
     pub episodes: u64,
     pub successes: u64,
@@ -22,7 +22,7 @@ pub struct TaskResult {
     pub high: f64,
 }
 
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct EvalReport {
     pub tasks: BTreeMap<String, TaskResult>,
     pub overall: TaskResult,
@@ -35,6 +35,58 @@ pub struct EvalReport {
     pub frames: Vec<Vec<u8>>,
 }
 
+/// Which of the held-out episodes a process runs, with several ranks: episode i of the whole
+/// list (every task's episodes in task order) when i mod `ranks` = `rank`. Counts summed over
+/// the ranks are the single process's (`EvalReport::merge`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shard {
+    pub rank: usize,
+    pub ranks: usize,
+}
+
+impl Shard {
+    /// One process runs every episode.
+    pub const ALL: Shard = Shard { rank: 0, ranks: 1 };
+}
+
+impl EvalReport {
+    fn from_counts(
+        counts: BTreeMap<String, (u64, u64)>,
+        rerun: u64,
+        lost: u64,
+        frames: Vec<Vec<u8>>,
+    ) -> Self {
+        let mut report = EvalReport { frames, rerun, lost, ..Default::default() };
+        let (mut s_all, mut e_all) = (0, 0);
+        for (task, (s, e)) in counts {
+            s_all += s;
+            e_all += e;
+            report.tasks.insert(task, result(s, e));
+        }
+        report.overall = result(s_all, e_all);
+        report
+    }
+
+    /// The report of the union of the shards' episodes (their counts summed), with the first
+    /// part's frames (rank 0 runs episode 0, the one a single process films).
+    pub fn merge(parts: Vec<EvalReport>) -> EvalReport {
+        let mut counts: BTreeMap<String, (u64, u64)> = BTreeMap::new();
+        let (mut rerun, mut lost) = (0, 0);
+        let mut frames = None;
+        for part in parts {
+            for (task, r) in part.tasks {
+                let c = counts.entry(task).or_default();
+                c.0 += r.successes;
+                c.1 += r.episodes;
+            }
+            rerun += part.rerun;
+            lost += part.lost;
+            frames.get_or_insert(part.frames);
+        }
+        EvalReport::from_counts(counts, rerun, lost, frames.unwrap_or_default())
+    }
+}
+
 fn result(successes: u64, episodes: u64) -> TaskResult {
     let (low, high) = wilson_interval(successes, episodes, 1.959964);
     TaskResult { episodes, successes, rate: successes as f64 / episodes.max(1) as f64, low, high }
@@ -45,7 +97,8 @@ fn result(successes: u64, episodes: u64) -> TaskResult {
 /// handful of fixed held-out states (which a greedy policy in a deterministic simulator would
 /// replay identically) every episode is an independent draw, as the Wilson interval assumes.
 /// An episode cut by an env fault is run again from the same init state; cut again, it is
-/// reported as lost.
+/// reported as lost. `shard`: which of these episodes this process runs.
+#[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     policy: &mut dyn Actor,
     env: &mut VecEnv,
@@ -53,16 +106,13 @@ pub fn evaluate(
     episodes_per_task: usize,
     seed: u64,
     temperature: f64,
+    shard: Shard,
     mut record: Option<&mut EpisodeRecorder>,
 ) -> Result<EvalReport> {
     let mut queue: VecDeque<ResetSpec> = VecDeque::new();
     let mut retried: std::collections::BTreeSet<(String, u64)> = Default::default();
     let (mut rerun, mut lost) = (0u64, 0u64);
-    for task in tasks {
-        for e in 0..episodes_per_task {
-            queue.push_back(ResetSpec { task: task.clone(), init_state: None, seed: seed + e as u64 });
-        }
-    }
+    queue.extend(episodes(tasks, episodes_per_task, seed, shard));
     let total = queue.len();
     let n = env.num_envs();
     // Each env holds the episode it runs and the one it starts next (handed to the engine in
@@ -147,15 +197,20 @@ pub fn evaluate(
         }
     }
     bar.finish_and_clear();
-    let mut report = EvalReport { frames, rerun, lost, ..Default::default() };
-    let (mut s_all, mut e_all) = (0, 0);
-    for (task, (s, e)) in counts {
-        s_all += s;
-        e_all += e;
-        report.tasks.insert(task, result(s, e));
-    }
-    report.overall = result(s_all, e_all);
-    Ok(report)
+    Ok(EvalReport::from_counts(counts, rerun, lost, frames))
+}
+
+/// The held-out episodes `shard` runs: episode e of a task starts from the random init state
+/// of seed `seed + e`.
+fn episodes(tasks: &[String], episodes_per_task: usize, seed: u64, shard: Shard) -> Vec<ResetSpec> {
+    let all = tasks.iter().flat_map(|task| {
+        (0..episodes_per_task).map(move |e| ResetSpec {
+            task: task.clone(),
+            init_state: None,
+            seed: seed + e as u64,
+        })
+    });
+    all.enumerate().filter(|(i, _)| i % shard.ranks == shard.rank).map(|(_, spec)| spec).collect()
 }
 
 fn filler(env: &VecEnv, i: usize) -> ResetSpec {
@@ -189,4 +244,53 @@ pub fn table(before: &EvalReport, after: &EvalReport) -> String {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shards_split_the_episodes_exactly() {
+        let tasks = vec!["a".to_string(), "b".to_string(), "c".to_string()];
+        let key = |s: &ResetSpec| (s.task.clone(), s.seed);
+        let all: Vec<_> = episodes(&tasks, 5, 100, Shard::ALL).iter().map(key).collect();
+        assert_eq!(all.len(), 15);
+        assert_eq!(all[0], ("a".to_string(), 100));
+        assert_eq!(all[14], ("c".to_string(), 104));
+        for ranks in [2, 4, 16] {
+            let mut union: Vec<_> = (0..ranks)
+                .flat_map(|rank| {
+                    episodes(&tasks, 5, 100, Shard { rank, ranks }).iter().map(key).collect::<Vec<_>>()
+                })
+                .collect();
+            let sizes: Vec<usize> =
+                (0..ranks).map(|rank| episodes(&tasks, 5, 100, Shard { rank, ranks }).len()).collect();
+            assert!(
+                sizes.iter().max().unwrap() - sizes.iter().min().unwrap() <= 1,
+                "{ranks} ranks: {sizes:?}"
+            );
+            union.sort();
+            let mut want = all.clone();
+            want.sort();
+            assert_eq!(union, want, "{ranks} ranks");
+        }
+    }
+
+    #[test]
+    fn merged_counts_are_the_union_s() {
+        let part = |rows: &[(&str, u64, u64)], rerun, lost| {
+            let counts = rows.iter().map(|&(t, s, e)| (t.to_string(), (s, e))).collect();
+            EvalReport::from_counts(counts, rerun, lost, vec![vec![7u8]])
+        };
+        let merged =
+            EvalReport::merge(vec![part(&[("a", 1, 3), ("b", 0, 2)], 1, 0), part(&[("a", 2, 2)], 0, 1)]);
+        let whole = part(&[("a", 3, 5), ("b", 0, 2)], 1, 1);
+        assert_eq!(merged.tasks, whole.tasks);
+        assert_eq!(merged.overall, whole.overall);
+        assert_eq!((merged.rerun, merged.lost, merged.frames.len()), (1, 1, 1));
+        // What travels between ranks: the counts, not the frames.
+        let back: EvalReport = serde_json::from_str(&serde_json::to_string(&merged).unwrap()).unwrap();
+        assert_eq!((back.tasks, back.overall, back.frames.len()), (whole.tasks, whole.overall, 0));
+    }
 }

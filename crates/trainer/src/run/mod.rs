@@ -28,7 +28,7 @@ use crate::config::TrainConfig;
 use crate::demos::DemoSet;
 use crate::rl::curriculum::{Curriculum, Pair};
 use crate::rl::{PpoTrainer, RewardShaper};
-use eval::{evaluate, table, EvalReport};
+use eval::{evaluate, table, EvalReport, Shard};
 use record::EpisodeRecorder;
 use reward_model::shaping::Kind as RewardKind;
 use tensorboard::EventWriter;
@@ -93,11 +93,20 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
         "[3/4] evaluating the SFT policy: {} episodes per task from random init states (seeds {}..)",
         config.eval.episodes_per_task, config.eval.seed
     );
-    let before =
-        evaluate_and_log(config, &mut *policy, &mut env, &task_names, &run_dir, &mut log, "eval_before", 0)?;
+    let group = Arc::new(ProcessGroup::single());
+    let before = evaluate_and_log(
+        config,
+        &mut *policy,
+        &mut env,
+        &task_names,
+        &run_dir,
+        Some(&mut log),
+        "eval_before",
+        0,
+        &group,
+    )?;
     println!("      success {}", percent(&before.overall));
     let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, &demo_dir, device)?;
-    let group = Arc::new(ProcessGroup::single());
     let env_steps = rl_stage(
         config,
         &mut *policy,
@@ -110,10 +119,22 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
         &group,
         device,
     )?;
-    finish(config, &mut *policy, &mut env, &task_names, &run_dir, &mut log, &before, env_steps, started)
+    finish(
+        config,
+        &mut *policy,
+        &mut env,
+        &task_names,
+        &run_dir,
+        Some(&mut log),
+        &before,
+        env_steps,
+        started,
+        &group,
+    )
 }
 
-/// After RL: the held-out evaluation again, the before/after table, where things are.
+/// After RL: the held-out evaluation again (on every rank's envs), the before/after table,
+/// where things are (rank 0: `log` is `None` on the others).
 #[allow(clippy::too_many_arguments)]
 fn finish(
     config: &TrainConfig,
@@ -121,12 +142,22 @@ fn finish(
     env: &mut VecEnv,
     task_names: &[String],
     run_dir: &Path,
-    log: &mut EventWriter,
+    log: Option<&mut EventWriter>,
     before: &EvalReport,
     env_steps: u64,
     started: Instant,
+    group: &ProcessGroup,
 ) -> Result<()> {
-    let after = evaluate_and_log(config, policy, env, task_names, run_dir, log, "eval_after", env_steps)?;
+    let after =
+        evaluate_and_log(config, policy, env, task_names, run_dir, log, "eval_after", env_steps, group)?;
+    if !group.world().is_main() {
+        println!(
+            "rank {}: done ({:.0} s); rank 0 writes the results",
+            group.rank(),
+            started.elapsed().as_secs_f64()
+        );
+        return Ok(());
+    }
     let results = table(before, &after);
     atomic::write(&run_dir.join("results.md"), &results)?;
     println!("\nSuccess on held-out init states (Wilson 95% intervals), SFT -> after RL:\n\n{results}");
@@ -423,6 +454,7 @@ pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option
         e.episodes_per_task,
         e.seed,
         e.temperature,
+        Shard::ALL,
         recorder.as_mut(),
     )?;
     if let (Some(r), Some(dir)) = (recorder.as_mut(), save_episodes) {
@@ -438,7 +470,9 @@ pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option
 }
 
 /// The held-out evaluation (the same episodes before and after RL), written to `<tag>.json`
-/// and TensorBoard.
+/// and TensorBoard where there is a `log` (rank 0). With several ranks each runs its shard of
+/// the episodes (`Shard`) on its envs and every rank gets the union's report: the same
+/// episodes and, greedy, the same table as one process.
 #[allow(clippy::too_many_arguments)]
 fn evaluate_and_log(
     config: &TrainConfig,
@@ -446,13 +480,29 @@ fn evaluate_and_log(
     env: &mut VecEnv,
     tasks: &[String],
     run_dir: &Path,
-    log: &mut EventWriter,
+    log: Option<&mut EventWriter>,
     tag: &str,
     step: u64,
+    group: &ProcessGroup,
 ) -> Result<EvalReport> {
     let e = &config.eval;
-    let report = evaluate(policy, env, tasks, e.episodes_per_task, e.seed, e.temperature, None)?;
-    write_eval(&run_dir.join(format!("{tag}.json")), &report, log, tag, step as i64)?;
+    let shard = Shard { rank: group.rank(), ranks: group.world_size() };
+    let mut report = evaluate(policy, env, tasks, e.episodes_per_task, e.seed, e.temperature, shard, None)?;
+    if group.is_distributed() {
+        let parts = group
+            .all_gather_bytes(&serde_json::to_vec(&report)?)
+            .with_context(|| format!("gathering the ranks' {tag} episodes"))?;
+        let mut parts: Vec<EvalReport> = parts
+            .iter()
+            .map(|p| serde_json::from_slice(p).context("a rank's evaluation report"))
+            .collect::<Result<_>>()?;
+        // Frames do not travel: rank 0 films episode 0 itself, as a single process does.
+        parts[0].frames = std::mem::take(&mut report.frames);
+        report = EvalReport::merge(parts);
+    }
+    if let Some(log) = log {
+        write_eval(&run_dir.join(format!("{tag}.json")), &report, log, tag, step as i64)?;
+    }
     Ok(report)
 }
 

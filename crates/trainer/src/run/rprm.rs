@@ -14,7 +14,7 @@ use tch::Device;
 
 use crate::actors::Actor;
 use crate::config::TrainConfig;
-use crate::run::eval::evaluate;
+use crate::run::eval::{evaluate, Shard};
 use crate::run::record::EpisodeRecorder;
 
 /// `<run>/rprm`: `rollouts/` (the policy's episodes), `model/` (the trained RPRM).
@@ -58,6 +58,7 @@ pub fn collect(
         t.rollout_episodes,
         t.rollout_seed,
         config.ppo.temperature,
+        Shard::ALL,
         Some(&mut recorder),
     )?;
     recorder.write_index()?;
