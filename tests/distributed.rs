@@ -1,11 +1,13 @@
 //! Data parallelism through the real program, Gloo on loopback, 2 ranks started by torchrun:
 //! one PPO step on a batch split over the ranks is the single process's step on the union;
-//! a 2-rank main job keeps the ranks' weights equal and reruns to the same metrics; without
+//! a 2-rank main job keeps the ranks' weights equal, shares its evaluation, and with a rank
+//! killed under `torchrun --max-restarts 1` restarts to the same metrics; without
 //! launcher variables the main job is the single process it was (a golden metrics file); the
 //! all-reduce benchmark runs both its sides.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Command, Output, Stdio};
+use std::time::{Duration, Instant};
 
 use tch::Tensor;
 
@@ -14,12 +16,18 @@ const EXE: &str = env!("CARGO_BIN_EXE_vla-rl");
 /// torchrun of `$VLA_RL_VENV`, else of the workspace's venv, as `python -m torch.distributed.run`
 /// (the project's thin `.venv` has no `bin/torchrun` of its own).
 fn torchrun(ranks: usize) -> Command {
+    torchrun_with(ranks, &[])
+}
+
+/// torchrun with launcher options of its own (`--max-restarts`).
+fn torchrun_with(ranks: usize, options: &[&str]) -> Command {
     let venv = std::env::var_os("VLA_RL_VENV")
         .map(PathBuf::from)
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv"));
     let mut c = Command::new(venv.join("bin/python"));
     c.args(["-m", "torch.distributed.run", "--standalone", "--nproc-per-node"])
         .arg(ranks.to_string())
+        .args(options)
         .args(["--no-python", EXE])
         .env("MUJOCO_GL", "egl");
     c
@@ -99,6 +107,25 @@ fn tiny_job(runs: &Path, run_name: &str, extra: &[&str]) -> Vec<String> {
     sets.iter().flat_map(|s| ["--set".to_string(), s.clone()]).collect()
 }
 
+/// The pid of the main-job process of rank `rank` writing into `run_dir` (its command line
+/// names the folder; its env workers' do not).
+fn rank_pid(run_dir: &Path, rank: usize) -> Option<u32> {
+    let name = run_dir.file_name()?.to_str()?.to_string();
+    let runs = run_dir.parent()?.to_str()?.to_string();
+    std::fs::read_dir("/proc").ok()?.flatten().find_map(|entry| {
+        let pid: u32 = entry.file_name().to_str()?.parse().ok()?;
+        let cmdline = std::fs::read(entry.path().join("cmdline")).ok()?;
+        let cmdline = String::from_utf8_lossy(&cmdline);
+        let environ = std::fs::read(entry.path().join("environ")).ok()?;
+        let has_rank = environ.split(|&b| b == 0).any(|v| v == format!("RANK={rank}").as_bytes());
+        (cmdline.starts_with(EXE)
+            && cmdline.contains(&runs)
+            && cmdline.contains(&format!("{name:?}"))
+            && has_rank)
+            .then_some(pid)
+    })
+}
+
 /// The weight checksums a rank's log reports, iteration by iteration.
 fn checksums(log: &str) -> Vec<String> {
     log.lines()
@@ -108,7 +135,7 @@ fn checksums(log: &str) -> Vec<String> {
 }
 
 #[test]
-fn a_two_rank_run_keeps_equal_weights_and_reruns_to_the_same_metrics() {
+fn a_two_rank_run_keeps_equal_weights_and_a_killed_rank_restarts_to_the_same_metrics() {
     let runs = tempfile::tempdir().unwrap();
     let first = torchrun(2).args(tiny_job(runs.path(), "a", &[])).output().unwrap();
     assert!(first.status.success(), "2-rank run failed:\n{}", text(&first));
@@ -129,12 +156,35 @@ fn a_two_rank_run_keeps_equal_weights_and_reruns_to_the_same_metrics() {
     assert_eq!(line["env_steps"], 96, "{metrics}");
     assert!(line["approx_kl"].as_f64().unwrap() > 0.0, "{metrics}");
 
-    // The same run again (the demos of the first): the same numbers, line for line.
+    // The same run again (the demos of the first), under `torchrun --max-restarts 1`, with
+    // rank 1 killed (-9) once rank 0 has written the first checkpoint: torchrun restarts both
+    // ranks, they resume from rank 0's newest checkpoint, and the run ends with the
+    // uninterrupted run's numbers, line for line.
     let demos = format!("demos.dir={:?}", a.join("demos").to_str().unwrap());
-    let second = torchrun(2).args(tiny_job(runs.path(), "b", &[&demos])).output().unwrap();
-    assert!(second.status.success(), "2-rank rerun failed:\n{}", text(&second));
-    assert_eq!(read(&runs.path().join("b/metrics.jsonl")), metrics);
-    assert_eq!(checksums(&read(&runs.path().join("b/logs/rank-1.log"))), c1);
+    let b = runs.path().join("b");
+    let second = torchrun_with(2, &["--max-restarts", "1"])
+        .arg("--resume")
+        .args(tiny_job(runs.path(), "b", &[&demos]))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !b.join("checkpoints/iter-000001/state.json").is_file() {
+        assert!(Instant::now() < deadline, "no first checkpoint in {}", b.display());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let victim = rank_pid(&b, 1).expect("rank 1's process");
+    // SAFETY: a plain kill(2) of a process this test's torchrun started.
+    assert_eq!(unsafe { libc::kill(victim as i32, libc::SIGKILL) }, 0);
+    let second = second.wait_with_output().unwrap();
+    assert!(second.status.success(), "the restarted 2-rank run failed:\n{}", text(&second));
+    let log1 = read(&b.join("logs/rank-1.log"));
+    assert!(log1.contains("resuming from"), "rank 1 did not resume:\n{log1}");
+    assert_eq!(read(&b.join("metrics.jsonl")), metrics);
+    // The log holds both attempts: its last checksums are the uninterrupted run's.
+    let tail: Vec<String> = checksums(&log1).into_iter().rev().take(c1.len()).rev().collect();
+    assert_eq!(tail, c1, "{log1}");
 
     // The evaluation the ranks shared is one process's evaluation of the same policy.
     let single = Command::new(EXE).args(tiny_job(runs.path(), "a", &[])).arg("eval").output().unwrap();
@@ -159,8 +209,8 @@ fn groups_are_never_split_across_ranks() {
 
 /// The single-process main job is what it was before distribution: the golden metrics were
 /// written by the binary of the commit before `dist` (reshape, ef024e9) with these settings on
-/// the machine the tests were developed on (x86-64, libtorch 2.11 CPU kernels); a CPU whose
-/// kernels round differently would need the file regenerated with the parent commit's binary.
+/// the machine the tests were developed on (x86-64 AVX2, libtorch 2.11 CPU kernels): counts
+/// exactly, floats to a part in 10^4 (other CPUs' kernels round differently).
 #[test]
 fn without_launcher_variables_the_metrics_are_line_for_line_unchanged() {
     let runs = tempfile::tempdir().unwrap();
@@ -194,7 +244,26 @@ fn without_launcher_variables_the_metrics_are_line_for_line_unchanged() {
     let golden = read(
         &Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/golden/single-process-gae.metrics.jsonl"),
     );
-    assert_eq!(read(&runs.path().join("gae/metrics.jsonl")), golden);
+    let got = read(&runs.path().join("gae/metrics.jsonl"));
+    assert_eq!(got.lines().count(), golden.lines().count(), "{got}");
+    for (g, w) in got.lines().zip(golden.lines()) {
+        let (g, w): (serde_json::Value, serde_json::Value) =
+            (serde_json::from_str(g).unwrap(), serde_json::from_str(w).unwrap());
+        let (g, w) = (g.as_object().unwrap(), w.as_object().unwrap());
+        assert_eq!(g.keys().collect::<Vec<_>>(), w.keys().collect::<Vec<_>>());
+        for (key, want) in w {
+            let have = &g[key];
+            if want.is_u64() {
+                assert_eq!(have, want, "{key}:\n{got}");
+            } else {
+                // Losses and KL through libtorch's CPU kernels, which round differently on
+                // other CPUs (AVX2 vs AVX-512/AMX): equal to a part in 10^4, far below what any
+                // change to the algorithm moves them by.
+                let (h, x) = (have.as_f64().unwrap(), want.as_f64().unwrap());
+                assert!((h - x).abs() <= 1e-4 * x.abs() + 1e-9, "{key}: {h} vs golden {x}\n{got}");
+            }
+        }
+    }
 }
 
 /// `vla-rl bench allreduce` end to end at its smallest (no speed asserted: the machine is

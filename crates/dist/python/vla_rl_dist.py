@@ -43,19 +43,35 @@ _device = torch.device("cpu")
 _stages = None
 
 
+def _store(rank, world, timeout):
+    """What init_method="env://" connects to, with every key under the torchrun attempt.
+
+    torchrun's agent serves the store (TORCHELASTIC_USE_AGENT_STORE) and keeps it across
+    `--max-restarts` restarts, and torch.distributed's keys carry no attempt: a restarted rank
+    can read a killed rank's Gloo address (or NCCL id) of the attempt before and fail with
+    "Connection refused" (pytorch/pytorch#135712). TORCHELASTIC_RESTART_COUNT, which torchrun
+    gives every worker of an attempt alike, separates them.
+    """
+    agent = os.environ.get("TORCHELASTIC_USE_AGENT_STORE") == "True"
+    store = dist.TCPStore(os.environ["MASTER_ADDR"], int(os.environ["MASTER_PORT"]), world,
+                          is_master=not agent and rank == 0, timeout=timeout,
+                          multi_tenant=not agent)
+    attempt = os.environ.get("TORCHELASTIC_RESTART_COUNT", "0")
+    return dist.PrefixStore(f"vla-rl/attempt-{attempt}", store)
+
+
 def init(backend, timeout_s, stage_timeout_s, env, device_index):
     """Joins the process group. `env`: RANK, WORLD_SIZE, MASTER_ADDR, MASTER_PORT as the Rust
-    side resolved them (torchrun's, or Slurm's mapped), for init_method="env://"."""
+    side resolved them (torchrun's, or Slurm's mapped)."""
     global _device, _stages
     os.environ.update(env)
     if backend == "nccl":
         torch.cuda.set_device(device_index)
         _device = torch.device("cuda", device_index)
-    dist.init_process_group(
-        backend=backend,
-        init_method="env://",
-        timeout=datetime.timedelta(seconds=timeout_s),
-    )
+    timeout = datetime.timedelta(seconds=timeout_s)
+    rank, world = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+    dist.init_process_group(backend=backend, store=_store(rank, world, timeout), rank=rank,
+                            world_size=world, timeout=timeout)
     _stages = dist.new_group(backend="gloo", timeout=datetime.timedelta(seconds=stage_timeout_s))
     return dist.get_rank(), dist.get_world_size()
 
