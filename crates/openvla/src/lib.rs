@@ -22,7 +22,7 @@ pub use checkpoint::{
     SaveOptions,
 };
 pub use config::{OpenVlaConfig, TextConfig, VitDims};
-pub use lora::{export_peft, import_peft, Lora, LoraConfig, LoraInit};
+pub use lora::{export_peft, import_peft, Lora, LoraConfig, LoraInit, PeftBase};
 pub use openvla::{time_stage, ActionOutput, OpenVla, SampleOptions, SampleTimings};
 pub use preprocess::{preprocess_images, prompt_text, PromptBatch, PromptTokenizer};
 pub use value_head::ValueHead;

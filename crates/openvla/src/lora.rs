@@ -257,12 +257,26 @@ fn d_init() -> serde_json::Value {
     serde_json::Value::Bool(true)
 }
 
-/// Writes the adapters of `vs` in PEFT format (f32 unless `kind` says otherwise).
+/// Which model the PEFT keys address: the whole OpenVLA (`base_model.model.language_model.model.
+/// layers...`, as OpenVLA's own fine-tuning writes them) or the Llama alone, as a transformers
+/// `LlamaForCausalLM` (`base_model.model.model.layers...`, `base_model.model.lm_head...`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PeftBase {
+    OpenVla,
+    Llama,
+}
+
+/// The LLM's module prefix in OpenVLA, dropped for `PeftBase::Llama`.
+const LLM_PREFIX: &str = "language_model.";
+
+/// Writes the adapters of `vs` in PEFT format (f32 unless `kind` says otherwise), keyed for
+/// `base`.
 pub fn export_peft(
     dir: impl AsRef<Path>,
     vs: &VarStore,
     lora: &Lora,
     base_model: &str,
+    base: PeftBase,
     kind: Option<Kind>,
 ) -> Result<()> {
     let dir = dir.as_ref();
@@ -283,7 +297,8 @@ pub fn export_peft(
         base_model_name_or_path: Some(base_model.into()),
         fan_in_fan_out: false,
         use_dora: false,
-        task_type: None,
+        // PeftModel.from_pretrained then wraps a LlamaForCausalLM as PeftModelForCausalLM.
+        task_type: (base == PeftBase::Llama).then(|| "CAUSAL_LM".to_string()),
         inference_mode: true,
         modules_to_save: None,
     };
@@ -293,9 +308,15 @@ pub fn export_peft(
         .into_iter()
         .map(|(n, t)| {
             let t = t.detach();
-            (format!("{PEFT_PREFIX}{n}"), kind.map_or(t.shallow_clone(), |k| t.to_kind(k)))
+            let module = match base {
+                PeftBase::OpenVla => n.as_str(),
+                PeftBase::Llama => n.strip_prefix(LLM_PREFIX).with_context(|| {
+                    format!("adapter {n} is outside the language model: no Llama PEFT key for it")
+                })?,
+            };
+            Ok((format!("{PEFT_PREFIX}{module}"), kind.map_or(t.shallow_clone(), |k| t.to_kind(k))))
         })
-        .collect();
+        .collect::<Result<_>>()?;
     named.sort_by(|a, b| a.0.cmp(&b.0));
     write_safetensors(&dir.join(ADAPTER_WEIGHTS_FILE), &named)
 }
@@ -334,10 +355,16 @@ pub fn import_peft(dir: impl AsRef<Path>, model: &mut OpenVla, vs: &VarStore) ->
         use_rslora: pc.use_rslora,
     };
     let lora = model.add_lora(vs, &config)?;
-    // PEFT keys carry the `base_model.model.` prefix (older files also the adapter name).
+    // PEFT keys carry the `base_model.model.` prefix (older files also the adapter name);
+    // adapters written for the Llama alone lack the `language_model.` prefix.
     let wpath = dir.join(ADAPTER_WEIGHTS_FILE);
     crate::checkpoint::load_weights_renamed(vs, std::slice::from_ref(&wpath), |n| {
-        n.strip_prefix(PEFT_PREFIX).unwrap_or(n).replace(".default.", ".")
+        let n = n.strip_prefix(PEFT_PREFIX).unwrap_or(n).replace(".default.", ".");
+        if n.starts_with(LLM_PREFIX) {
+            n
+        } else {
+            format!("{LLM_PREFIX}{n}")
+        }
     })
     .with_context(|| format!("loading {}", wpath.display()))?;
     Ok(lora)

@@ -251,7 +251,7 @@ fn lora_matches_peft() {
 
     // Export, compare key names with peft's, re-import into a fresh model.
     let out = dir.path().join("exported");
-    openvla::export_peft(&out, &lvs, &lora, "test", None).unwrap();
+    openvla::export_peft(&out, &lvs, &lora, "test", openvla::PeftBase::OpenVla, None).unwrap();
     let keys = |p: &std::path::Path| {
         let mut k: Vec<String> = Tensor::read_safetensors(p).unwrap().into_iter().map(|(n, _)| n).collect();
         k.sort();

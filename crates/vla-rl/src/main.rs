@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use commands::train::TrainArgs;
-use commands::{bench, curves, dist_check, envs, init_model, predict, rprm, sweep, train};
+use commands::{bench, curves, dist_check, envs, export, init_model, predict, rprm, sweep, train};
 use trainer::run::Until;
 
 #[derive(Parser)]
@@ -37,7 +37,8 @@ enum Command {
     Eval {
         #[command(flatten)]
         args: TrainArgs,
-        /// latest (newest RL checkpoint, else SFT), sft, an RL checkpoint or a HF checkpoint folder.
+        /// latest (newest RL checkpoint, else SFT), sft, an iteration number, an RL checkpoint or a
+        /// HF checkpoint folder.
         #[arg(long, default_value = "latest")]
         policy: String,
         /// Also write every evaluated episode here, in the demonstrations' format (e.g. failed
@@ -54,6 +55,9 @@ enum Command {
     InitModel(init_model::InitModelArgs),
     /// Predict one action from an image and an instruction (greedy, as upstream predict_action).
     Predict(predict::PredictArgs),
+    /// Export one policy of a run folder: a merged HF model folder (`hf`) or its LoRA adapters
+    /// for transformers + peft (`peft`); docs/EXPORT.md.
+    Export(export::ExportArgs),
     /// Learning curves of run folders in one PNG: rollout success vs env steps (pooled, Wilson
     /// intervals) and held-out success before/after RL.
     Curves(curves::CurvesArgs),
@@ -90,6 +94,7 @@ fn main() -> Result<()> {
         Some(Command::Envs(command)) => envs::run(command),
         Some(Command::InitModel(a)) => init_model::init_model(a),
         Some(Command::Predict(a)) => predict::predict(a),
+        Some(Command::Export(a)) => export::export(a),
         Some(Command::Curves(a)) => curves::run(a),
         Some(Command::Bench(command)) => bench::run(command),
         Some(Command::Rprm(command)) => rprm::run(command, top),

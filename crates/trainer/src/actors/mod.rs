@@ -184,6 +184,11 @@ pub trait Actor {
     fn as_openvla(&self) -> Option<&openvla::Policy> {
         None
     }
+
+    /// The same, writable (`vla-rl export` merges its adapters).
+    fn as_openvla_mut(&mut self) -> Option<&mut openvla::Policy> {
+        None
+    }
 }
 
 /// The run's actor: from `init` (a checkpoint folder, e.g. the SFT stage's output, or a

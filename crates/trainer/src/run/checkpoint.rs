@@ -20,12 +20,12 @@ use tch::{nn, Tensor};
 use crate::actors::Actor;
 use crate::rl::{Restored, Snapshot, TrainerState, STATE_FORMAT};
 
-fn iteration_dir(root: &Path, iteration: usize) -> PathBuf {
+pub fn iteration_dir(root: &Path, iteration: usize) -> PathBuf {
     root.join(format!("iter-{iteration:06}"))
 }
 
 /// The complete checkpoints under `root`, oldest first (temporary folders are ignored).
-fn all(root: &Path) -> Vec<PathBuf> {
+pub fn all(root: &Path) -> Vec<PathBuf> {
     let Ok(entries) = fs::read_dir(root) else { return Vec::new() };
     let mut dirs: Vec<PathBuf> = entries
         .filter_map(|e| e.ok())

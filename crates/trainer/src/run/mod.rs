@@ -353,24 +353,24 @@ pub fn make_env_shard(
     VecEnv::new(env_config)
 }
 
-/// `vla-rl eval`: the held-out evaluation of one policy of the run folder, at the config's
-/// `eval` settings. `which`: `latest` (the newest RL checkpoint, else the SFT policy), `sft`, an
-/// RL checkpoint folder (`.../checkpoints/iter-NNNNNN`) or a HF checkpoint folder. Writes
-/// `eval-<label>-t<temperature>.json` into the run folder and prints the success table.
-pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option<&Path>) -> Result<()> {
-    anyhow::ensure!(
-        !dist::World::from_env()?.is_distributed(),
-        "`vla-rl eval` runs in one process: start it without torchrun or srun"
-    );
-    let run_dir = config.run_dir();
-    let task_names = tasks::resolve(&config.tasks)?;
-    let device = config.model.device.resolve()?;
+/// One policy of the run folder `run_dir` (run with `config`). `which`: `latest` (the newest RL
+/// checkpoint, else the SFT policy), `sft`, an iteration number (`checkpoints/iter-NNNNNN`), an
+/// RL checkpoint folder or a HF checkpoint folder. RL checkpoints load on top of the SFT policy
+/// (or, without one, the run's initial actor). Returns the policy and its label (`sft`,
+/// `iter-000012`, the folder's name).
+pub fn load_policy(
+    config: &TrainConfig,
+    run_dir: &Path,
+    which: &str,
+    device: Device,
+) -> Result<(Box<dyn Actor>, String)> {
     let sft_dir = run_dir.join("sft");
     let base = if sft_dir.join("config.json").is_file() {
         sft_dir.to_string_lossy().into_owned()
     } else {
         config.initial_actor().to_string()
     };
+    let checkpoints = run_dir.join("checkpoints");
     // Which policy: the SFT checkpoint alone, or an RL checkpoint on top of it, or any HF folder.
     let (init, rl, label) = match which {
         "sft" => {
@@ -381,13 +381,31 @@ pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option
             );
             (base, None, "sft".to_string())
         }
-        "latest" => match checkpoint::latest(&run_dir.join("checkpoints")) {
+        "latest" => match checkpoint::latest(&checkpoints) {
             Some(dir) => {
                 let label = dir.file_name().unwrap_or_default().to_string_lossy().into_owned();
                 (base, Some(dir), label)
             }
             None => (base, None, "sft".to_string()),
         },
+        n if !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()) => {
+            let iteration: usize =
+                n.parse().with_context(|| format!("policy {n}: not an iteration number"))?;
+            let dir = checkpoint::iteration_dir(&checkpoints, iteration);
+            if !dir.join("state.json").is_file() {
+                let have: Vec<String> = checkpoint::all(&checkpoints)
+                    .iter()
+                    .filter_map(|d| d.file_name().map(|n| n.to_string_lossy().into_owned()))
+                    .collect();
+                bail!(
+                    "policy {n}: no RL checkpoint {} (this run folder has: {})",
+                    dir.display(),
+                    if have.is_empty() { "none".to_string() } else { have.join(", ") }
+                );
+            }
+            let label = dir.file_name().unwrap_or_default().to_string_lossy().into_owned();
+            (base, Some(dir), label)
+        }
         path => {
             let dir = Path::new(path);
             let label = dir.file_name().unwrap_or_default().to_string_lossy().into_owned();
@@ -398,17 +416,31 @@ pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option
             } else {
                 bail!(
                     "{path}: neither an RL checkpoint (state.json) nor a HF checkpoint folder \
-                     (config.json); expected latest, sft or a folder"
+                     (config.json); expected latest, sft, an iteration number or a folder"
                 )
             }
         }
     };
-    std::fs::create_dir_all(&run_dir)?;
-    let mut policy = actors::create(config, &init, &run_dir, device)?;
+    let mut policy = actors::create(config, &init, run_dir, device)?;
     if let Some(dir) = rl {
         policy.prepare_for_rl(&config.ppo, config.seed)?;
         checkpoint::load(&dir, &mut *policy)?;
     }
+    Ok((policy, label))
+}
+
+/// `vla-rl eval`: the held-out evaluation of one policy of the run folder, at the config's
+/// `eval` settings. `which`: as for `load_policy`. Writes `eval-<label>-t<temperature>.json` into the run folder and prints the success table.
+pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option<&Path>) -> Result<()> {
+    anyhow::ensure!(
+        !dist::World::from_env()?.is_distributed(),
+        "`vla-rl eval` runs in one process: start it without torchrun or srun"
+    );
+    let run_dir = config.run_dir();
+    let task_names = tasks::resolve(&config.tasks)?;
+    let device = config.model.device.resolve()?;
+    std::fs::create_dir_all(&run_dir)?;
+    let (mut policy, label) = load_policy(config, &run_dir, which, device)?;
     let mut env = make_env(config, &task_names)?;
     let e = &config.eval;
     println!(

@@ -4,6 +4,7 @@ pub mod bench;
 pub mod curves;
 pub mod dist_check;
 pub mod envs;
+pub mod export;
 pub mod init_model;
 pub mod model_configs;
 pub mod predict;

@@ -474,20 +474,7 @@ impl actors::Actor for Policy {
     }
 
     fn save(&self, dir: &Path) -> Result<()> {
-        let ckpt = &self.checkpoint;
-        let tokenizer = std::fs::read_to_string(ckpt.dir.join("tokenizer.json")).ok();
-        // The demos' statistics replace the base model's: one un-normalisation key, as
-        // upstream's fine-tunes carry theirs.
-        let mut stats = std::collections::BTreeMap::new();
-        stats.insert(
-            "tabletop".to_string(),
-            openvla::config::DatasetStats { action: self.action_stats.clone(), extra: Default::default() },
-        );
-        let mut config = ckpt.model.config.clone();
-        config.norm_stats = Some(stats.clone());
-        openvla::save(dir, &ckpt.vs, &config, tokenizer.as_deref(), Default::default())?;
-        std::fs::write(dir.join("dataset_statistics.json"), serde_json::to_string_pretty(&stats)?)?;
-        Ok(())
+        self.save_with(dir, Default::default())
     }
 
     fn behaviour_cloning(
@@ -502,6 +489,84 @@ impl actors::Actor for Policy {
 
     fn as_openvla(&self) -> Option<&Policy> {
         Some(self)
+    }
+
+    fn as_openvla_mut(&mut self) -> Option<&mut Policy> {
+        Some(self)
+    }
+}
+
+/// The tokenizer files of a HF model folder that an export carries over (the project reads
+/// `tokenizer.json`; the others are for transformers' `AutoTokenizer`).
+pub const TOKENIZER_FILES: [&str; 5] = [
+    "tokenizer.json",
+    "tokenizer.model",
+    "tokenizer_config.json",
+    "special_tokens_map.json",
+    "added_tokens.json",
+];
+
+impl Policy {
+    /// The policy as a HF OpenVLA folder (`config.json`, weights, `dataset_statistics.json`,
+    /// `tokenizer.json`): the SFT stage's output, and with `opts` what `vla-rl export` writes.
+    /// The statistics are the policy's own action statistics (one key).
+    pub fn save_with(&self, dir: &Path, opts: openvla::SaveOptions) -> Result<()> {
+        let ckpt = &self.checkpoint;
+        let tokenizer = std::fs::read_to_string(ckpt.dir.join("tokenizer.json")).ok();
+        // The demos' statistics replace the base model's: one un-normalisation key, as
+        // upstream's fine-tunes carry theirs.
+        let mut stats = std::collections::BTreeMap::new();
+        stats.insert(
+            "tabletop".to_string(),
+            openvla::config::DatasetStats { action: self.action_stats.clone(), extra: Default::default() },
+        );
+        let mut config = ckpt.model.config.clone();
+        config.norm_stats = Some(stats.clone());
+        openvla::save(dir, &ckpt.vs, &config, tokenizer.as_deref(), opts)?;
+        let path = dir.join("dataset_statistics.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&stats)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+        Ok(())
+    }
+
+    /// Writes the policy with its LoRA adapters merged into the weights (a HF OpenVLA folder, as
+    /// `save_with`), plus the tokenizer files of the folder it was loaded from, then of
+    /// `more_tokenizer_dirs` (first found wins). The weights stay merged afterwards.
+    pub fn export_merged(
+        &mut self,
+        dir: &Path,
+        opts: openvla::SaveOptions,
+        more_tokenizer_dirs: &[&Path],
+    ) -> Result<()> {
+        self.set_merged(true);
+        self.save_with(dir, opts)?;
+        for file in TOKENIZER_FILES {
+            let to = dir.join(file);
+            if to.exists() {
+                continue;
+            }
+            let from = std::iter::once(self.checkpoint.dir.as_path())
+                .chain(more_tokenizer_dirs.iter().copied())
+                .map(|d| d.join(file))
+                .find(|p| p.is_file());
+            if let Some(from) = from {
+                std::fs::copy(&from, &to)
+                    .with_context(|| format!("copying {} to {}", from.display(), to.display()))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether RL added LoRA adapters (`ppo.lora_rank` > 0, after `prepare_for_rl`).
+    pub fn has_lora(&self) -> bool {
+        self.lora.is_some()
+    }
+
+    /// The RL LoRA adapters as a PEFT adapter folder for the Llama alone (a transformers
+    /// `LlamaForCausalLM` built from this policy's base weights); an error without adapters.
+    pub fn export_peft(&self, dir: &Path, base_model: &str) -> Result<()> {
+        let (vs, lora) = self.lora.as_ref().context("the policy has no LoRA adapters")?;
+        openvla::export_peft(dir, vs, lora, base_model, openvla::PeftBase::Llama, None)
     }
 }
 
