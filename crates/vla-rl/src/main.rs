@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use commands::train::TrainArgs;
-use commands::{bench, curves, dist_check, envs, export, init_model, predict, rprm, sweep, train};
+use commands::{bench, curves, dist_check, envs, export, init_model, predict, rprm, serve, sweep, train};
 use trainer::run::Until;
 
 #[derive(Parser)]
@@ -58,6 +58,9 @@ enum Command {
     /// Export one policy of a run folder: a merged HF model folder (`hf`) or its LoRA adapters
     /// for transformers + peft (`peft`); docs/EXPORT.md.
     Export(export::ExportArgs),
+    /// An action server speaking OpenVLA's deploy REST protocol (POST /act), batching
+    /// concurrent requests; docs/EXPORT.md.
+    Serve(serve::ServeArgs),
     /// Learning curves of run folders in one PNG: rollout success vs env steps (pooled, Wilson
     /// intervals) and held-out success before/after RL.
     Curves(curves::CurvesArgs),
@@ -95,6 +98,7 @@ fn main() -> Result<()> {
         Some(Command::InitModel(a)) => init_model::init_model(a),
         Some(Command::Predict(a)) => predict::predict(a),
         Some(Command::Export(a)) => export::export(a),
+        Some(Command::Serve(a)) => serve::serve(a),
         Some(Command::Curves(a)) => curves::run(a),
         Some(Command::Bench(command)) => bench::run(command),
         Some(Command::Rprm(command)) => rprm::run(command, top),

@@ -9,5 +9,6 @@ pub mod init_model;
 pub mod model_configs;
 pub mod predict;
 pub mod rprm;
+pub mod serve;
 pub mod sweep;
 pub mod train;

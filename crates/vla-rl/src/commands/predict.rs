@@ -42,11 +42,11 @@ pub struct PredictArgs {
 }
 
 /// `--device`: cpu, cuda or cuda:N, refused when this machine lacks it.
-fn parse_device(s: &str) -> Result<Device> {
+pub(crate) fn parse_device(s: &str) -> Result<Device> {
     DeviceChoice::try_from(s.to_string()).map_err(|e| anyhow::anyhow!("--device {s}: {e}"))?.resolve()
 }
 
-fn parse_kind(s: &str) -> Result<Kind> {
+pub(crate) fn parse_kind(s: &str) -> Result<Kind> {
     Ok(match s {
         "f32" => Kind::Float,
         "bf16" => Kind::BFloat16,
@@ -57,7 +57,7 @@ fn parse_kind(s: &str) -> Result<Kind> {
 
 /// config.json `norm_stats` with dataset_statistics.json laid over it (as `openvla::load`), read
 /// without the weights so that a bad key fails before a long load.
-fn read_norm_stats(dir: &Path) -> Result<BTreeMap<String, DatasetStats>> {
+pub(crate) fn read_norm_stats(dir: &Path) -> Result<BTreeMap<String, DatasetStats>> {
     let config = OpenVlaConfig::from_file(dir.join(CONFIG_FILE))?;
     let mut stats = config.norm_stats.unwrap_or_default();
     let p = dir.join(STATS_FILE);
@@ -70,11 +70,13 @@ fn read_norm_stats(dir: &Path) -> Result<BTreeMap<String, DatasetStats>> {
     Ok(stats)
 }
 
-/// The un-normalisation key: the requested one, else the only one.
-fn choose_unnorm_key(
+/// The un-normalisation key: the requested one, else the only one. `how`: how the user names one
+/// (`--unnorm-key`, a request's `unnorm_key`).
+pub(crate) fn choose_unnorm_key(
     stats: &BTreeMap<String, DatasetStats>,
     requested: Option<&str>,
     dir: &Path,
+    how: &str,
 ) -> Result<String> {
     let keys: Vec<&str> = stats.keys().map(String::as_str).collect();
     let list = if keys.is_empty() { "(none)".to_string() } else { keys.join(", ") };
@@ -90,7 +92,7 @@ fn choose_unnorm_key(
             dir.display()
         ),
         None => bail!(
-            "{} has norm_stats for {} datasets; choose one with --unnorm-key: {list}",
+            "{} has norm_stats for {} datasets; choose one with {how}: {list}",
             dir.display(),
             keys.len()
         ),
@@ -122,7 +124,7 @@ pub fn predict(args: PredictArgs) -> Result<()> {
     let device = parse_device(&args.device)?;
     let kind = parse_kind(&args.dtype)?;
     let image = read_image(&args.image)?;
-    let key = choose_unnorm_key(&read_norm_stats(dir)?, args.unnorm_key.as_deref(), dir)?;
+    let key = choose_unnorm_key(&read_norm_stats(dir)?, args.unnorm_key.as_deref(), dir, "--unnorm-key")?;
     let ck = openvla::load(dir, LoadOptions { device, kind })
         .with_context(|| format!("loading checkpoint {}", dir.display()))?;
     let tokenizer =
