@@ -62,6 +62,12 @@ else
   echo "_Not measured yet: this section is written by \`vla-rl bench actor\`, which this build of \`vla-rl\` does not have._" >"$tmp/actor.md"
 fi
 
+if [ -n "${BENCH_QUICK:-}" ]; then
+  section serve "$bin" bench serve --seconds 1 --threads "$threads"
+else
+  section serve "$bin" bench serve --clients 1,16 --seconds 10 --threads "$threads"
+fi
+
 # Machine and software, written last so that the load average covers the whole sitting.
 versions="$("$python" - <<'PY'
 import importlib

@@ -155,15 +155,27 @@ fn export_hf_reloads_identically_and_peft_matches_transformers() {
     ok(py.expect("running python"), "peft_export_ref.py");
     let r: BTreeMap<String, Tensor> = Tensor::read_safetensors(&ref_file).unwrap().into_iter().collect();
     let ours = llm_logits(&*policy, &ids);
-    let e = max_abs_diff(&ours, &r["merged_logits"]);
-    assert!(e <= 1e-4, "peft-merged logits differ from the project's by {e}");
+    let merged = max_abs_diff(&ours, &r["merged_logits"]);
+    assert!(merged <= 1e-4, "peft-merged logits differ from the project's by {merged}");
     let e = max_abs_diff(&ours, &r["peft_logits"]);
     assert!(e <= 1e-4, "peft (unmerged) logits differ from the project's by {e}");
     let e = max_abs_diff(&llm_logits(&*sft_policy, &ids), &r["base_logits"]);
     assert!(e <= 1e-4, "the transformers base differs from the project's SFT Llama by {e}");
     let moved = max_abs_diff(&r["merged_logits"], &r["base_logits"]);
     assert!(moved > 1e-2, "the adapter must change the logits (max change {moved})");
-    eprintln!("peft: merged logits agree to {e:e}; the adapter moves them by up to {moved:.3}");
+    eprintln!("peft: merged logits agree to {merged:e}; the adapter moves them by up to {moved:.3}");
+    // The project reads the Llama-keyed adapter back onto the SFT base.
+    let mut base = openvla::load(&sft, openvla::LoadOptions::default()).unwrap();
+    let lvs = tch::nn::VarStore::new(Device::Cpu);
+    let lora = openvla::import_peft(&peft, &mut base.model, &lvs).unwrap();
+    assert_eq!(lora.modules.len(), 2 * 7 + 1, "7 linears per layer and the LM head");
+    let llm = &base.model.language_model;
+    let (b, t) = ids.size2().unwrap();
+    let pos = Tensor::arange(t, (Kind::Int64, Device::Cpu)).view([1, t]).expand([b, t], false);
+    let mask = Tensor::ones([b, t], (Kind::Bool, Device::Cpu));
+    let imported = tch::no_grad(|| llm.logits(&llm.forward_embeds(&llm.embed(&ids), &pos, &mask, None)));
+    let e = max_abs_diff(&imported, &ours);
+    assert!(e <= 1e-4, "import_peft of the export differs from the policy by {e}");
 
     // bf16: the policy with its merged weights rounded to bf16, exactly.
     let mut reloaded = trainer::actors::create(&config, &p(&hf), &scratch, Device::Cpu).unwrap();
@@ -196,4 +208,44 @@ fn export_hf_reloads_identically_and_peft_matches_transformers() {
     assert!(e.contains("is not empty") && e.contains("--force"), "{e}");
     let e = err(export(runs.path(), &["--out", &p(&out.join("x")), "--format", "hf"]), "not a run");
     assert!(e.contains("no config.toml"), "{e}");
+}
+
+/// HyperVLA exports its own checkpoint folder (docs/HYPERVLA.md), which reloads as the run's
+/// RL policy: the same greedy actions. It has no adapters to export as PEFT.
+#[test]
+fn export_hypervla_writes_its_own_folder_and_refuses_peft() {
+    let runs = tempfile::tempdir().unwrap();
+    let mut args = tiny_args_with(runs.path(), "hyper", 2, 1);
+    for s in [
+        "model.actor=\"hypervla\"",
+        "ppo.iterations=1",
+        "ppo.rollout_steps=8",
+        "ppo.critic_warmup_iterations=0",
+        "eval.episodes_per_task=1",
+    ] {
+        args.extend(["--set".to_string(), s.to_string()]);
+    }
+    ok(vla_rl(&args), "the tiny HyperVLA run");
+    let run = runs.path().join("hyper");
+    let out = runs.path().join("out");
+    let p = |p: &Path| p.to_str().unwrap().to_string();
+    ok(export(&run, &["--out", &p(&out), "--format", "hf"]), "export hypervla");
+    let mut files: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    files.sort();
+    assert_eq!(files, ["config.json", "model.safetensors", "tokenizer.json"]);
+    let config = TrainConfig::load(Some(&run.join("config.toml")), &[]).unwrap();
+    let (mut policy, _) = trainer::run::load_policy(&config, &run, "latest", Device::Cpu).unwrap();
+    let mut reloaded =
+        trainer::actors::create(&config, &p(&out), &runs.path().join("scratch"), Device::Cpu).unwrap();
+    tch::manual_seed(9);
+    let images = Tensor::randint(256, [2, 64, 64, 3], (Kind::Uint8, Device::Cpu));
+    let instructions = ["lift the blue can", "open the drawer"];
+    let (a, _) = greedy(&mut *policy, &images, &instructions);
+    let (b, _) = greedy(&mut *reloaded, &images, &instructions);
+    assert_eq!(policy.decode_actions(&a).unwrap(), reloaded.decode_actions(&b).unwrap());
+    let e = err(export(&run, &["--out", &p(&runs.path().join("x")), "--format", "peft"]), "peft of hypervla");
+    assert!(e.contains("HyperVLA policy has no LoRA adapters"), "{e}");
 }

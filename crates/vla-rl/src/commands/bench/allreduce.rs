@@ -134,29 +134,6 @@ fn torchrun(python: &PathBuf, ranks: usize) -> Command {
     c
 }
 
-/// The CPU's model name and the flags that matter for these kernels.
-fn cpu_line() -> String {
-    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let field = |key: &str| {
-        info.lines()
-            .find(|l| l.starts_with(key))
-            .and_then(|l| l.split_once(':'))
-            .map(|(_, v)| v.trim().to_string())
-            .unwrap_or_else(|| "?".into())
-    };
-    let flags = field("flags");
-    let keep: Vec<&str> = flags
-        .split_whitespace()
-        .filter(|f| {
-            ["sse4_2", "avx", "avx2", "fma", "f16c"].contains(f)
-                || f.starts_with("avx512")
-                || f.starts_with("amx")
-        })
-        .collect();
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
-    format!("{} ({cores} cores available; flags: {})", field("model name"), keep.join(" "))
-}
-
 pub fn run(args: AllreduceBenchArgs) -> Result<()> {
     if let Some(spec) = &args.spec {
         return worker(spec);
@@ -207,7 +184,7 @@ pub fn run(args: AllreduceBenchArgs) -> Result<()> {
     };
     let mut report = format!(
         "CPU: {}\nload average (1, 5, 15 min): {} at the start, {} at the end\nGloo over loopback, {} ranks on this machine, buckets of {} MiB; per launch the median of {} calls, then the median over {} alternated launches of each side; torch {torch_version}\n\n",
-        cpu_line(),
+        super::cpu_line(),
         load_before.split_whitespace().take(3).collect::<Vec<_>>().join(" "),
         load_after.split_whitespace().take(3).collect::<Vec<_>>().join(" "),
         args.ranks,

@@ -5,6 +5,7 @@ pub mod actor;
 pub mod allreduce;
 pub mod decode;
 pub mod rollout;
+pub mod serve;
 pub mod update;
 
 use std::path::{Path, PathBuf};
@@ -29,6 +30,9 @@ pub enum BenchCommand {
     /// The gradient all-reduce per optimiser step on Gloo (tiny LoRA, OpenVLA-7B r32 LoRA),
     /// through the trainer's torch.distributed route and from plain Python, under torchrun.
     Allreduce(allreduce::AllreduceBenchArgs),
+    /// `vla-rl serve` under HTTP clients sending back to back: requests/s at 1 and 16 clients,
+    /// batching vs one request per forward.
+    Serve(serve::ServeBenchArgs),
 }
 
 /// What to measure, for every model benchmark.
@@ -59,6 +63,7 @@ pub fn run(command: BenchCommand) -> Result<()> {
         BenchCommand::Actor(args) => actor::run(args),
         BenchCommand::Rollout(args) => rollout::run(args),
         BenchCommand::Allreduce(args) => allreduce::run(args),
+        BenchCommand::Serve(args) => serve::run(args),
     }
 }
 
@@ -109,4 +114,27 @@ pub fn default_python() -> PathBuf {
         Some(v) => PathBuf::from(v).join("bin/python"),
         None => workspace_path(".venv/bin/python"),
     }
+}
+
+/// The CPU's model name and the flags that matter for these kernels.
+pub fn cpu_line() -> String {
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |key: &str| {
+        info.lines()
+            .find(|l| l.starts_with(key))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+            .unwrap_or_else(|| "?".into())
+    };
+    let flags = field("flags");
+    let keep: Vec<&str> = flags
+        .split_whitespace()
+        .filter(|f| {
+            ["sse4_2", "avx", "avx2", "fma", "f16c"].contains(f)
+                || f.starts_with("avx512")
+                || f.starts_with("amx")
+        })
+        .collect();
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
+    format!("{} ({cores} cores available; flags: {})", field("model name"), keep.join(" "))
 }

@@ -59,6 +59,9 @@ pub struct ServeArgs {
     /// vocabulary.
     #[arg(long)]
     pub actions_only: bool,
+    /// Intra-op threads (default: libtorch's default).
+    #[arg(long)]
+    pub threads: Option<i32>,
     /// Largest request body accepted, in MB (10^6 bytes).
     #[arg(long, default_value_t = 64.0)]
     pub max_body_mb: f64,
@@ -210,6 +213,10 @@ pub fn serve(args: ServeArgs) -> Result<()> {
     );
     let device = parse_device(&args.device)?;
     let kind = parse_kind(&args.dtype)?;
+    if let Some(n) = args.threads {
+        ensure!(n >= 1, "--threads {n}: at least 1");
+        tch::set_num_threads(n);
+    }
     let norm_stats = read_norm_stats(dir)?;
     ensure!(
         !norm_stats.is_empty(),
