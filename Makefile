@@ -6,7 +6,7 @@ export PYOPENGL_PLATFORM ?= egl
 PYTHON := .venv/bin/python
 CARGO_RELEASE := cargo build --release --bin vla-rl
 
-.PHONY: setup libero build run test lint bench clean-venv
+.PHONY: setup libero tf-reference build run test lint bench clean-venv
 
 setup:
 	@bash scripts/setup.sh
@@ -14,6 +14,11 @@ setup:
 ## The real LIBERO benchmark for vla_rl_envs.libero (envs/README.md, "Real LIBERO"); seconds when done.
 libero: setup
 	@bash scripts/setup_libero.sh
+
+## Optional: TensorFlow as the reference of the OpenVLA LIBERO image, for envs/tests/test_openvla_image.py's
+## parity tests (skipped without it; not part of `make test`: 274 MB download, 1.3 GB, ~1 min).
+tf-reference: setup
+	@bash scripts/setup_tf_reference.sh
 
 build: setup
 	@$(CARGO_RELEASE)

@@ -27,6 +27,8 @@ site_venv="$venv/lib/python$pyver/site-packages"
 # libero's own metadata pulls a CUDA torch, wandb, transformers..., hence --no-deps and this list.
 # robosuite 1.4.0 needs numba (its transform utils are jitted; numba's linalg needs scipy) and
 # imports cv2 at import time (opencv-python-headless provides it without GUI libraries).
+# simplejpeg: libjpeg-turbo's fast integer IDCT, which OpenVLA's JPEG round trip decodes with
+# (TensorFlow's default) and PIL cannot select (vla_rl_envs.openvla_image).
 packages=(
   libero==0.1.1 robosuite==1.4.0 bddl==1.0.1
   easydict==1.15 hydra-core==1.3.8 omegaconf==2.3.0 antlr4-python3-runtime==4.9.3
@@ -34,6 +36,7 @@ packages=(
   pyparsing==3.3.3 python-dateutil==4.0.0 six==1.17.0
   termcolor==3.4.0 h5py==3.16.0 imageio==2.38.2 future==1.0.0
   numba==0.68.1 llvmlite==0.50.0 scipy==1.17.1 opencv-python-headless==5.1.0.95
+  simplejpeg==1.9.0
 )
 layout=1 # bump when the layout of the installed tree changes
 key="$( (echo "$pyver $layout"; printf '%s\n' "${packages[@]}"; cat "$root/requirements.txt") | sha256sum | cut -c1-16)"

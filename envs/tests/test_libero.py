@@ -14,7 +14,11 @@ import vla_rl_envs as V
 from vla_rl_envs import libero
 from vla_rl_envs.tasks import suites as tabletop_suites
 
-SIZE = 128  # render size for the tests (the adapter's default is 224)
+SIZE = 128  # image size for the tests (the adapter's default is 224)
+# libero_spatial is checked with the default protocol (OpenVLA's image: rendered at 256, then
+# openvla_image.libero_image, whose steps test_openvla_image.py checks), the others with "native"
+# (rendered at SIZE, turned only: pixel for pixel libero's own frame).
+PROTOCOL = {suite: "openvla" if suite == "libero_spatial" else "native" for suite in libero.SUITE_NAMES}
 # A few fixed actions in LIBERO's convention: arm deltas, gripper -1 open / +1 close. Exact in
 # float32, which is what the Rust worker sends (the reference gets the same values as float64).
 ACTIONS = np.array([
@@ -121,21 +125,29 @@ def test_unknown_task_lists_valid_names(ready):
         libero.task_info("tabletop_goal/put_red_cube_on_plate")
 
 
-def _reference(name):
-    """libero's own environment driven the way OpenVLA's LIBERO evaluation drives it."""
+def _reference(name, protocol):
+    """libero's own environment driven the way OpenVLA's LIBERO evaluation drives it
+    (run_libero_eval.py: env.seed(0), reset, set_init_state, 10 wait steps; get_libero_image)."""
     from libero.libero.envs import OffScreenRenderEnv
+    from vla_rl_envs.openvla_image import libero_image
+    render = SIZE if protocol == "native" else 256
+
+    def image(frame):
+        turned = frame[::-1, ::-1].copy()
+        return turned if protocol == "native" else libero_image(frame, SIZE, crop=protocol == "openvla_center_crop")
+
     env = OffScreenRenderEnv(bddl_file_name=libero.bddl_path(name), camera_names=["agentview"],
-                             camera_heights=SIZE, camera_widths=SIZE)
+                             camera_heights=render, camera_widths=render)
     env.seed(0)
     env.reset()
     obs = env.set_init_state(libero.init_states(name)[0])
     for _ in range(libero.NUM_SETTLE_STEPS):
         obs, _r, _d, _i = env.step(list(libero.SETTLE_ACTION))
-    images, dones = [obs["agentview_image"][::-1, ::-1].copy()], []
+    images, dones = [image(obs["agentview_image"])], []
     eef = [obs["robot0_eef_pos"].copy()]
     for a in ACTIONS:
         obs, _r, done, _i = env.step(a.astype(np.float64))
-        images.append(obs["agentview_image"][::-1, ::-1].copy())
+        images.append(image(obs["agentview_image"]))
         eef.append(obs["robot0_eef_pos"].copy())
         assert bool(done) == bool(env.check_success())
         dones.append(bool(done))
@@ -146,7 +158,10 @@ def _reference(name):
 @pytest.mark.parametrize("suite", list(libero.SUITE_NAMES))
 def test_matches_libero_offscreen_env(ready, suite):
     name = libero.suites()[suite][0]
-    env = V.make(name, image_size=SIZE)  # through the registry, as the Rust worker makes it
+    # Through the registry, as the Rust worker makes it (libero_protocol=None: the default, openvla).
+    protocol = PROTOCOL[suite]
+    env = V.make(name, image_size=SIZE, libero_protocol=None if protocol == "openvla" else protocol)
+    assert env.protocol == protocol
     assert isinstance(env, libero.LiberoEnv)
     assert env.name == name and env.max_steps == libero.MAX_STEPS[suite]
     assert env.instruction == libero.task_info(name)["instruction"]
@@ -177,11 +192,11 @@ def test_matches_libero_offscreen_env(ready, suite):
         assert env.init_state == k and 0 <= k < env.num_init_states
     env.close()
 
-    ref_images, ref_dones, ref_eef = _reference(name)
+    ref_images, ref_dones, ref_eef = _reference(name, protocol)
     assert successes == ref_dones
     for t, (a, b) in enumerate(zip(images, ref_images)):
         d = np.abs(a.astype(int) - b.astype(int))
-        # Same simulator, same renderer, same scene: the pixels are identical.
+        # Same simulator, renderer, scene and image pipeline: the pixels are identical.
         assert d.max() == 0, f"{name} step {t}: max {d.max()}, differing {(d > 0).mean():.4f}"
     np.testing.assert_allclose(np.array(eef), np.array(ref_eef), atol=1e-5)
     # Not a blank frame: the scene is there.

@@ -57,12 +57,15 @@ def task_info(name: str) -> dict:
     return {"name": t.name, "suite": t.suite, "instruction": t.instruction, "max_steps": int(t.max_steps)}
 
 
-def make(name: str, image_size: int = 128, wrist_camera: bool = False):
+def make(name: str, image_size: int = 128, wrist_camera: bool = False, libero_protocol: str | None = None):
     """Unknown name -> ValueError listing the valid task names; a LIBERO name without `make libero`
-    -> RuntimeError saying so. Returns a TabletopEnv or a libero.LiberoEnv (same interface)."""
+    -> RuntimeError saying so. Returns a TabletopEnv or a libero.LiberoEnv (same interface).
+    libero_protocol: how a LIBERO task's frame becomes the image (libero.PROTOCOLS; None: "openvla");
+    built-in tasks ignore it."""
     if _is_libero(name):
         _libero_ready()
-        return libero.make(name, image_size=image_size, wrist_camera=wrist_camera)
+        return libero.make(name, image_size=image_size, wrist_camera=wrist_camera,
+                           protocol=libero_protocol or libero.DEFAULT_PROTOCOL)
     return TabletopEnv(_get_task(name), image_size=image_size, wrist_camera=wrist_camera)
 
 

@@ -28,7 +28,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 __all__ = ["available", "suites", "task_info", "make", "bddl_path", "init_states", "gym_id", "LiberoEnv",
-           "LiberoGymEnv", "SUITE_NAMES", "MAX_STEPS", "NUM_SETTLE_STEPS", "SETTLE_ACTION", "PROPRIO_DIM", "FIX"]
+           "LiberoGymEnv", "SUITE_NAMES", "MAX_STEPS", "NUM_SETTLE_STEPS", "SETTLE_ACTION", "PROPRIO_DIM", "FIX",
+           "PROTOCOLS", "DEFAULT_PROTOCOL"]
 
 FIX = "run `make libero`"
 SUITE_NAMES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
@@ -39,6 +40,12 @@ MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "l
 NUM_SETTLE_STEPS = 10
 SETTLE_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)
 PROPRIO_DIM = 8
+#: How the agent-view frame becomes the policy's image (envs/README.md, "Evaluation protocol"):
+#: "openvla" = OpenVLA's run_libero_eval.py (render 256, turn 180 degrees, JPEG round trip,
+#: lanczos3 to image_size), "openvla_center_crop" = the same plus its 0.9-area center crop
+#: (checkpoints fine-tuned with image augmentation), "native" = rendered at image_size, turned only.
+PROTOCOLS = ("openvla", "openvla_center_crop", "native")
+DEFAULT_PROTOCOL = "openvla"
 _KNOWN_ASSETS = ("scenes/libero_kitchen_tabletop_base_style.xml",
                  "stable_scanned_objects/akita_black_bowl/akita_black_bowl.xml",
                  "textures/martin_novak_wood_table.png")
@@ -57,7 +64,7 @@ def _locate() -> tuple[dict | None, str]:
              "config_dir": env_dir / "config", "assets": pkg / "libero" / "assets"}
     if not (env_dir / ".complete").is_file():
         return None, f"the LIBERO install at {env_dir} is incomplete"
-    for mod in ("robosuite", "bddl", "numba", "cv2"):
+    for mod in ("robosuite", "bddl", "numba", "cv2", "simplejpeg"):
         if importlib.util.find_spec(mod) is None:
             return None, f"the `{mod}` package is not importable"
     if not (paths["config_dir"] / "config.yaml").is_file():
@@ -182,9 +189,11 @@ def task_info(name: str) -> dict:
     return {"name": name, "suite": v["suite"], "instruction": v["language"], "max_steps": MAX_STEPS[v["suite"]]}
 
 
-def make(name: str, image_size: int = 224, wrist_camera: bool = False, hard_reset: bool = True) -> "LiberoEnv":
-    """Unknown name -> ValueError listing the valid names. hard_reset: see LiberoEnv."""
-    return LiberoEnv(name, image_size=image_size, wrist_camera=wrist_camera, hard_reset=hard_reset)
+def make(name: str, image_size: int = 224, wrist_camera: bool = False, hard_reset: bool = True,
+         protocol: str = DEFAULT_PROTOCOL) -> "LiberoEnv":
+    """Unknown name -> ValueError listing the valid names. hard_reset, protocol: see LiberoEnv."""
+    return LiberoEnv(name, image_size=image_size, wrist_camera=wrist_camera, hard_reset=hard_reset,
+                     protocol=protocol)
 
 
 def bddl_path(name: str) -> str:
@@ -251,10 +260,16 @@ class LiberoEnv:
     reset (~2.8 s). hard_reset=False keeps model and renderer (~0.5 s) and gives the same first
     episode, but later episodes drift from a hard reset by a few pixel levels after the settle steps
     (solver warm-start and controller state carry over), so it is opt-in.
+
+    protocol (one of PROTOCOLS): "openvla" (default) renders at 256 and gives the image OpenVLA's
+    LIBERO evaluation feeds the policy, at image_size (224 is OpenVLA's); "openvla_center_crop"
+    adds its center crop; "native" renders at image_size and only turns the frame.
     """
 
     def __init__(self, name: str, image_size: int = 224, wrist_camera: bool = False,
-                 hard_reset: bool = True):
+                 hard_reset: bool = True, protocol: str = DEFAULT_PROTOCOL):
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
         v = _lookup(name)
         suite = v["suite"]
         _ensure()
@@ -265,11 +280,14 @@ class LiberoEnv:
         self.max_steps = MAX_STEPS[suite]
         self.image_size = int(image_size)
         self.wrist_camera = bool(wrist_camera)
+        self.protocol = protocol
+        from . import openvla_image
+        render = self.image_size if protocol == "native" else openvla_image.RENDER_SIZE
         self._init_states = init_states(name)
         cams = ["agentview"] + (["robot0_eye_in_hand"] if wrist_camera else [])
         # ignore_done=True: robosuite's own horizon would raise; episode limits are ours (truncated).
         self._env = OffScreenRenderEnv(bddl_file_name=bddl_path(name), camera_names=cams,
-                                       camera_heights=self.image_size, camera_widths=self.image_size,
+                                       camera_heights=render, camera_widths=render,
                                        hard_reset=bool(hard_reset), ignore_done=True)
         self.hard_reset = bool(hard_reset)
         self._step = 0
@@ -325,9 +343,11 @@ class LiberoEnv:
     def step_count(self) -> int:
         return self._step
 
-    @staticmethod
-    def _image(img: np.ndarray) -> np.ndarray:
-        return np.ascontiguousarray(img[::-1, ::-1])  # upright, as OpenVLA's LIBERO path feeds it
+    def _image(self, img: np.ndarray) -> np.ndarray:
+        if self.protocol == "native":
+            return np.ascontiguousarray(img[::-1, ::-1])  # upright, as OpenVLA's LIBERO path turns it
+        from .openvla_image import libero_image
+        return libero_image(img, size=self.image_size, crop=self.protocol == "openvla_center_crop")
 
     def _obs(self, raw: dict) -> dict:
         from robosuite.utils.transform_utils import quat2axisangle
@@ -375,10 +395,12 @@ class LiberoGymEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
     def __init__(self, task: str, image_size: int = 224, wrist_camera: bool = False,
-                 hard_reset: bool = True, render_mode=None):
+                 hard_reset: bool = True, protocol: str = DEFAULT_PROTOCOL, render_mode=None):
         info = task_info(task)  # validates the name without building anything
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {protocol!r}")
         self._kwargs = {"image_size": int(image_size), "wrist_camera": bool(wrist_camera),
-                        "hard_reset": bool(hard_reset)}
+                        "hard_reset": bool(hard_reset), "protocol": protocol}
         self.task, self.env = task, None
         self.render_mode = render_mode
         from .gym_env import observation_space

@@ -10,5 +10,5 @@ pub mod tasks;
 pub mod vecenv;
 pub mod worker;
 
-pub use protocol::ResetSpec;
+pub use protocol::{LiberoProtocol, ResetSpec};
 pub use vecenv::{EnvStep, FaultStats, OutOfRange, VecEnv, VecEnvConfig, WorkerRestart};

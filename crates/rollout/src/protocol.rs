@@ -19,6 +19,39 @@ pub struct ResetSpec {
     pub seed: u64,
 }
 
+/// How a real-LIBERO task's agent-view frame becomes the image in its slot, i.e. the image the
+/// policy sees, in rollouts and evaluation alike (envs/README.md, "Evaluation protocol"). The
+/// built-in tasks ignore it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LiberoProtocol {
+    /// OpenVLA's `run_libero_eval.py`: rendered at 256, turned 180°, JPEG round trip (quality
+    /// 95), lanczos3 to `image_size` (224 is OpenVLA's).
+    #[default]
+    Openvla,
+    /// The same, then OpenVLA's center crop of 0.9 of the area resized back (`center_crop=True`,
+    /// for checkpoints fine-tuned with image augmentation).
+    OpenvlaCenterCrop,
+    /// Rendered at `image_size` and turned 180° only.
+    Native,
+}
+
+impl LiberoProtocol {
+    /// The name `vla_rl_envs.make(..., libero_protocol=...)` takes (`libero.PROTOCOLS`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Openvla => "openvla",
+            Self::OpenvlaCenterCrop => "openvla_center_crop",
+            Self::Native => "native",
+        }
+    }
+
+    /// Whether evaluation runs OpenVLA's episodes (the benchmark's init states, in order).
+    pub fn is_openvla(self) -> bool {
+        !matches!(self, Self::Native)
+    }
+}
+
 /// Engine -> worker.
 #[derive(Debug, Serialize, Deserialize)]
 pub enum Request {
@@ -26,6 +59,7 @@ pub enum Request {
     Probe {
         task: String,
         image_size: u32,
+        libero_protocol: LiberoProtocol,
     },
     /// Create the worker's environments: one per slot, each with the task of its first episode.
     Init {
@@ -102,6 +136,8 @@ pub struct SlotLayout {
     pub image_size: u32,
     pub wrist_camera: bool,
     pub proprio_len: usize,
+    /// What a LIBERO task's image holds (the bytes are the same size either way).
+    pub libero_protocol: LiberoProtocol,
 }
 
 impl SlotLayout {

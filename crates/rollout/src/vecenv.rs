@@ -26,7 +26,8 @@ use anyhow::{anyhow, bail, ensure, Context, Result};
 use crossbeam_channel::{Receiver, RecvTimeoutError};
 
 use crate::protocol::{
-    encode_message, read_message, Request, ResetSpec, Response, SlotInfo, SlotLayout, SlotStep,
+    encode_message, read_message, LiberoProtocol, Request, ResetSpec, Response, SlotInfo, SlotLayout,
+    SlotStep,
 };
 use crate::shm::{ObsRef, SharedObs};
 use crate::worker::WORKER_ENV;
@@ -44,6 +45,8 @@ pub struct VecEnvConfig {
     pub tasks: Vec<String>,
     pub image_size: u32,
     pub wrist_camera: bool,
+    /// How LIBERO tasks' frames become the image (built-in tasks ignore it).
+    pub libero_protocol: LiberoProtocol,
     pub workers: usize,
     /// Longest a running worker may take to answer a step of all its environments (auto-resets
     /// included) or a reset of all of them ([`VecEnv::reset`]) before it is declared hung, killed
@@ -66,6 +69,7 @@ impl VecEnvConfig {
             tasks,
             image_size,
             wrist_camera: false,
+            libero_protocol: LiberoProtocol::default(),
             workers,
             step_timeout: Duration::from_secs(30),
             start_timeout: Duration::from_secs(120),
@@ -176,6 +180,7 @@ impl VecEnv {
             image_size: config.image_size,
             wrist_camera: config.wrist_camera,
             proprio_len: probe,
+            libero_protocol: config.libero_protocol,
         };
         let shm = SharedObs::create(layout, n)?;
         let mut env = VecEnv {
@@ -822,7 +827,11 @@ fn spawn_worker(config: &VecEnvConfig, slots: Range<usize>) -> Result<WorkerProc
 /// Asks a short-lived worker for the proprio size of the first task (it sizes shared memory).
 fn probe_proprio_dim(config: &VecEnvConfig) -> Result<usize> {
     let mut worker = spawn_worker(config, 0..0)?;
-    let probe = Request::Probe { task: config.tasks[0].clone(), image_size: config.image_size };
+    let probe = Request::Probe {
+        task: config.tasks[0].clone(),
+        image_size: config.image_size,
+        libero_protocol: config.libero_protocol,
+    };
     let deadline = deadline_after(config.start_timeout);
     let reply = encode_message(&probe)
         .map_err(|e| format!("could not be sent Probe ({e:#})"))

@@ -16,7 +16,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyTuple};
 
 use crate::protocol::{
-    read_message, write_message, Request, ResetSpec, Response, SlotInfo, SlotLayout, SlotStep,
+    read_message, write_message, LiberoProtocol, Request, ResetSpec, Response, SlotInfo, SlotLayout, SlotStep,
 };
 use crate::python;
 use crate::shm::SharedObs;
@@ -68,10 +68,12 @@ pub fn main() -> Result<()> {
                     Err(e) => Response::Failed { message: format!("{e:#}") },
                 }
             }
-            Request::Probe { task, image_size } => match probe(&task, image_size) {
-                Ok(proprio_dim) => Response::Probed { proprio_dim },
-                Err(e) => Response::Failed { message: format!("{e:#}") },
-            },
+            Request::Probe { task, image_size, libero_protocol } => {
+                match probe(&task, image_size, libero_protocol) {
+                    Ok(proprio_dim) => Response::Probed { proprio_dim },
+                    Err(e) => Response::Failed { message: format!("{e:#}") },
+                }
+            }
             Request::Reset { resets } => {
                 match worker.as_mut().context("Reset before Init")?.reset_all(&resets) {
                     Ok(infos) => Response::Reset { infos },
@@ -224,6 +226,7 @@ fn make_env(slot: usize, task: &str, layout: SlotLayout) -> Result<(Py<PyAny>, S
         let kwargs = PyDict::new(py);
         kwargs.set_item("image_size", layout.image_size)?;
         kwargs.set_item("wrist_camera", layout.wrist_camera)?;
+        kwargs.set_item("libero_protocol", layout.libero_protocol.as_str())?;
         let env = envs.call_method("make", (task,), Some(&kwargs)).map_err(|e| py_error(py, e))?;
         let info = SlotInfo {
             slot,
@@ -274,8 +277,8 @@ fn copy_buffer<T: pyo3::buffer::Element>(buffer: &PyBuffer<T>, dst: &mut [u8], n
 }
 
 /// The proprio length of `task`'s observations.
-fn probe(task: &str, image_size: u32) -> Result<usize> {
-    let layout = SlotLayout { image_size, wrist_camera: false, proprio_len: 0 };
+fn probe(task: &str, image_size: u32, libero_protocol: LiberoProtocol) -> Result<usize> {
+    let layout = SlotLayout { image_size, wrist_camera: false, proprio_len: 0, libero_protocol };
     let (env, _) = make_env(0, task, layout)?;
     Python::attach(|py| {
         let kwargs = PyDict::new(py);

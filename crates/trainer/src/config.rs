@@ -96,6 +96,15 @@ pub struct EnvConfig {
     /// actions, so env stepping hides behind inference (needs workers ≥ 2; the same data per
     /// env, sampled in one batch per block). false: all envs act, then all step.
     pub overlap: bool,
+    /// LIBERO tasks (built-in ones ignore it): `openvla` (the default: OpenVLA's evaluation
+    /// protocol; the image rendered at 256, turned 180°, JPEG round trip, lanczos3 to
+    /// `image_size`, in RL rollouts and evaluation alike, and evaluation on the benchmark's init
+    /// states), `openvla_center_crop` (the same plus OpenVLA's 0.9-area center crop, for
+    /// checkpoints fine-tuned with image augmentation) or `native` (rendered at `image_size`,
+    /// turned only; evaluated on random init states like the built-in suite). envs/README.md,
+    /// "Evaluation protocol".
+    #[serde(default)]
+    pub libero_protocol: rollout::LiberoProtocol,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -216,7 +225,8 @@ pub struct PpoSection {
 #[serde(deny_unknown_fields)]
 pub struct EvalConfig {
     /// Episodes per task, each from its own random init state (held out: training uses the
-    /// fixed init states only).
+    /// fixed init states only). LIBERO tasks under an `openvla` protocol: the benchmark's init
+    /// states 0..min(this, 50), in order, one episode each (OpenVLA's 50 trials per task).
     pub episodes_per_task: usize,
     /// Episode e of every task starts from the random init state of seed `seed + e`.
     pub seed: u64,
@@ -338,6 +348,15 @@ impl TrainConfig {
                 "ppo.train_vision = true needs ppo.lora_rank = 0 (LoRA adapts the LLM only)".to_string(),
             ),
             (self.eval.episodes_per_task == 0, "eval.episodes_per_task must be ≥ 1".to_string()),
+            (
+                // run_libero_eval.py asserts the same: a checkpoint fine-tuned with image
+                // augmentation (OpenVLA's LIBERO fine-tunes) expects the center crop.
+                self.model.init.contains("image_aug") && e.libero_protocol == rollout::LiberoProtocol::Openvla,
+                format!(
+                    "model.init = {:?} was fine-tuned with image augmentation: set env.libero_protocol = \"openvla_center_crop\" (OpenVLA's center_crop = True)",
+                    self.model.init
+                ),
+            ),
             (
                 !finite_nonneg(self.reward.coef),
                 format!("reward.coef = {}: expected a finite number ≥ 0", self.reward.coef),

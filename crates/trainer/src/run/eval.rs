@@ -1,10 +1,12 @@
-//! Success per task on held-out init states, with Wilson 95% intervals.
+//! Success per task and per suite, with Wilson 95% intervals: on held-out random init states,
+//! or for LIBERO tasks under an OpenVLA protocol on the benchmark's own init states, in order, as
+//! OpenVLA's `run_libero_eval.py` (envs/README.md, "Evaluation protocol").
 
 use std::collections::BTreeMap;
 use std::collections::VecDeque;
 
 use anyhow::Result;
-use rollout::{ResetSpec, VecEnv};
+use rollout::{LiberoProtocol, ResetSpec, VecEnv};
 use serde::Serialize;
 use tch::Tensor;
 
@@ -25,6 +27,8 @@ pub struct TaskResult {
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct EvalReport {
     pub tasks: BTreeMap<String, TaskResult>,
+    /// The tasks of each suite pooled (suite = the task name's part before `/`).
+    pub suites: BTreeMap<String, TaskResult>,
     pub overall: TaskResult,
     /// Episodes cut by an env fault (a worker crashed or hung) and run again from the same init
     /// state, and those cut twice, which count in no rate: a fault is not the policy's failure.
@@ -40,10 +44,56 @@ fn result(successes: u64, episodes: u64) -> TaskResult {
     TaskResult { episodes, successes, rate: successes as f64 / episodes.max(1) as f64, low, high }
 }
 
-/// Runs `episodes_per_task` episodes of every task, episode e from the random init state of seed
-/// `seed + e`. Training only ever sees the fixed init states, so these are held out, and unlike a
+/// The init states of a LIBERO task: its benchmark's 50 (`vla_rl_envs.libero`).
+pub const LIBERO_INIT_STATES: usize = 50;
+
+/// Whether `task` is a real-LIBERO task (as `vla_rl_envs` tells them apart).
+pub fn is_libero(task: &str) -> bool {
+    task.starts_with("libero")
+}
+
+/// The episodes of an evaluation, task by task. Built-in tasks (and LIBERO with the `native`
+/// protocol): `episodes_per_task` episodes, episode e from the random init state of seed
+/// `seed + e`; training only ever sees the fixed init states, so these are held out, and unlike a
 /// handful of fixed held-out states (which a greedy policy in a deterministic simulator would
 /// replay identically) every episode is an independent draw, as the Wilson interval assumes.
+/// LIBERO tasks under an OpenVLA protocol: OpenVLA's episodes, episode e from the benchmark's
+/// init state e (`initial_states[episode_idx]`), e < min(`episodes_per_task`, 50); their seed
+/// `seed + e` only numbers them.
+pub fn episode_plan(
+    tasks: &[String],
+    episodes_per_task: usize,
+    seed: u64,
+    protocol: LiberoProtocol,
+) -> Vec<ResetSpec> {
+    let mut plan = Vec::new();
+    for task in tasks {
+        let benchmark = protocol.is_openvla() && is_libero(task);
+        let n = if benchmark { episodes_per_task.min(LIBERO_INIT_STATES) } else { episodes_per_task };
+        for e in 0..n {
+            let init_state = benchmark.then_some(e as u32);
+            plan.push(ResetSpec { task: task.clone(), init_state, seed: seed + e as u64 });
+        }
+    }
+    plan
+}
+
+/// What [`episode_plan`] does differently for the LIBERO tasks among `tasks`, for the log line.
+pub fn protocol_note(tasks: &[String], protocol: LiberoProtocol) -> String {
+    if !tasks.iter().any(|t| is_libero(t)) {
+        return String::new();
+    }
+    if protocol.is_openvla() {
+        format!(
+            "; LIBERO tasks: protocol {}, the benchmark's init states in order (at most {LIBERO_INIT_STATES})",
+            protocol.as_str()
+        )
+    } else {
+        format!("; LIBERO tasks: protocol {}", protocol.as_str())
+    }
+}
+
+/// Runs the episodes of [`episode_plan`] (the protocol is the env's, `env.libero_protocol`).
 /// An episode cut by an env fault is run again from the same init state; cut again, it is
 /// reported as lost.
 pub fn evaluate(
@@ -55,14 +105,10 @@ pub fn evaluate(
     temperature: f64,
     mut record: Option<&mut EpisodeRecorder>,
 ) -> Result<EvalReport> {
-    let mut queue: VecDeque<ResetSpec> = VecDeque::new();
+    let mut queue: VecDeque<ResetSpec> =
+        episode_plan(tasks, episodes_per_task, seed, env.layout().libero_protocol).into();
     let mut retried: std::collections::BTreeSet<(String, u64)> = Default::default();
     let (mut rerun, mut lost) = (0u64, 0u64);
-    for task in tasks {
-        for e in 0..episodes_per_task {
-            queue.push_back(ResetSpec { task: task.clone(), init_state: None, seed: seed + e as u64 });
-        }
-    }
     let total = queue.len();
     let n = env.num_envs();
     // Each env holds the episode it runs and the one it starts next (handed to the engine in
@@ -147,25 +193,50 @@ pub fn evaluate(
         }
     }
     bar.finish_and_clear();
-    let mut report = EvalReport { frames, rerun, lost, ..Default::default() };
+    Ok(EvalReport { frames, rerun, lost, ..summarize(&counts) })
+}
+
+/// Per task, per suite and overall rates with Wilson 95% intervals from (successes, episodes)
+/// per task.
+pub fn summarize(counts: &BTreeMap<String, (u64, u64)>) -> EvalReport {
+    let mut report = EvalReport::default();
+    let mut suites: BTreeMap<String, (u64, u64)> = BTreeMap::new();
     let (mut s_all, mut e_all) = (0, 0);
-    for (task, (s, e)) in counts {
+    for (task, &(s, e)) in counts {
         s_all += s;
         e_all += e;
-        report.tasks.insert(task, result(s, e));
+        let suite = suites.entry(task.split('/').next().unwrap_or(task).to_string()).or_default();
+        suite.0 += s;
+        suite.1 += e;
+        report.tasks.insert(task.clone(), result(s, e));
     }
+    report.suites = suites.into_iter().map(|(k, (s, e))| (k, result(s, e))).collect();
     report.overall = result(s_all, e_all);
-    Ok(report)
+    report
 }
 
-fn filler(env: &VecEnv, i: usize) -> ResetSpec {
-    ResetSpec { task: env.task(i).to_string(), init_state: Some(0), seed: 0 }
+/// One policy's table: a row per task, per suite (when there are several suites or a suite
+/// has several tasks) and overall: rate [Wilson 95% interval] (successes/episodes).
+pub fn report_table(report: &EvalReport) -> String {
+    let mut out = String::from("| task | success |\n|---|---|\n");
+    for (task, r) in &report.tasks {
+        out += &format!("| {task} | {} |\n", cell(Some(r)));
+    }
+    if show_suites(report) {
+        for (suite, r) in &report.suites {
+            out += &format!("| **{suite}** | {} |\n", cell(Some(r)));
+        }
+    }
+    out += &format!("| **all** | {} |\n", cell(Some(&report.overall)));
+    out
 }
 
-/// The before/after table, one row per task plus the overall row.
-pub fn table(before: &EvalReport, after: &EvalReport) -> String {
-    let mut out = String::from("| task | before | after |\n|---|---|---|\n");
-    let cell = |r: Option<&TaskResult>| match r {
+fn show_suites(report: &EvalReport) -> bool {
+    report.suites.len() > 1 || report.tasks.len() > report.suites.len()
+}
+
+fn cell(r: Option<&TaskResult>) -> String {
+    match r {
         Some(r) => format!(
             "{:.1}% [{:.1}, {:.1}] ({}/{})",
             100.0 * r.rate,
@@ -175,9 +246,29 @@ pub fn table(before: &EvalReport, after: &EvalReport) -> String {
             r.episodes
         ),
         None => "-".into(),
-    };
+    }
+}
+
+fn filler(env: &VecEnv, i: usize) -> ResetSpec {
+    ResetSpec { task: env.task(i).to_string(), init_state: Some(0), seed: 0 }
+}
+
+/// The before/after table, one row per task plus the overall row.
+pub fn table(before: &EvalReport, after: &EvalReport) -> String {
+    let mut out = String::from("| task | before | after |\n|---|---|---|\n");
     for task in before.tasks.keys().chain(after.tasks.keys().filter(|t| !before.tasks.contains_key(*t))) {
         out += &format!("| {task} | {} | {} |\n", cell(before.tasks.get(task)), cell(after.tasks.get(task)));
+    }
+    if show_suites(before) || show_suites(after) {
+        for suite in
+            before.suites.keys().chain(after.suites.keys().filter(|s| !before.suites.contains_key(*s)))
+        {
+            out += &format!(
+                "| **{suite}** | {} | {} |\n",
+                cell(before.suites.get(suite)),
+                cell(after.suites.get(suite))
+            );
+        }
     }
     out += &format!("| **all** | {} | {} |\n", cell(Some(&before.overall)), cell(Some(&after.overall)));
     for (when, r) in [("before", before), ("after", after)] {
@@ -189,4 +280,81 @@ pub fn table(before: &EvalReport, after: &EvalReport) -> String {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn names(v: &[&str]) -> Vec<String> {
+        v.iter().map(|s| s.to_string()).collect()
+    }
+
+    #[test]
+    fn libero_under_openvla_runs_the_benchmark_init_states_in_order() {
+        let tasks = names(&["libero_spatial/a", "tabletop_goal/lift_blue_can"]);
+        for protocol in [LiberoProtocol::Openvla, LiberoProtocol::OpenvlaCenterCrop] {
+            let plan = episode_plan(&tasks, 200, 1000, protocol);
+            let libero: Vec<&ResetSpec> = plan.iter().filter(|s| s.task == tasks[0]).collect();
+            // OpenVLA's 50 trials: initial_states[episode_idx] for episode_idx < 50.
+            assert_eq!(libero.len(), 50);
+            for (e, s) in libero.iter().enumerate() {
+                assert_eq!((s.init_state, s.seed), (Some(e as u32), 1000 + e as u64));
+            }
+            // The built-in task keeps its held-out random init states.
+            let builtin: Vec<&ResetSpec> = plan.iter().filter(|s| s.task == tasks[1]).collect();
+            assert_eq!(builtin.len(), 200);
+            assert!(builtin
+                .iter()
+                .enumerate()
+                .all(|(e, s)| s.init_state.is_none() && s.seed == 1000 + e as u64));
+        }
+        // Fewer episodes: the first init states; `native`: random ones, like the built-in suite.
+        let few = episode_plan(&tasks[..1], 7, 0, LiberoProtocol::Openvla);
+        assert_eq!(
+            few.iter().map(|s| s.init_state).collect::<Vec<_>>(),
+            (0..7).map(Some).collect::<Vec<_>>()
+        );
+        let native = episode_plan(&tasks[..1], 60, 5, LiberoProtocol::Native);
+        assert_eq!(native.len(), 60);
+        assert!(native.iter().enumerate().all(|(e, s)| s.init_state.is_none() && s.seed == 5 + e as u64));
+    }
+
+    #[test]
+    fn suites_pool_their_tasks_with_wilson_intervals() {
+        let counts: BTreeMap<String, (u64, u64)> = [
+            ("libero_spatial/a", (40, 50)),
+            ("libero_spatial/b", (10, 50)),
+            ("libero_goal/c", (0, 50)),
+            ("libero_10/d", (50, 50)),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        let r = summarize(&counts);
+        assert_eq!(r.suites.keys().collect::<Vec<_>>(), ["libero_10", "libero_goal", "libero_spatial"]);
+        let spatial = &r.suites["libero_spatial"];
+        assert_eq!((spatial.successes, spatial.episodes), (50, 100));
+        let (low, high) = wilson_interval(50, 100, 1.959964);
+        assert_eq!((spatial.rate, spatial.low, spatial.high), (0.5, low, high));
+        // Wilson 95% for 50/100: 40.4% .. 59.6%.
+        assert!((low - 0.4038).abs() < 1e-3 && (high - 0.5962).abs() < 1e-3, "{low} {high}");
+        // All or nothing still has an interval of positive width.
+        let (goal, ten) = (&r.suites["libero_goal"], &r.suites["libero_10"]);
+        assert!(goal.low.abs() < 1e-12 && (goal.high - 0.0713).abs() < 1e-3, "{goal:?}");
+        assert!((ten.high - 1.0).abs() < 1e-12 && (ten.low - 0.9287).abs() < 1e-3, "{ten:?}");
+        assert_eq!((r.overall.successes, r.overall.episodes), (100, 200));
+        let t = report_table(&r);
+        assert!(t.contains("| **libero_spatial** | 50.0% [40.4, 59.6] (50/100) |"), "{t}");
+        assert!(t.contains("| libero_spatial/a | 80.0% ["), "{t}");
+        assert!(t.contains("| **all** | 50.0% ["), "{t}");
+        let both = table(&r, &r);
+        assert!(
+            both.contains("| **libero_goal** | 0.0% [0.0, 7.1] (0/50) | 0.0% [0.0, 7.1] (0/50) |"),
+            "{both}"
+        );
+        // One task: no suite row (it would repeat the task's).
+        let one = summarize(&[("tabletop_goal/lift_blue_can".to_string(), (3, 4))].into_iter().collect());
+        assert!(!report_table(&one).contains("**tabletop_goal**"));
+    }
 }

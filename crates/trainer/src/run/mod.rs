@@ -350,6 +350,7 @@ pub fn make_env_shard(
     );
     env_config.step_timeout = Duration::from_secs_f64(config.env.step_timeout_s);
     env_config.out_of_range = OutOfRange::Clip;
+    env_config.libero_protocol = config.env.libero_protocol;
     VecEnv::new(env_config)
 }
 
@@ -412,8 +413,11 @@ pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option
     let mut env = make_env(config, &task_names)?;
     let e = &config.eval;
     println!(
-        "evaluating {label}: {} episodes per task, temperature {}, random init states (seeds {}..)",
-        e.episodes_per_task, e.temperature, e.seed
+        "evaluating {label}: {} episodes per task, temperature {}, random init states (seeds {}..){}",
+        e.episodes_per_task,
+        e.temperature,
+        e.seed,
+        eval::protocol_note(&task_names, config.env.libero_protocol)
     );
     let mut recorder = save_episodes.map(|dir| EpisodeRecorder::new(dir, &env)).transpose()?;
     let report = evaluate(
@@ -430,9 +434,7 @@ pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option
     }
     let path = run_dir.join(format!("eval-{label}-t{}.json", e.temperature));
     atomic::write(&path, serde_json::to_string_pretty(&report)?)?;
-    for (task, r) in report.tasks.iter().chain([(&"all".to_string(), &report.overall)]) {
-        println!("{task}: {} ({}/{})", percent(r), r.successes, r.episodes);
-    }
+    print!("{}", eval::report_table(&report));
     println!("written: {}", path.display());
     Ok(())
 }

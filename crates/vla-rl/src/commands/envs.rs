@@ -4,7 +4,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use clap::{Args, Subcommand};
-use rollout::{tasks, OutOfRange, ResetSpec, VecEnv, VecEnvConfig};
+use rollout::{tasks, LiberoProtocol, OutOfRange, ResetSpec, VecEnv, VecEnvConfig};
 
 #[derive(Subcommand)]
 pub enum EnvsCommand {
@@ -31,6 +31,10 @@ pub struct BenchArgs {
     pub image_size: u32,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// LIBERO tasks' image (config `env.libero_protocol`): openvla renders at 256 and
+    /// preprocesses as OpenVLA's evaluation; native renders at --image-size.
+    #[arg(long, default_value = "openvla", value_parser = ["openvla", "openvla_center_crop", "native"])]
+    pub libero_protocol: String,
     /// Also write the results as a markdown table here.
     #[arg(long, value_name = "FILE.md")]
     pub out: Option<std::path::PathBuf>,
@@ -94,8 +98,8 @@ impl SplitMix {
 fn bench(args: BenchArgs) -> Result<()> {
     anyhow::ensure!(!args.workers.is_empty(), "--workers: give at least one count");
     let mut table = String::from(
-        "| workers | envs | image | env-steps/s | batch step p50 / p99 | episodes ended | faults |\n\
-         |---:|---:|---:|---:|---:|---:|---|\n",
+        "| workers | envs | image | env-steps/s | batch step p50 / p99 | episodes ended | start + reset | memory per env | faults |\n\
+         |---:|---:|---:|---:|---:|---:|---:|---:|---|\n",
     );
     for &workers in &args.workers {
         table.push_str(&bench_once(&args, workers)?);
@@ -104,11 +108,13 @@ fn bench(args: BenchArgs) -> Result<()> {
         let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
         let text = format!(
             "Random actions in [-1, 1], `{}` ({} envs cycling its tasks), {} batched steps after the \
-             reset; load average after: {}.\n\n{table}",
+             reset; load average after: {}. CPU: {}. Memory: resident set of the workers (their \
+             envs, renderers and Python) after the reset, per env.\n\n{table}",
             args.tasks,
             args.envs,
             args.steps,
-            load.split_whitespace().take(3).collect::<Vec<_>>().join(" ")
+            load.split_whitespace().take(3).collect::<Vec<_>>().join(" "),
+            super::bench::allreduce::cpu_line()
         );
         std::fs::write(out, text).with_context(|| format!("writing {}", out.display()))?;
     }
@@ -121,6 +127,14 @@ fn bench_once(args: &BenchArgs, workers: usize) -> Result<String> {
     let env_tasks: Vec<String> = (0..args.envs).map(|i| names[i % names.len()].clone()).collect();
     let mut config = VecEnvConfig::new(env_tasks.clone(), args.image_size, workers);
     config.out_of_range = OutOfRange::Clip;
+    config.libero_protocol = match args.libero_protocol.as_str() {
+        "openvla_center_crop" => LiberoProtocol::OpenvlaCenterCrop,
+        "native" => LiberoProtocol::Native,
+        _ => LiberoProtocol::Openvla,
+    };
+    // LIBERO: seconds per env and per reset; the worker's default allowance is for the built-in suite.
+    config.step_timeout = Duration::from_secs(600);
+    config.start_timeout = Duration::from_secs(1200);
     let started = Instant::now();
     let mut env = VecEnv::new(config)?;
     let mut episode = 0u64;
@@ -130,11 +144,13 @@ fn bench_once(args: &BenchArgs, workers: usize) -> Result<String> {
     };
     let specs: Vec<ResetSpec> = env_tasks.iter().map(|t| next_spec(t)).collect();
     env.reset(&specs)?;
+    let ready_s = started.elapsed().as_secs_f64();
+    let rss_mb: f64 = env.worker_pids().iter().map(|&pid| resident_mb(pid)).sum();
+    let per_env_mb = rss_mb / args.envs as f64;
     eprintln!(
-        "{} envs in {} workers ready in {:.1} s",
+        "{} envs in {} workers ready in {ready_s:.1} s; workers' resident memory {rss_mb:.0} MB ({per_env_mb:.0} MB per env)",
         args.envs,
         env.worker_pids().len(),
-        started.elapsed().as_secs_f64()
     );
     let mut rng = SplitMix(args.seed);
     let mut latencies = Vec::with_capacity(args.steps);
@@ -155,7 +171,7 @@ fn bench_once(args: &BenchArgs, workers: usize) -> Result<String> {
     let ms = |d: Duration| d.as_secs_f64() * 1e3;
     let rate = (args.envs * args.steps) as f64 / total;
     println!(
-        "{} envs, {} workers, {}x{} images: {:.1} env-steps/s; batch step p50 {:.2} ms, p99 {:.2} ms; {} episodes ended; faults {:?}",
+        "{} envs, {} workers, {}x{} images: {:.2} env-steps/s; batch step p50 {:.2} ms, p99 {:.2} ms; {} episodes ended; faults {:?}",
         args.envs,
         env.worker_pids().len(),
         args.image_size,
@@ -168,7 +184,7 @@ fn bench_once(args: &BenchArgs, workers: usize) -> Result<String> {
     );
     let stats = env.stats();
     Ok(format!(
-        "| {} | {} | {}x{} | {rate:.1} | {:.1} / {:.1} ms | {episodes_done} | {} restarts, {} lost episodes |\n",
+        "| {} | {} | {}x{} | {rate:.2} | {:.1} / {:.1} ms | {episodes_done} | {ready_s:.0} s | {per_env_mb:.0} MB | {} restarts, {} lost episodes |\n",
         env.worker_pids().len(),
         args.envs,
         args.image_size,
@@ -178,6 +194,18 @@ fn bench_once(args: &BenchArgs, workers: usize) -> Result<String> {
         stats.worker_restarts,
         stats.lost_episodes
     ))
+}
+
+/// A process's resident memory (VmRSS) in MB; 0 if it cannot be read.
+fn resident_mb(pid: u32) -> f64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
+        .map_or(0.0, |kb| kb / 1024.0)
 }
 
 fn record(args: RecordArgs) -> Result<()> {

@@ -135,7 +135,7 @@ fn torchrun(python: &PathBuf, ranks: usize) -> Command {
 }
 
 /// The CPU's model name and the flags that matter for these kernels.
-fn cpu_line() -> String {
+pub(crate) fn cpu_line() -> String {
     let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
     let field = |key: &str| {
         info.lines()
