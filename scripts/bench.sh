@@ -51,6 +51,17 @@ else
   section rollout "$bin" bench rollout --tasks tabletop_40 --envs 32 --workers 2 --image-size 64 \
     --steps 200 --warmup 5 --threads "$threads" --baseline
 fi
+# Real LIBERO (needs `make libero`): the engine on libero_spatial at OpenVLA's protocol, 1 and 2
+# workers; seconds per env creation and per step, so few envs and steps.
+if "$python" -c 'import sys; from vla_rl_envs import libero; sys.exit(0 if libero.available()[0] else 1)' 2>/dev/null; then
+  if [ -n "${BENCH_QUICK:-}" ]; then
+    section libero "$bin" envs bench --tasks libero_spatial --workers 1 --envs 1 --steps 2 --image-size 224
+  else
+    section libero "$bin" envs bench --tasks libero_spatial --workers 1,2 --envs 2 --steps 20 --image-size 224
+  fi
+else
+  echo "_Not measured: LIBERO is not set up here (\`make libero\`)._" >"$tmp/libero.md"
+fi
 # HyperVLA vs OpenVLA: `vla-rl bench actor` (written separately); until it exists, a note.
 if "$bin" bench actor --help 2>/dev/null | grep -q -- '--out'; then
   if [ -n "${BENCH_QUICK:-}" ]; then

@@ -676,6 +676,30 @@ mod tests {
 
     /// Every choice is an enum: unknown values are refused with the allowed ones listed.
     #[test]
+    fn the_libero_protocol_defaults_to_openvla_and_mirrors_its_image_aug_check() {
+        let c = TrainConfig::load(None, &[]).unwrap();
+        assert_eq!(c.env.libero_protocol, rollout::LiberoProtocol::Openvla);
+        let c = TrainConfig::load(None, &["env.libero_protocol=\"openvla_center_crop\"".into()]).unwrap();
+        assert_eq!(c.env.libero_protocol, rollout::LiberoProtocol::OpenvlaCenterCrop);
+        assert!(toml::to_string(&c.env).unwrap().contains("libero_protocol = \"openvla_center_crop\""));
+        // A config written before the field existed still loads, with the default.
+        let mut env = toml::Value::try_from(&c.env).unwrap();
+        env.as_table_mut().unwrap().remove("libero_protocol");
+        let old: EnvConfig = env.try_into().unwrap();
+        assert_eq!(old.libero_protocol, rollout::LiberoProtocol::Openvla);
+        // run_libero_eval.py: "image_aug" in the checkpoint -> center_crop must be on.
+        let aug = "model.init=\"ckpts/openvla-7b+libero_spatial_no_noops+b16+lr-0.0005+lora-r32+dropout-0.0--image_aug\"";
+        let err = refused(aug);
+        assert!(err.contains("env.libero_protocol") && err.contains("openvla_center_crop"), "{err}");
+        let ok = [aug.to_string(), "env.libero_protocol=\"openvla_center_crop\"".into()];
+        // (Refused later only because the folder does not exist, not by this check.)
+        assert!(TrainConfig::load(None, &ok)
+            .map(|_| ())
+            .err()
+            .is_none_or(|e| !format!("{e:#}").contains("libero_protocol")));
+    }
+
+    #[test]
     fn unknown_choices_list_the_allowed_values() {
         for (set, allowed) in [
             ("ppo.advantage=\"grpo\"", "group"),
@@ -688,6 +712,7 @@ mod tests {
             ("reward.kind=\"dense\"", "rprm_potential"),
             ("reward.schedule=\"cosine\"", "linear_decay"),
             ("curriculum.rule=\"hard_first\"", "target50"),
+            ("env.libero_protocol=\"tensorflow\"", "openvla_center_crop"),
         ] {
             let err = refused(set);
             assert!(err.contains(allowed), "{set}: {err}");
