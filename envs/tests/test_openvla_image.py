@@ -2,7 +2,8 @@
 
 Always: float64 numpy references of the lanczos3 resize and the bilinear center crop, PIL's
 JPEG decoder, and PIL's own lanczos resize (~2 s). With `make tf-reference`: TensorFlow itself,
-the library OpenVLA's evaluation preprocesses with (~15 s, mostly importing TensorFlow); skipped
+the library OpenVLA's evaluation preprocesses with, in a child process (~14 s, mostly importing
+TensorFlow); skipped
 without it, naming the command.
     MUJOCO_GL=egl .venv/bin/python -m pytest envs/tests/test_openvla_image.py -q
 """
@@ -130,16 +131,35 @@ def test_libero_image_is_turn_then_jpeg_then_resize_then_crop():
 
 
 # --- TensorFlow itself (make tf-reference) -------------------------------------------------------
+# TensorFlow runs in a child process: loaded into this one, it crashes the MuJoCo/EGL renderer
+# of every later test (and of the envs' own tests after this file).
+_TF_CHILD = """
+import os, sys
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+import tensorflow as tf
+sys.path.insert(0, sys.argv[2])
+from test_openvla_image import _images, tf_libero_image
+out = {}
+for name, frame in _images().items():
+    out[name + ".jpeg"], out[name + ".resized"] = tf_libero_image(tf, frame, crop=False)
+    out[name + ".cropped"] = tf_libero_image(tf, frame, crop=True)[1]
+np.savez(sys.argv[3], **out)
+"""
+
+
 @pytest.fixture(scope="module")
-def tf():
+def tf_outputs(tmp_path_factory):
+    import os
+    import subprocess
     site = O.tf_reference_site()
     if site is None:
         pytest.skip("TensorFlow reference not installed: run `make tf-reference` (274 MB download, ~1 min)")
-    sys.path.insert(0, site)
-    import os
-    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-    import tensorflow
-    return tensorflow
+    path = tmp_path_factory.mktemp("tf") / "tf.npz"
+    subprocess.run([sys.executable, "-c", _TF_CHILD, site, os.path.dirname(__file__), str(path)], check=True)
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
 
 
 def tf_libero_image(tf, frame, crop):
@@ -164,9 +184,9 @@ def tf_libero_image(tf, frame, crop):
 
 
 @pytest.mark.parametrize("name", ["noise", "smooth", "scene"])
-def test_parity_with_tensorflow(tf, name):
+def test_parity_with_tensorflow(tf_outputs, name):
     frame = _images()[name]
-    jpeg, want = tf_libero_image(tf, frame, crop=False)
+    jpeg, want = tf_outputs[name + ".jpeg"], tf_outputs[name + ".resized"]
     # JPEG round trip: bit-exact.
     assert np.array_equal(O.jpeg_roundtrip(np.ascontiguousarray(frame[::-1, ::-1])), jpeg)
     # Lanczos3: TensorFlow's float32 sums differ from ours in the last bits (up to ~1e-4), so a
@@ -175,7 +195,20 @@ def test_parity_with_tensorflow(tf, name):
     worst, frac = _diff(got, want)
     assert worst <= 1 and frac < 1e-3, (worst, frac)
     # Center crop: bit-exact on the same input.
-    _, want_crop = tf_libero_image(tf, frame, crop=True)
+    want_crop = tf_outputs[name + ".cropped"]
     assert np.array_equal(O.center_crop(want), want_crop)
     worst, frac = _diff(O.libero_image(frame, crop=True), want_crop)
     assert worst <= 1 and frac < 1e-3, (worst, frac)
+
+
+def test_the_protocol_is_a_checked_choice_and_builtin_tasks_ignore_it():
+    import vla_rl_envs as V
+    from vla_rl_envs import libero
+    assert libero.PROTOCOLS == ("openvla", "openvla_center_crop", "native")
+    assert libero.DEFAULT_PROTOCOL == "openvla"
+    for bad in ("tensorflow", "OpenVLA", ""):
+        with pytest.raises(ValueError, match="openvla_center_crop"):
+            libero.LiberoEnv("libero_spatial/anything", protocol=bad)  # refused before LIBERO is touched
+    # The Rust worker passes libero_protocol for every task; the built-in suite ignores it.
+    env = V.make("tabletop_goal/lift_blue_can", image_size=32, libero_protocol="openvla")
+    assert env.reset(init_state=0)["image"].shape == (32, 32, 3)
