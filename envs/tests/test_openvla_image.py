@@ -3,8 +3,7 @@
 Always: float64 numpy references of the lanczos3 resize and the bilinear center crop, PIL's
 JPEG decoder, and PIL's own lanczos resize (~2 s). With `make tf-reference`: TensorFlow itself,
 the library OpenVLA's evaluation preprocesses with, in a child process (~14 s, mostly importing
-TensorFlow); skipped
-without it, naming the command.
+TensorFlow); skipped without it, naming the command.
     MUJOCO_GL=egl .venv/bin/python -m pytest envs/tests/test_openvla_image.py -q
 """
 
