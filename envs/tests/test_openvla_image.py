@@ -188,16 +188,16 @@ def test_parity_with_tensorflow(tf_outputs, name):
     jpeg, want = tf_outputs[name + ".jpeg"], tf_outputs[name + ".resized"]
     # JPEG round trip: bit-exact.
     assert np.array_equal(O.jpeg_roundtrip(np.ascontiguousarray(frame[::-1, ::-1])), jpeg)
-    # Lanczos3: TensorFlow's float32 sums differ from ours in the last bits (up to ~1e-4), so a
-    # value that close to .5 may round the other way: at most 1 level, on under 0.1 % of the values.
+    # Lanczos3: a few of TensorFlow's weights differ from ours in the last bit (its sine), so a
+    # value within ~1e-5 of .5 may round the other way: at most 1 level, on a few values in 10^4.
     got = O.libero_image(frame)
     worst, frac = _diff(got, want)
-    assert worst <= 1 and frac < 1e-3, (worst, frac)
+    assert worst <= 1 and frac < 2e-4, (worst, frac)
     # Center crop: bit-exact on the same input.
     want_crop = tf_outputs[name + ".cropped"]
     assert np.array_equal(O.center_crop(want), want_crop)
     worst, frac = _diff(O.libero_image(frame, crop=True), want_crop)
-    assert worst <= 1 and frac < 1e-3, (worst, frac)
+    assert worst <= 1 and frac < 2e-4, (worst, frac)
 
 
 def test_the_protocol_is_a_checked_choice_and_builtin_tasks_ignore_it():

@@ -81,6 +81,7 @@ def _spans(out_size: int, in_size: int) -> tuple[np.ndarray, np.ndarray]:
     scale = _F(_F(out_size) / _F(in_size))
     inv_scale = _F(1.0 / float(scale))
     kernel_scale = max(inv_scale, _F(1.0))
+    one_over_kernel_scale = _F(_F(1.0) / kernel_scale)
     radius = _F(3.0)
     span = min(2 * int(np.ceil(radius * kernel_scale)) + 1, in_size)
     starts = np.zeros(out_size, dtype=np.int64)
@@ -94,7 +95,8 @@ def _spans(out_size: int, in_size: int) -> tuple[np.ndarray, np.ndarray]:
         lo = min(max(lo, 0), in_size - 1)
         hi = min(max(hi, 0), in_size - 1) + 1
         pos = (np.arange(lo, hi, dtype=_F) + _F(0.5) - sample).astype(_F)
-        w = _lanczos3((pos / kernel_scale).astype(_F))
+        # Times the reciprocal as TensorFlow does: a division changes the last bit of most weights.
+        w = _lanczos3((pos * one_over_kernel_scale).astype(_F))
         total = _F(0.0)
         for v in w:  # sequential float32 sum, as the kernel accumulates
             total = _F(total + v)
