@@ -96,6 +96,15 @@ pub struct EnvConfig {
     /// actions, so env stepping hides behind inference (needs workers ≥ 2; the same data per
     /// env, sampled in one batch per block). false: all envs act, then all step.
     pub overlap: bool,
+    /// LIBERO tasks (built-in ones ignore it): `openvla` (the default: OpenVLA's evaluation
+    /// protocol; the image rendered at 256, turned 180°, JPEG round trip, lanczos3 to
+    /// `image_size`, in RL rollouts and evaluation alike, and evaluation on the benchmark's init
+    /// states), `openvla_center_crop` (the same plus OpenVLA's 0.9-area center crop, for
+    /// checkpoints fine-tuned with image augmentation) or `native` (rendered at `image_size`,
+    /// turned only; evaluated on random init states like the built-in suite). envs/README.md,
+    /// "Evaluation protocol".
+    #[serde(default)]
+    pub libero_protocol: rollout::LiberoProtocol,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -216,7 +225,8 @@ pub struct PpoSection {
 #[serde(deny_unknown_fields)]
 pub struct EvalConfig {
     /// Episodes per task, each from its own random init state (held out: training uses the
-    /// fixed init states only).
+    /// fixed init states only). LIBERO tasks under an `openvla` protocol: the benchmark's init
+    /// states 0..min(this, 50), in order, one episode each (OpenVLA's 50 trials per task).
     pub episodes_per_task: usize,
     /// Episode e of every task starts from the random init state of seed `seed + e`.
     pub seed: u64,
@@ -338,6 +348,15 @@ impl TrainConfig {
                 "ppo.train_vision = true needs ppo.lora_rank = 0 (LoRA adapts the LLM only)".to_string(),
             ),
             (self.eval.episodes_per_task == 0, "eval.episodes_per_task must be ≥ 1".to_string()),
+            (
+                // run_libero_eval.py asserts the same: a checkpoint fine-tuned with image
+                // augmentation (OpenVLA's LIBERO fine-tunes) expects the center crop.
+                self.model.init.contains("image_aug") && e.libero_protocol == rollout::LiberoProtocol::Openvla,
+                format!(
+                    "model.init = {:?} was fine-tuned with image augmentation: set env.libero_protocol = \"openvla_center_crop\" (OpenVLA's center_crop = True)",
+                    self.model.init
+                ),
+            ),
             (
                 !finite_nonneg(self.reward.coef),
                 format!("reward.coef = {}: expected a finite number ≥ 0", self.reward.coef),
@@ -657,6 +676,30 @@ mod tests {
 
     /// Every choice is an enum: unknown values are refused with the allowed ones listed.
     #[test]
+    fn the_libero_protocol_defaults_to_openvla_and_mirrors_its_image_aug_check() {
+        let c = TrainConfig::load(None, &[]).unwrap();
+        assert_eq!(c.env.libero_protocol, rollout::LiberoProtocol::Openvla);
+        let c = TrainConfig::load(None, &["env.libero_protocol=\"openvla_center_crop\"".into()]).unwrap();
+        assert_eq!(c.env.libero_protocol, rollout::LiberoProtocol::OpenvlaCenterCrop);
+        assert!(toml::to_string(&c.env).unwrap().contains("libero_protocol = \"openvla_center_crop\""));
+        // A config written before the field existed still loads, with the default.
+        let mut env = toml::Value::try_from(&c.env).unwrap();
+        env.as_table_mut().unwrap().remove("libero_protocol");
+        let old: EnvConfig = env.try_into().unwrap();
+        assert_eq!(old.libero_protocol, rollout::LiberoProtocol::Openvla);
+        // run_libero_eval.py: "image_aug" in the checkpoint -> center_crop must be on.
+        let aug = "model.init=\"ckpts/openvla-7b+libero_spatial_no_noops+b16+lr-0.0005+lora-r32+dropout-0.0--image_aug\"";
+        let err = refused(aug);
+        assert!(err.contains("env.libero_protocol") && err.contains("openvla_center_crop"), "{err}");
+        let ok = [aug.to_string(), "env.libero_protocol=\"openvla_center_crop\"".into()];
+        // (Refused later only because the folder does not exist, not by this check.)
+        assert!(TrainConfig::load(None, &ok)
+            .map(|_| ())
+            .err()
+            .is_none_or(|e| !format!("{e:#}").contains("libero_protocol")));
+    }
+
+    #[test]
     fn unknown_choices_list_the_allowed_values() {
         for (set, allowed) in [
             ("ppo.advantage=\"grpo\"", "group"),
@@ -669,6 +712,7 @@ mod tests {
             ("reward.kind=\"dense\"", "rprm_potential"),
             ("reward.schedule=\"cosine\"", "linear_decay"),
             ("curriculum.rule=\"hard_first\"", "target50"),
+            ("env.libero_protocol=\"tensorflow\"", "openvla_center_crop"),
         ] {
             let err = refused(set);
             assert!(err.contains(allowed), "{set}: {err}");
