@@ -131,7 +131,7 @@ impl Actor for Tagged {
     fn values(&mut self, images: &Tensor, _instructions: &[&str], _envs: &[usize]) -> Result<Tensor> {
         Ok(Tensor::zeros([images.size()[0]], (Kind::Float, Device::Cpu)))
     }
-    fn decode_actions(&self, actions: &Tensor) -> Result<Vec<[f32; 7]>> {
+    fn decode_actions(&self, actions: &Tensor, _tasks: &[&str]) -> Result<Vec<[f32; 7]>> {
         Ok(vec![[0.0; 7]; actions.size()[0] as usize])
     }
     fn prepare_for_rl(&mut self, _ppo: &PpoSection, _seed: u64) -> Result<()> {

@@ -92,15 +92,8 @@ pub fn load(dir: impl AsRef<Path>, opts: LoadOptions) -> Result<Checkpoint> {
     let dir = dir.as_ref();
     let config_path = dir.join(CONFIG_FILE);
     let mut config = OpenVlaConfig::from_file(&config_path)?;
-    let mut norm_stats = config.norm_stats.clone().unwrap_or_default();
-    let stats_path = dir.join(STATS_FILE);
-    if stats_path.exists() {
-        let s = std::fs::read_to_string(&stats_path)
-            .with_context(|| format!("reading {}", stats_path.display()))?;
-        let extra: BTreeMap<String, DatasetStats> =
-            serde_json::from_str(&s).with_context(|| format!("parsing {}", stats_path.display()))?;
-        validate_norm_stats(&stats_path.display().to_string(), &extra)?;
-        norm_stats.extend(extra);
+    let norm_stats = norm_stats_of(dir, &config)?;
+    if !norm_stats.is_empty() {
         config.norm_stats = Some(norm_stats.clone());
     }
     let tok_path = dir.join(TOKENIZER_FILE);
@@ -126,6 +119,55 @@ pub fn load(dir: impl AsRef<Path>, opts: LoadOptions) -> Result<Checkpoint> {
     let model = OpenVla::new(&vs.root(), &config, WeightInit::Zeros)?;
     load_weights(&vs, &files)?;
     Ok(Checkpoint { vs, model, tokenizer, norm_stats, dir: dir.to_path_buf() })
+}
+
+/// A folder's action statistics, as `load` sees them (config.json `norm_stats` with
+/// dataset_statistics.json laid over it), read without the weights so that a bad un-normalisation
+/// key fails before a long load.
+pub fn read_norm_stats(dir: &Path) -> Result<BTreeMap<String, DatasetStats>> {
+    norm_stats_of(dir, &OpenVlaConfig::from_file(dir.join(CONFIG_FILE))?)
+}
+
+fn norm_stats_of(dir: &Path, config: &OpenVlaConfig) -> Result<BTreeMap<String, DatasetStats>> {
+    let mut norm_stats = config.norm_stats.clone().unwrap_or_default();
+    let stats_path = dir.join(STATS_FILE);
+    if stats_path.exists() {
+        let s = std::fs::read_to_string(&stats_path)
+            .with_context(|| format!("reading {}", stats_path.display()))?;
+        let extra: BTreeMap<String, DatasetStats> =
+            serde_json::from_str(&s).with_context(|| format!("parsing {}", stats_path.display()))?;
+        validate_norm_stats(&stats_path.display().to_string(), &extra)?;
+        norm_stats.extend(extra);
+    }
+    Ok(norm_stats)
+}
+
+/// The un-normalisation key, as upstream `predict_action(unnorm_key=...)`: the requested one, else
+/// the only one (`dir` names the folder in errors).
+pub fn choose_unnorm_key<V>(
+    stats: &BTreeMap<String, V>,
+    requested: Option<&str>,
+    dir: &Path,
+) -> Result<String> {
+    let keys: Vec<&str> = stats.keys().map(String::as_str).collect();
+    let list = if keys.is_empty() { "(none)".to_string() } else { keys.join(", ") };
+    match requested {
+        Some(k) if stats.contains_key(k) => Ok(k.to_string()),
+        Some(k) => bail!(
+            "unnorm key `{k}` is not in the norm_stats of {} (config.json + {STATS_FILE}); available: {list}",
+            dir.display()
+        ),
+        None if keys.len() == 1 => Ok(keys[0].to_string()),
+        None if keys.is_empty() => bail!(
+            "{} has no norm_stats (config.json `norm_stats` or {STATS_FILE}): cannot un-normalise the action",
+            dir.display()
+        ),
+        None => bail!(
+            "{} has norm_stats for {} datasets; choose one with --unnorm-key: {list}",
+            dir.display(),
+            keys.len()
+        ),
+    }
 }
 
 /// Every id the tokenizer can produce (its vocabulary, BOS, PAD) must be an embedding row.

@@ -41,6 +41,13 @@ pub fn task_info(name: &str) -> Result<TaskInfo> {
     })
 }
 
+/// The real-LIBERO suite a task belongs to (`libero_spatial/<bddl name>` -> `libero_spatial`),
+/// `None` for the built-in suite's tasks. LIBERO has no scripted experts: its demonstrations are
+/// imported (`vla-rl demos import-libero`) or its policy comes from a fine-tuned checkpoint.
+pub fn libero_suite(task: &str) -> Option<&str> {
+    task.split_once('/').map(|(suite, _)| suite).filter(|s| s.starts_with("libero_"))
+}
+
 /// Resolves a `--tasks` value to task names, in a stable order, without duplicates.
 pub fn resolve(spec: &str) -> Result<Vec<String>> {
     let suites = suites()?;
@@ -113,5 +120,28 @@ pub fn record_demos(
             )
             .map_err(|e| anyhow!("recording demonstrations into {}: {e}", out.display()))?;
         Ok(())
+    })
+}
+
+/// Imports LIBERO's demonstration files (HDF5, LIBERO's originals or OpenVLA's no-noops
+/// regeneration; files or folders of them) into `out` in the demonstrations format, images at
+/// `image_size`, with a progress bar (`vla_rl_envs.libero_demos`, envs/README.md). Returns the
+/// number of episodes.
+pub fn import_libero_demos(
+    paths: &[std::path::PathBuf],
+    out: &std::path::Path,
+    image_size: u32,
+) -> Result<usize> {
+    python::init()?;
+    Python::attach(|py| -> Result<usize> {
+        let module = py.import("vla_rl_envs.libero_demos").map_err(|e| anyhow!("{e}"))?;
+        let paths: Vec<String> = paths.iter().map(|p| p.to_string_lossy().into_owned()).collect();
+        let kwargs = pyo3::types::PyDict::new(py);
+        kwargs.set_item("image_size", image_size)?;
+        kwargs.set_item("progress", true)?;
+        let index = module
+            .call_method("import_files", (paths, out.to_string_lossy().as_ref()), Some(&kwargs))
+            .map_err(|e| anyhow!("importing LIBERO demonstrations: {e}"))?;
+        Ok(index.len()?)
     })
 }

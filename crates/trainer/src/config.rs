@@ -79,6 +79,20 @@ pub struct ModelConfig {
     pub value_mlp_dim: i64,
     /// `cpu`, `cuda` (the first GPU) or `cuda:N`; a CUDA device that is not there is an error.
     pub device: DeviceChoice,
+    /// The statistics key the OpenVLA actor un-normalises every task's actions with, when
+    /// `init` is a checkpoint with several (e.g. `libero_spatial_no_noops`). Empty: a LIBERO
+    /// task takes its suite's (`<suite>`, else `<suite>_no_noops`, as OpenVLA's LIBERO
+    /// evaluation), any other task the only one (`trainer::unnorm`). Left out of a written
+    /// config when empty, so run folders from before it compare equal.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub unnorm_key: String,
+}
+
+impl ModelConfig {
+    /// `unnorm_key`, if set.
+    pub fn unnorm_key(&self) -> Option<&str> {
+        Some(self.unnorm_key.as_str()).filter(|k| !k.is_empty())
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

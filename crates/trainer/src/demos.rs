@@ -87,19 +87,9 @@ impl DemoSet {
         self.instruction_ids.is_empty()
     }
 
-    /// q01/q99 of each action dimension (OpenVLA's normalisation statistics); the gripper (last
-    /// dimension) is not normalised.
+    /// OpenVLA's normalisation statistics of the actions (`action_stats`).
     pub fn action_stats(&self) -> ActionStats {
-        let quantile = |q: f64| -> Vec<f64> {
-            let qs = self.actions.quantile_scalar(q, 0, false, "linear");
-            Vec::<f64>::try_from(qs.to_kind(Kind::Double)).expect("7 floats")
-        };
-        ActionStats {
-            q01: quantile(0.01),
-            q99: quantile(0.99),
-            mask: Some(vec![true, true, true, true, true, true, false]),
-            extra: BTreeMap::new(),
-        }
+        action_stats(&self.actions)
     }
 
     /// The 7 action tokens of every sample, [N, 7] int64.
@@ -114,6 +104,48 @@ impl DemoSet {
             .collect();
         Ok(Tensor::from_slice(&tokens).view([-1, 7]))
     }
+}
+
+/// q01/q99 of each action dimension of `actions` [N, 7] (OpenVLA's normalisation statistics:
+/// numpy's linear quantiles, as its `get_dataset_statistics`); the gripper (last dimension) is
+/// not normalised. Also `mean`, `std`, `min` and `max`, as OpenVLA's statistics files carry them.
+pub fn action_stats(actions: &Tensor) -> ActionStats {
+    let list = |t: Tensor| -> serde_json::Value {
+        Vec::<f64>::try_from(t.to_kind(Kind::Double)).expect("7 floats").into()
+    };
+    let quantile = |q: f64| -> Vec<f64> {
+        let qs = actions.quantile_scalar(q, 0, false, "linear");
+        Vec::<f64>::try_from(qs.to_kind(Kind::Double)).expect("7 floats")
+    };
+    let double = actions.to_kind(Kind::Double);
+    let extra = BTreeMap::from([
+        ("mean".to_string(), list(double.mean_dim(0, false, Kind::Double))),
+        ("std".to_string(), list(double.std_dim(0, false, false))),
+        ("min".to_string(), list(double.amin(0, false))),
+        ("max".to_string(), list(double.amax(0, false))),
+    ]);
+    ActionStats {
+        q01: quantile(0.01),
+        q99: quantile(0.99),
+        mask: Some(vec![true, true, true, true, true, true, false]),
+        extra,
+    }
+}
+
+/// The action statistics of a demo folder's successful episodes (what SFT on it trains with),
+/// reading their actions only, and their counts: (statistics, transitions, episodes).
+pub fn folder_action_stats(dir: &Path) -> Result<(ActionStats, usize, usize)> {
+    let index = DemoIndex::load(dir)?;
+    let mut rows: Vec<f32> = Vec::new();
+    let mut episodes = 0;
+    for entry in index.episodes.iter().filter(|e| e.success) {
+        let episode = DemoEpisode::load(dir, entry)?;
+        rows.extend(episode.actions.iter().flatten());
+        episodes += 1;
+    }
+    ensure!(episodes > 0, "{}: no successful episodes", dir.display());
+    let n = rows.len() / 7;
+    Ok((action_stats(&Tensor::from_slice(&rows).view([n as i64, 7])), n, episodes))
 }
 
 /// Inverse of `openvla::unnormalize`: OpenVLA's `2 (a - q01) / (q99 - q01 + 1e-8) - 1`, clipped

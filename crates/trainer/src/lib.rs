@@ -21,3 +21,4 @@ pub mod progress;
 pub mod rl;
 pub mod run;
 pub mod stats;
+pub mod unnorm;

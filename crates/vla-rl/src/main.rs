@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use commands::train::TrainArgs;
-use commands::{bench, curves, dist_check, envs, init_model, predict, rprm, sweep, train};
+use commands::{bench, curves, demos, dist_check, envs, init_model, predict, rprm, sweep, train};
 use trainer::run::Until;
 
 #[derive(Parser)]
@@ -29,8 +29,9 @@ struct Cli {
 enum Command {
     /// The main job: demos -> SFT -> eval -> PPO -> eval (the default).
     Train(TrainArgs),
-    /// Stage 1 alone: record the expert demonstrations into the run folder (cached).
-    Demos(TrainArgs),
+    /// Stage 1 alone: record the expert demonstrations into the run folder (cached); or
+    /// `demos import-libero`: LIBERO's demonstration files into a demonstrations folder.
+    Demos(demos::DemosArgs),
     /// Stages 1-2: demonstrations, then SFT into <run>/sft (each cached).
     Sft(TrainArgs),
     /// Evaluate one policy of the run folder on held-out init states (the config's `eval`).
@@ -81,7 +82,13 @@ fn main() -> Result<()> {
     match cli.command {
         None => train::run(top, Until::All),
         Some(Command::Train(args)) => train::run(&top.then(&args), Until::All),
-        Some(Command::Demos(args)) => train::run(&top.then(&args), Until::Demos),
+        Some(Command::Demos(demos::DemosArgs {
+            command: Some(demos::DemosCommand::ImportLibero(a)),
+            ..
+        })) => demos::import_libero(a),
+        Some(Command::Demos(demos::DemosArgs { train: args, .. })) => {
+            train::run(&top.then(&args), Until::Demos)
+        }
         Some(Command::Sft(args)) => train::run(&top.then(&args), Until::Sft),
         Some(Command::Eval { args, policy, save_episodes }) => {
             train::eval(&top.then(&args), &policy, save_episodes.as_deref())

@@ -148,8 +148,9 @@ pub trait Actor {
     /// V of the images of envs `envs` (final observations of their ending episodes).
     fn values(&mut self, images: &Tensor, instructions: &[&str], envs: &[usize]) -> Result<Tensor>;
 
-    /// Actions in the actor's terms -> environment actions in [-1, 1].
-    fn decode_actions(&self, actions: &Tensor) -> Result<Vec<[f32; 7]>>;
+    /// Actions in the actor's terms -> environment actions in [-1, 1]; row b is an env running
+    /// task `tasks[b]` (OpenVLA un-normalises each task with its own statistics).
+    fn decode_actions(&self, actions: &Tensor, tasks: &[&str]) -> Result<Vec<[f32; 7]>>;
 
     /// Freezes what RL does not train (vision, unless `ppo.train_vision`), adds adapters if
     /// any. Call before creating the optimisers and before loading an RL checkpoint.
@@ -192,7 +193,9 @@ pub fn create(config: &TrainConfig, init: &str, scratch: &Path, device: Device) 
     let m = &config.model;
     Ok(match m.actor {
         ActorKind::Openvla => {
-            Box::new(openvla::Policy::create(init, scratch, m.value_mlp_dim, device, config.seed)?)
+            let mut policy = openvla::Policy::create(init, scratch, m.value_mlp_dim, device, config.seed)?;
+            policy.unnorm_key = m.unnorm_key().map(str::to_string);
+            Box::new(policy)
         }
         ActorKind::Hypervla => {
             let mut policy =

@@ -380,7 +380,8 @@ impl PpoTrainer {
                 r.returns[ids[k]] += reward;
             }
         }
-        let actions = timed(r.time(|t| &mut t.decode), || policy.decode_actions(&acted.action))?;
+        let tasks: Vec<&str> = ids.iter().map(|&i| env.task(i)).collect();
+        let actions = timed(r.time(|t| &mut t.decode), || policy.decode_actions(&acted.action, &tasks))?;
         let store = Instant::now();
         let (logp, values) = (Vec::<f32>::try_from(&acted.logp)?, Vec::<f32>::try_from(&acted.values)?);
         let mut k = 0;

@@ -25,7 +25,7 @@ use tch::{Device, Tensor};
 
 use super::{
     atomic, checkpoint, demos_stage, evaluate_and_log, finish, lock, make_env_shard, percent, rl_stage,
-    rprm_stage, sft_stage, Until,
+    rprm_stage, sft_stage, Start, Until,
 };
 use crate::actors::{self, Actor};
 use crate::config::{Advantage, DeviceChoice, TrainConfig};
@@ -72,6 +72,7 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
     let started = Instant::now();
     let (rank, ranks) = (world.rank, world.world_size);
     let task_names = tasks::resolve(&config.tasks)?;
+    let start = Start::plan(config, &task_names)?;
     check_shards(config, ranks)?;
     let device = rank_device(config, world)?;
     let run_dir = config.run_dir();
@@ -116,9 +117,9 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
         }
         atomic::write(&run_dir.join("config.toml"), toml::to_string_pretty(config)?)?;
         let mut log = EventWriter::create(&run_dir.join("tb"))?;
-        let demo_dir = demos_stage(config, &task_names, &run_dir)?;
+        let demo_dir = demos_stage(config, &task_names, &run_dir, start)?;
         if until > Until::Demos {
-            let mut policy = sft_stage(config, &run_dir, &demo_dir, device, &mut log)?;
+            let mut policy = sft_stage(config, &run_dir, demo_dir.as_deref(), device, &mut log)?;
             if until == Until::All {
                 let mut env = make_env_shard(config, &task_names, rank, ranks)?;
                 println!(
@@ -138,7 +139,8 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
                     0,
                 )?;
                 println!("      success {}", percent(&before.overall));
-                let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, &demo_dir, device)?;
+                let rprm =
+                    rprm_stage(config, &mut *policy, &mut env, &task_names, demo_dir.as_deref(), device)?;
                 lead = Some((log, policy, env, before, rprm));
             }
         }
@@ -150,7 +152,7 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
     let (mut log, mut policy, mut env, before, rprm) = match lead {
         Some((log, policy, env, before, rprm)) => (Some(log), policy, env, Some(before), rprm),
         None => {
-            let (policy, env, rprm) = follow(config, &task_names, world, device)?;
+            let (policy, env, rprm) = follow(config, &task_names, world, device, start)?;
             (None, policy, env, None, rprm)
         }
     };
@@ -184,6 +186,7 @@ fn follow(
     task_names: &[String],
     world: &World,
     device: Device,
+    start: Start,
 ) -> Result<(Box<dyn Actor>, rollout::VecEnv, Option<std::path::PathBuf>)> {
     let run_dir = config.run_dir();
     let unseen = |what: &Path| {
@@ -196,7 +199,7 @@ fn follow(
         )
     };
     let sft_dir = run_dir.join("sft");
-    let init = if config.sft.steps > 0 {
+    let init = if start.sft(config) {
         if !sft_dir.join("config.json").is_file() {
             return Err(unseen(&sft_dir));
         }
@@ -215,7 +218,7 @@ fn follow(
         if !model.join(reward_model::model::META_FILE).is_file() {
             return Err(unseen(&model));
         }
-        rprm_stage(config, &mut *policy, &mut env, task_names, &demo_dir, device)?
+        rprm_stage(config, &mut *policy, &mut env, task_names, Some(&demo_dir), device)?
     };
     Ok((policy, env, rprm))
 }

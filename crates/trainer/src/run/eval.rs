@@ -94,7 +94,8 @@ pub fn evaluate(
         }
         let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
         let acted = policy.act(&batch, &instr, &all_envs, &new_episode, temperature)?;
-        let actions = policy.decode_actions(&acted.action)?;
+        let tasks: Vec<&str> = (0..n).map(|i| env.task(i)).collect();
+        let actions = policy.decode_actions(&acted.action, &tasks)?;
         let next: Vec<ResetSpec> =
             (0..n).map(|i| upcoming[i].clone().unwrap_or_else(|| filler(env, i))).collect();
         let steps = env.step(&actions, &next)?;

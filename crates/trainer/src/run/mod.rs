@@ -56,6 +56,7 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
     let started = Instant::now();
     // Everything that can be checked is checked before the run folder is touched.
     let task_names = tasks::resolve(&config.tasks)?;
+    let start = Start::plan(config, &task_names)?;
     let device = config.model.device.resolve()?;
     let run_dir = config.run_dir();
     let checkpoints = run_dir.join("checkpoints");
@@ -78,13 +79,15 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
     tch::manual_seed(config.seed as i64);
     let mut log = EventWriter::create(&run_dir.join("tb"))?;
 
-    let demo_dir = demos_stage(config, &task_names, &run_dir)?;
+    let demo_dir = demos_stage(config, &task_names, &run_dir, start)?;
     if until == Until::Demos {
         return Ok(());
     }
-    let mut policy = sft_stage(config, &run_dir, &demo_dir, device, &mut log)?;
+    let mut policy = sft_stage(config, &run_dir, demo_dir.as_deref(), device, &mut log)?;
     if until == Until::Sft {
-        println!("SFT policy: {}", run_dir.join("sft").display());
+        if start.sft(config) {
+            println!("SFT policy: {}", run_dir.join("sft").display());
+        }
         return Ok(());
     }
 
@@ -96,7 +99,7 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
     let before =
         evaluate_and_log(config, &mut *policy, &mut env, &task_names, &run_dir, &mut log, "eval_before", 0)?;
     println!("      success {}", percent(&before.overall));
-    let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, &demo_dir, device)?;
+    let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, demo_dir.as_deref(), device)?;
     let group = Arc::new(ProcessGroup::single());
     let env_steps = rl_stage(
         config,
@@ -135,13 +138,105 @@ fn finish(
     Ok(())
 }
 
-/// Stage 1: the expert demonstrations (`demos.dir`, or recorded into `<run>/demos`).
-fn demos_stage(config: &TrainConfig, task_names: &[String], run_dir: &Path) -> Result<PathBuf> {
+/// What RL starts from, decided before anything runs (`Start::plan`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Start {
+    /// Demonstrations (`demos.dir`, or recorded by the scripted experts into `<run>/demos`),
+    /// then SFT (unless `sft.steps = 0`).
+    Demos,
+    /// The checkpoint folder `model.init` as it is: LIBERO tasks without `demos.dir` (LIBERO
+    /// has no scripted experts), e.g. an OpenVLA LIBERO fine-tune. No demonstrations, no SFT.
+    Checkpoint,
+}
+
+impl Start {
+    /// The start of a run on `tasks`, with every check that reads only small files: a LIBERO
+    /// task needs `demos.dir` (imported demos) or a checkpoint folder in `model.init`, and the
+    /// checkpoint RL starts from must hold each task's action statistics (`trainer::unnorm`).
+    pub fn plan(config: &TrainConfig, tasks: &[String]) -> Result<Start> {
+        let libero: Vec<&String> = tasks.iter().filter(|t| tasks::libero_suite(t).is_some()).collect();
+        let init = config.initial_actor();
+        let init_is_folder = Path::new(init).join("config.json").is_file();
+        let demos = &config.demos.dir;
+        let start = match libero.first() {
+            None => Start::Demos,
+            Some(_) if !demos.is_empty() => {
+                anyhow::ensure!(
+                    Path::new(demos).join("index.json").is_file(),
+                    "demos.dir = {demos}: no index.json there, and LIBERO tasks ({}) have no scripted \
+                     experts to record with; import LIBERO's demonstration files first: \
+                     `vla-rl demos import-libero HDF5_FILE_OR_DIR... --out {demos} --image-size {}`",
+                    libero[0],
+                    config.env.image_size
+                );
+                Start::Demos
+            }
+            Some(_) if init_is_folder => Start::Checkpoint,
+            Some(first) => bail!(
+                "{} of the {} tasks are real-LIBERO tasks (e.g. {first}), which have no scripted experts \
+                 to record demonstrations with. Start the run from one of:\n\
+                 \x20 - an OpenVLA LIBERO fine-tune (a folder such as openvla-7b-finetuned-libero-spatial): \
+                 RL starts from it, with no demonstrations and no SFT:\n\
+                 \x20     vla-rl --tasks {tasks} --set model.init=DIR\n\
+                 \x20 - LIBERO's demonstration files (HDF5, original or no-noops), imported for SFT, then RL:\n\
+                 \x20     vla-rl demos import-libero HDF5_FILE_OR_DIR... --out DEMOS --image-size {size}\n\
+                 \x20     vla-rl --tasks {tasks} --set demos.dir=DEMOS\n\
+                 (model.init = {init:?} is not a checkpoint folder, demos.dir is empty)",
+                libero.len(),
+                tasks.len(),
+                tasks = config.tasks,
+                size = config.env.image_size
+            ),
+        };
+        if start == Start::Checkpoint && config.reward.kind != RewardKind::Sparse {
+            bail!(
+                "reward.kind = {:?} trains the RPRM on demonstrations, and this LIBERO run has none \
+                 (it starts from model.init): import them (`vla-rl demos import-libero ... --out DEMOS`, \
+                 then --set demos.dir=DEMOS) or keep reward.kind = \"sparse\"",
+                config.reward.kind
+            );
+        }
+        // Without SFT the checkpoint's own statistics decode the actions: each task needs its key.
+        if !start.sft(config) {
+            check_unnorm_keys(config, init, tasks)?;
+        }
+        Ok(start)
+    }
+
+    /// Whether the SFT stage trains (else RL starts from `model.init`).
+    pub fn sft(self, config: &TrainConfig) -> bool {
+        self == Start::Demos && config.sft.steps > 0
+    }
+}
+
+/// The OpenVLA checkpoint folder `init` (a built-in name has one key) holds each task's action
+/// statistics, checked without loading the weights.
+fn check_unnorm_keys(config: &TrainConfig, init: &str, tasks: &[String]) -> Result<()> {
+    let dir = Path::new(init);
+    if config.model.actor == crate::config::ActorKind::Openvla && dir.join("config.json").is_file() {
+        let stats = openvla::checkpoint::read_norm_stats(dir)?;
+        crate::unnorm::check_tasks(&stats, config.model.unnorm_key(), tasks, dir)?;
+    }
+    Ok(())
+}
+
+/// Stage 1: the expert demonstrations (`demos.dir`, or recorded into `<run>/demos`); `None` when
+/// the run starts from a checkpoint.
+fn demos_stage(
+    config: &TrainConfig,
+    task_names: &[String],
+    run_dir: &Path,
+    start: Start,
+) -> Result<Option<PathBuf>> {
+    if start == Start::Checkpoint {
+        println!("[1/4] demonstrations: none (LIBERO from the checkpoint {})", config.initial_actor());
+        return Ok(None);
+    }
     let demo_dir =
         if config.demos.dir.is_empty() { run_dir.join("demos") } else { config.demos.dir.clone().into() };
     if demo_dir.join("index.json").is_file() {
         println!("[1/4] demonstrations: {} (cached)", demo_dir.display());
-        return Ok(demo_dir);
+        return Ok(Some(demo_dir));
     }
     if !config.demos.dir.is_empty() && demo_dir.exists() {
         bail!(
@@ -165,26 +260,30 @@ fn demos_stage(config: &TrainConfig, task_names: &[String], run_dir: &Path) -> R
             config.demos.init_states.name(),
         )
     })?;
-    Ok(demo_dir)
+    Ok(Some(demo_dir))
 }
 
-/// Stage 2: the SFT policy (`<run>/sft`, cached), or the initial actor when `sft.steps = 0`.
+/// Stage 2: the SFT policy (`<run>/sft`, cached), or the initial actor when `sft.steps = 0` or
+/// there are no demonstrations (`demo_dir` None: a LIBERO run from a checkpoint).
 fn sft_stage(
     config: &TrainConfig,
     run_dir: &Path,
-    demo_dir: &Path,
+    demo_dir: Option<&Path>,
     device: Device,
     log: &mut EventWriter,
 ) -> Result<Box<dyn Actor>> {
     let sft_dir = run_dir.join("sft");
-    if config.sft.steps > 0 && sft_dir.join("config.json").is_file() {
+    let Some(demo_dir) = demo_dir.filter(|_| config.sft.steps > 0) else {
+        if demo_dir.is_none() {
+            println!("[2/4] SFT: none, RL starts from {}", config.initial_actor());
+        }
+        return actors::create(config, config.initial_actor(), run_dir, device);
+    };
+    if sft_dir.join("config.json").is_file() {
         println!("[2/4] SFT {} policy: {} (cached)", config.model.actor, sft_dir.display());
         return actors::create(config, &sft_dir.to_string_lossy(), run_dir, device);
     }
     let mut policy = actors::create(config, config.initial_actor(), run_dir, device)?;
-    if config.sft.steps == 0 {
-        return Ok(policy);
-    }
     let demos = DemoSet::load(demo_dir)?;
     println!(
         "[2/4] SFT of the {} actor on {} steps of {} demonstrations",
@@ -213,12 +312,14 @@ fn rprm_stage(
     policy: &mut dyn Actor,
     env: &mut VecEnv,
     task_names: &[String],
-    demo_dir: &Path,
+    demo_dir: Option<&Path>,
     device: Device,
 ) -> Result<Option<PathBuf>> {
     if config.reward.kind == RewardKind::Sparse {
         return Ok(None);
     }
+    // `Start::plan` refuses a dense reward without demonstrations.
+    let demo_dir = demo_dir.context("the RPRM needs demonstrations (demos.dir)")?;
     println!("[3/4] RPRM for reward.kind = {:?}", config.reward.kind);
     rprm::build(config, policy, env, task_names, demo_dir, device).map(Some)
 }
@@ -403,6 +504,7 @@ pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option
             }
         }
     };
+    check_unnorm_keys(config, &init, &task_names)?;
     std::fs::create_dir_all(&run_dir)?;
     let mut policy = actors::create(config, &init, &run_dir, device)?;
     if let Some(dir) = rl {

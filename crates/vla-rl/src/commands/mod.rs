@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod curves;
+pub mod demos;
 pub mod dist_check;
 pub mod envs;
 pub mod init_model;

@@ -1,13 +1,11 @@
 //! `vla-rl predict`: one action from an image and an instruction, as upstream `predict_action`.
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, ensure, Context, Result};
 use clap::Args;
-use openvla::checkpoint::{CONFIG_FILE, STATS_FILE};
-use openvla::config::DatasetStats;
-use openvla::{ActionTokenizer, LoadOptions, OpenVlaConfig, PromptBatch, SampleOptions};
+use openvla::checkpoint::CONFIG_FILE;
+use openvla::{ActionTokenizer, LoadOptions, PromptBatch, SampleOptions};
 use serde_json::json;
 use tch::{Device, Kind, Tensor};
 use trainer::config::DeviceChoice;
@@ -55,48 +53,6 @@ fn parse_kind(s: &str) -> Result<Kind> {
     })
 }
 
-/// config.json `norm_stats` with dataset_statistics.json laid over it (as `openvla::load`), read
-/// without the weights so that a bad key fails before a long load.
-fn read_norm_stats(dir: &Path) -> Result<BTreeMap<String, DatasetStats>> {
-    let config = OpenVlaConfig::from_file(dir.join(CONFIG_FILE))?;
-    let mut stats = config.norm_stats.unwrap_or_default();
-    let p = dir.join(STATS_FILE);
-    if p.exists() {
-        let s = std::fs::read_to_string(&p).with_context(|| format!("reading {}", p.display()))?;
-        let extra: BTreeMap<String, DatasetStats> =
-            serde_json::from_str(&s).with_context(|| format!("parsing {}", p.display()))?;
-        stats.extend(extra);
-    }
-    Ok(stats)
-}
-
-/// The un-normalisation key: the requested one, else the only one.
-fn choose_unnorm_key(
-    stats: &BTreeMap<String, DatasetStats>,
-    requested: Option<&str>,
-    dir: &Path,
-) -> Result<String> {
-    let keys: Vec<&str> = stats.keys().map(String::as_str).collect();
-    let list = if keys.is_empty() { "(none)".to_string() } else { keys.join(", ") };
-    match requested {
-        Some(k) if stats.contains_key(k) => Ok(k.to_string()),
-        Some(k) => bail!(
-            "unnorm key `{k}` is not in the norm_stats of {} (config.json + {STATS_FILE}); available: {list}",
-            dir.display()
-        ),
-        None if keys.len() == 1 => Ok(keys[0].to_string()),
-        None if keys.is_empty() => bail!(
-            "{} has no norm_stats (config.json `norm_stats` or {STATS_FILE}): cannot un-normalise the action",
-            dir.display()
-        ),
-        None => bail!(
-            "{} has norm_stats for {} datasets; choose one with --unnorm-key: {list}",
-            dir.display(),
-            keys.len()
-        ),
-    }
-}
-
 /// An RGB image file -> uint8 [1, H, W, 3].
 fn read_image(path: &Path) -> Result<Tensor> {
     ensure!(path.is_file(), "image {}: no such file", path.display());
@@ -122,7 +78,11 @@ pub fn predict(args: PredictArgs) -> Result<()> {
     let device = parse_device(&args.device)?;
     let kind = parse_kind(&args.dtype)?;
     let image = read_image(&args.image)?;
-    let key = choose_unnorm_key(&read_norm_stats(dir)?, args.unnorm_key.as_deref(), dir)?;
+    let key = openvla::checkpoint::choose_unnorm_key(
+        &openvla::checkpoint::read_norm_stats(dir)?,
+        args.unnorm_key.as_deref(),
+        dir,
+    )?;
     let ck = openvla::load(dir, LoadOptions { device, kind })
         .with_context(|| format!("loading checkpoint {}", dir.display()))?;
     let tokenizer =

@@ -309,7 +309,7 @@ impl Actor for HyperPolicy {
         })
     }
 
-    fn decode_actions(&self, actions: &Tensor) -> Result<Vec<[f32; 7]>> {
+    fn decode_actions(&self, actions: &Tensor, _tasks: &[&str]) -> Result<Vec<[f32; 7]>> {
         let stats = self.action_stats()?;
         let a = self.model().config.action_dim as usize;
         ensure!(a == 7, "the environments take 7-D actions; the HyperVLA config has action_dim {a}");
@@ -426,7 +426,7 @@ mod tests {
         assert!(trained["log_std"].grad().defined());
         assert!(!trained.iter().any(|(n, t)| HyperVla::is_vision_variable(n) && t.grad().defined()));
         // Decoded actions are in range, with the gripper at ±1.
-        for a in policy.decode_actions(&second.action).unwrap() {
+        for a in policy.decode_actions(&second.action, &[""; 3]).unwrap() {
             assert!(a.iter().all(|x| (-1.0..=1.0).contains(x)) && a[6].abs() == 1.0, "{a:?}");
         }
         let v = policy.values(&images(2, 4), &instr[..2], &[2, 0]).unwrap();

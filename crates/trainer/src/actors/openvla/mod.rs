@@ -3,6 +3,7 @@
 
 pub mod sft;
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{ensure, Context, Result};
@@ -15,13 +16,18 @@ use tch::{nn, Device, Kind, Tensor};
 
 use crate::actors::{self, Observation, VisionInput};
 use crate::config::{PpoSection, RolloutDtype};
+use crate::unnorm::{self, Gripper};
 
 pub struct Policy {
     pub checkpoint: Checkpoint,
     /// The critic's head, in its own VarStore so it has its own optimiser and learning rate.
     pub critic_vs: nn::VarStore,
     pub value_head: ValueHead,
-    pub action_stats: ActionStats,
+    /// The action statistics by key: the checkpoint's, or after SFT the demonstrations' alone
+    /// (`unnorm::TRAINER_KEY`). `unnorm::key_for_task` picks each task's.
+    pub norm_stats: BTreeMap<String, ActionStats>,
+    /// `model.unnorm_key` (None: by the task's suite, or the only key).
+    pub unnorm_key: Option<String>,
     pub action_tokenizer: ActionTokenizer,
     prompt_cache: openvla::preprocess::PromptCache,
     /// RL's LoRA adapters (their own VarStore: the actor's trained variables), if any.
@@ -81,18 +87,13 @@ impl Policy {
         };
         let checkpoint = openvla::load(&dir, LoadOptions { device, kind: Kind::Float })
             .with_context(|| format!("loading the policy from {}", dir.display()))?;
-        let keys: Vec<&String> = checkpoint.norm_stats.keys().collect();
-        let action_stats = match keys.as_slice() {
-            [only] => checkpoint.norm_stats[*only].action.clone(),
-            [] => anyhow::bail!(
-                "{}: no action statistics (norm_stats / dataset_statistics.json)",
-                dir.display()
-            ),
-            _ => anyhow::bail!(
-                "{}: several action statistics {keys:?}; keep one (the trainer's SFT writes one)",
-                dir.display()
-            ),
-        };
+        let norm_stats: BTreeMap<String, ActionStats> =
+            checkpoint.norm_stats.iter().map(|(k, v)| (k.clone(), v.action.clone())).collect();
+        ensure!(
+            !norm_stats.is_empty(),
+            "{}: no action statistics (norm_stats / dataset_statistics.json)",
+            dir.display()
+        );
         // The input embedding table (32064 x hidden) stays as loaded, as with LoRA fine-tuning:
         // a step touches a few dozen of its rows, yet AdamW would sweep all of them, about half
         // of the tiny model's optimiser time.
@@ -106,7 +107,8 @@ impl Policy {
             checkpoint,
             critic_vs,
             value_head,
-            action_stats,
+            norm_stats,
+            unnorm_key: None,
             action_tokenizer: ActionTokenizer::openvla(),
             prompt_cache: Default::default(),
             lora: None,
@@ -380,12 +382,33 @@ impl Policy {
         Ok(tch::no_grad(|| self.value_head.forward(&out.hidden)))
     }
 
-    /// Action tokens [B, 7] -> environment actions in [-1, 1].
-    pub fn decode_actions(&self, tokens: &Tensor) -> Result<Vec<[f32; 7]>> {
+    /// Statistics and gripper convention of `task`'s actions (`unnorm::key_for_task`).
+    pub fn action_stats_for(&self, task: &str) -> Result<(&ActionStats, Gripper)> {
+        let key =
+            unnorm::key_for_task(&self.norm_stats, self.unnorm_key.as_deref(), task, &self.checkpoint.dir)?;
+        Ok((&self.norm_stats[&key], Gripper::of_key(&key)))
+    }
+
+    /// The demonstrations' statistics replace the checkpoint's (SFT trains on them): one key,
+    /// in the environments' units.
+    pub fn set_action_stats(&mut self, stats: ActionStats) {
+        self.norm_stats = BTreeMap::from([(unnorm::TRAINER_KEY.to_string(), stats)]);
+    }
+
+    /// Action tokens [B, 7] of envs running `tasks` (one per row) -> environment actions in
+    /// [-1, 1]: un-normalised with the task's statistics; the gripper post-processed as
+    /// OpenVLA's LIBERO evaluation when they are OpenVLA's (`unnorm::Gripper`).
+    pub fn decode_actions(&self, tokens: &Tensor, tasks: &[&str]) -> Result<Vec<[f32; 7]>> {
         let ids = Vec::<i64>::try_from(tokens.to_device(Device::Cpu).flatten(0, -1))?;
+        ensure!(ids.len() == 7 * tasks.len(), "{} action tokens for {} tasks", ids.len(), tasks.len());
         ids.chunks(7)
-            .map(|t| {
-                let a = openvla::unnormalize(&self.action_tokenizer.decode(t), &self.action_stats)?;
+            .zip(tasks)
+            .map(|(t, task)| {
+                let (stats, gripper) = self.action_stats_for(task)?;
+                let mut a = openvla::unnormalize(&self.action_tokenizer.decode(t), stats)?;
+                if gripper == Gripper::OpenVla {
+                    openvla::libero_gripper(&mut a);
+                }
                 Ok(std::array::from_fn(|i| (a[i] as f32).clamp(-1.0, 1.0)))
             })
             .collect()
@@ -449,8 +472,8 @@ impl actors::Actor for Policy {
         Policy::values(self, images, instructions)
     }
 
-    fn decode_actions(&self, actions: &Tensor) -> Result<Vec<[f32; 7]>> {
-        Policy::decode_actions(self, actions)
+    fn decode_actions(&self, actions: &Tensor, tasks: &[&str]) -> Result<Vec<[f32; 7]>> {
+        Policy::decode_actions(self, actions, tasks)
     }
 
     fn prepare_for_rl(&mut self, ppo: &PpoSection, seed: u64) -> Result<()> {
@@ -476,13 +499,15 @@ impl actors::Actor for Policy {
     fn save(&self, dir: &Path) -> Result<()> {
         let ckpt = &self.checkpoint;
         let tokenizer = std::fs::read_to_string(ckpt.dir.join("tokenizer.json")).ok();
-        // The demos' statistics replace the base model's: one un-normalisation key, as
-        // upstream's fine-tunes carry theirs.
-        let mut stats = std::collections::BTreeMap::new();
-        stats.insert(
-            "tabletop".to_string(),
-            openvla::config::DatasetStats { action: self.action_stats.clone(), extra: Default::default() },
-        );
+        // The statistics as the policy decodes with them (after SFT: the demos' alone, one key,
+        // as upstream's fine-tunes carry theirs).
+        let stats: BTreeMap<String, openvla::config::DatasetStats> = self
+            .norm_stats
+            .iter()
+            .map(|(k, a)| {
+                (k.clone(), openvla::config::DatasetStats { action: a.clone(), extra: Default::default() })
+            })
+            .collect();
         let mut config = ckpt.model.config.clone();
         config.norm_stats = Some(stats.clone());
         openvla::save(dir, &ckpt.vs, &config, tokenizer.as_deref(), Default::default())?;

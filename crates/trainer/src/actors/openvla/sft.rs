@@ -22,8 +22,9 @@ pub fn train(
     seed: u64,
     log: SftLog<'_>,
 ) -> Result<f64> {
-    policy.action_stats = demos.action_stats();
-    let tokens = demos.action_tokens(&policy.action_stats, &policy.action_tokenizer)?;
+    let stats = demos.action_stats();
+    let tokens = demos.action_tokens(&stats, &policy.action_tokenizer)?;
+    policy.set_action_stats(stats);
     let mut opt = AdamW::new(&policy.checkpoint.vs, config.lr, config.weight_decay);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut tracker = LossTracker::new(config.steps);
