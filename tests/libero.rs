@@ -192,13 +192,10 @@ fn python() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python")
 }
 
-/// `vla-rl demos import-libero` on both of LIBERO's layouts, then SFT on the imported folder:
-/// the statistics file is numpy's over the files' actions as h5py reads them, and the SFT
-/// policy carries the same statistics.
-#[test]
-fn imported_libero_demos_have_numpys_statistics_and_train_sft() {
-    let tmp = tempfile::tempdir().unwrap();
-    let fixture = tmp.path().join("hdf5");
+/// The fixture's HDF5 files (both layouts, from real LIBERO steps) imported with
+/// `vla-rl demos import-libero` into `tmp/demos` at 64 px: (task, files, demos folder).
+fn import_fixture(tmp: &Path) -> (String, [String; 2], PathBuf) {
+    let fixture = tmp.join("hdf5");
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     let out = Command::new(python())
         .arg(root.join("envs/tests/libero_fixture.py"))
@@ -210,27 +207,35 @@ fn imported_libero_demos_have_numpys_statistics_and_train_sft() {
     let files: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(fixture.join("fixture.json")).unwrap()).unwrap();
     let task = files["task"].as_str().unwrap().to_string();
-    let (original, no_noops) = (files["original"].as_str().unwrap(), files["no_noops"].as_str().unwrap());
-    let demos = tmp.path().join("demos");
-    let import = |extra: &[&str]| {
-        let mut a: Vec<String> =
-            ["demos", "import-libero", original, no_noops, "--out", demos.to_str().unwrap()]
-                .iter()
-                .map(|s| s.to_string())
-                .collect();
-        a.extend(extra.iter().map(|s| s.to_string()));
-        vla_rl(&a)
-    };
-    let out = import(&["--image-size", "64"]);
+    let files = ["original", "no_noops"].map(|k| files[k].as_str().unwrap().to_string());
+    let demos = tmp.join("demos");
+    let out = import(&files, &demos, &["--image-size", "64"]);
     assert!(out.status.success(), "{}", text(&out));
     assert!(text(&out).contains("imported 5 episodes"), "{}", text(&out));
-    let again = import(&[]);
+    (task, files, demos)
+}
+
+fn import(files: &[String], demos: &Path, extra: &[&str]) -> std::process::Output {
+    let mut a: Vec<String> = vec!["demos".into(), "import-libero".into()];
+    a.extend(files.iter().cloned());
+    a.extend(["--out".to_string(), demos.to_str().unwrap().to_string()]);
+    a.extend(extra.iter().map(|s| s.to_string()));
+    vla_rl(&a)
+}
+
+/// `vla-rl demos import-libero` on both of LIBERO's layouts, then SFT on the imported folder:
+/// the statistics file is numpy's over the files' actions as h5py reads them, and the SFT
+/// policy carries the same statistics.
+#[test]
+fn imported_libero_demos_have_numpys_statistics_and_train_sft() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (task, [original, no_noops], demos) = import_fixture(tmp.path());
+    let again = import(std::slice::from_ref(&original), &demos, &[]);
     assert!(
         !again.status.success() && text(&again).contains("already holds demonstrations"),
         "{}",
         text(&again)
     );
-
     // The reference: numpy over every demo's actions, read with h5py.
     let reference = Command::new(python())
         .args(["-c", "import sys, json, h5py, numpy as np\n\
@@ -238,7 +243,7 @@ a = np.concatenate([np.asarray(f['data'][k]['actions'], np.float64) for p in sys
 for f in [h5py.File(p, 'r')] for k in sorted(f['data'], key=lambda k: int(k[5:]))])\n\
 print(json.dumps({'q01': np.quantile(a, 0.01, axis=0).tolist(), 'q99': np.quantile(a, 0.99, axis=0).tolist(), \
 'mean': a.mean(0).tolist(), 'std': a.std(0).tolist(), 'min': a.min(0).tolist(), 'max': a.max(0).tolist(), 'n': len(a)}))"])
-        .args([original, no_noops])
+        .args([&original, &no_noops])
         .output()
         .unwrap();
     assert!(reference.status.success(), "{}", text(&reference));
@@ -277,4 +282,52 @@ print(json.dumps({'q01': np.quantile(a, 0.01, axis=0).tolist(), 'q99': np.quanti
     )
     .unwrap();
     assert_eq!(sft["vla_rl"]["action"], *got, "SFT trains with the import's statistics");
+}
+
+/// The LIBERO RL smoke: the whole main job (SFT, evaluation, 2 PPO iterations of 8 steps on 2
+/// envs, evaluation) on real LIBERO from imported demo files, tiny model. Not in `make test`:
+/// its two evaluations run LIBERO's full 220-step episodes (2 envs x 2 x 220 steps at ~0.3 s
+/// a step): 15 min here beside other jobs (load 8 on 2 cores), 5 min 50 s of CPU with the
+/// fixture. Run it with `cargo test --release -p vla-rl --test libero -- --ignored`.
+#[test]
+#[ignore = "minutes of LIBERO stepping"]
+fn the_main_job_runs_on_imported_libero_demos() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (task, _, demos) = import_fixture(tmp.path());
+    let runs = tempfile::tempdir().unwrap();
+    let demos_set = format!("demos.dir={:?}", demos.to_str().unwrap());
+    // One evaluation episode (up to the suite's 220 steps), 2 iterations of 8 steps on 2 envs,
+    // and the evaluation again.
+    let rl = [
+        demos_set.as_str(),
+        "sft.steps=2",
+        "sft.batch_size=4",
+        "env.num_envs=2",
+        "env.workers=2",
+        "env.step_timeout_s=120.0",
+        "ppo.iterations=2",
+        "ppo.rollout_steps=8",
+        "ppo.advantage=\"gae\"",
+        "ppo.minibatch_size=8",
+        "ppo.critic_warmup_iterations=1",
+        "eval.episodes_per_task=1",
+    ];
+    let out = vla_rl(&args(&["--tasks", &task], runs.path(), &rl));
+    let t = text(&out);
+    assert!(out.status.success(), "{t}");
+    assert!(
+        t.contains("[1/4] demonstrations: ")
+            && t.contains("SFT of the openvla actor")
+            && t.contains("it   2/2"),
+        "{t}"
+    );
+    let run_dir = runs.path().join("libero");
+    let metrics = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
+    assert_eq!(metrics.lines().count(), 2, "{metrics}");
+    for file in ["eval_before.json", "eval_after.json", "results.md", "checkpoints/iter-000002/state.json"] {
+        assert!(run_dir.join(file).is_file(), "{file}: {t}");
+    }
+    let after: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run_dir.join("eval_after.json")).unwrap()).unwrap();
+    assert_eq!(after["tasks"][&task]["episodes"], 1, "{after}");
 }

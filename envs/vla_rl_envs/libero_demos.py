@@ -67,8 +67,9 @@ def task_of_file(path: Path, data_attrs=None) -> str:
 def to_observation_image(frames: np.ndarray, image_size: int) -> np.ndarray:
     """HDF5 frames [T, H, W, 3] (as robosuite renders them, upside down) -> the env's observation
     images [T, S, S, 3]: flipped [::-1, ::-1] as the adapter's `image` (and OpenVLA's RLDS
-    conversion), then resized to `image_size` with Lanczos (antialiased, as OpenVLA's
-    `resize_image`, experiments/robot/robot_utils.py) when the size differs."""
+    conversion), then, when the size differs, resized to `image_size` with Lanczos (antialiased,
+    as OpenVLA's `resize_image`, experiments/robot/libero/libero_utils.py lines 33-47, without
+    its JPEG round trip)."""
     from PIL import Image
     flipped = np.ascontiguousarray(frames[:, ::-1, ::-1])
     if flipped.shape[1:3] == (image_size, image_size):

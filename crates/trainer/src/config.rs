@@ -597,6 +597,17 @@ mod tests {
     }
 
     #[test]
+    fn the_unnorm_key_is_written_only_when_set() {
+        let c = TrainConfig::load(None, &[]).unwrap();
+        assert_eq!(c.model.unnorm_key(), None);
+        assert!(!toml::to_string_pretty(&c).unwrap().contains("unnorm_key"));
+        let c = TrainConfig::load(None, &["model.unnorm_key=\"libero_10_no_noops\"".into()]).unwrap();
+        assert_eq!(c.model.unnorm_key(), Some("libero_10_no_noops"));
+        let written = toml::to_string_pretty(&c).unwrap();
+        assert_eq!(toml::from_str::<TrainConfig>(&written).unwrap(), c);
+    }
+
+    #[test]
     fn a_config_file_only_names_what_it_changes() {
         let dir = std::env::temp_dir().join(format!("vla-rl-config-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();

@@ -24,7 +24,11 @@ pub fn folder(dest: &Path, build: impl FnOnce(&Path) -> Result<()>) -> Result<()
     if tmp.exists() {
         fs::remove_dir_all(&tmp).with_context(|| format!("removing {}", tmp.display()))?;
     }
-    build(&tmp)?;
+    if let Err(e) = build(&tmp) {
+        // Nothing half-written stays behind a failed build either.
+        let _ = fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
     if dest.exists() {
         fs::remove_dir_all(dest).with_context(|| format!("removing the incomplete {}", dest.display()))?;
     }
