@@ -171,6 +171,16 @@ fn a_libero_run_starts_from_the_checkpoint_or_says_what_to_give_it() {
     ));
     assert!(out.status.success(), "{}", text(&out));
 
+    let missing = format!("demos.dir={:?}", runs.path().join("no-demos").to_str().unwrap());
+    let dense = "reward.kind=\"rprm_potential\"";
+    for (extra, says) in [
+        (&[missing.as_str()][..], "no index.json there"),
+        (&[init.as_str(), dense][..], "trains the RPRM on demonstrations"),
+    ] {
+        let out = vla_rl(&args(&["--tasks", "libero_spatial"], runs.path(), extra));
+        assert!(!out.status.success() && text(&out).contains(says), "{says}: {}", text(&out));
+    }
+
     let runs = tempfile::tempdir().unwrap();
     for extra in [&[][..], &["sft.steps=0"][..]] {
         let out = vla_rl(&args(&["--tasks", "libero_40"], runs.path(), extra));
