@@ -16,6 +16,9 @@ use tch::{Device, Kind, Tensor};
 use trainer::actors::Actor;
 use trainer::config::TrainConfig;
 
+/// The task the tiny run trains on (tests/common), whose statistics the policy decodes with.
+const TASK: &str = "tabletop_goal/lift_blue_can";
+
 fn ok(out: Output, what: &str) -> String {
     assert!(out.status.success(), "{what} failed:\n{}", text(&out));
     String::from_utf8_lossy(&out.stdout).into_owned()
@@ -119,10 +122,10 @@ fn export_hf_reloads_identically_and_peft_matches_transformers() {
     }
     assert_eq!(read(hf.join("tokenizer.json")), read(run.join("sft/tokenizer.json")));
     let stats: serde_json::Value = serde_json::from_str(&read(hf.join("dataset_statistics.json"))).unwrap();
-    assert!(stats["tabletop"]["action"]["q01"].is_array(), "{stats}");
+    assert!(stats["vla_rl"]["action"]["q01"].is_array(), "{stats}");
 
     let config = TrainConfig::load(Some(&run.join("config.toml")), &[]).unwrap();
-    let (mut policy, label) = trainer::run::load_policy(&config, &run, "latest", Device::Cpu).unwrap();
+    let (mut policy, label) = trainer::run::load_policy(&config, &run, "latest", &[], Device::Cpu).unwrap();
     assert_eq!(label, "iter-000001");
     tch::manual_seed(9);
     let images = Tensor::randint(256, [4, 64, 64, 3], (Kind::Uint8, Device::Cpu));
@@ -139,10 +142,14 @@ fn export_hf_reloads_identically_and_peft_matches_transformers() {
         Vec::<i64>::try_from(tokens.flatten(0, 1)).unwrap()
     );
     assert_eq!(max_abs_diff(&l2, &logp), 0.0, "f32 export: log-probs differ");
-    assert_eq!(reloaded.decode_actions(&t2).unwrap(), policy.decode_actions(&tokens).unwrap());
+    let tasks = [TASK; 4];
+    assert_eq!(
+        reloaded.decode_actions(&t2, &tasks).unwrap(),
+        policy.decode_actions(&tokens, &tasks).unwrap()
+    );
 
     // PEFT: transformers Llama from the exported SFT base + the adapter, merged by peft.
-    let sft_policy = trainer::run::load_policy(&config, &run, "sft", Device::Cpu).unwrap().0;
+    let sft_policy = trainer::run::load_policy(&config, &run, "sft", &[], Device::Cpu).unwrap().0;
     tch::manual_seed(10);
     let ids = Tensor::randint_low(3, 32000, [2, 9], (Kind::Int64, Device::Cpu));
     let _ = ids.narrow(1, 0, 1).fill_(1);
@@ -237,7 +244,7 @@ fn export_hypervla_writes_its_own_folder_and_refuses_peft() {
     files.sort();
     assert_eq!(files, ["config.json", "model.safetensors", "tokenizer.json"]);
     let config = TrainConfig::load(Some(&run.join("config.toml")), &[]).unwrap();
-    let (mut policy, _) = trainer::run::load_policy(&config, &run, "latest", Device::Cpu).unwrap();
+    let (mut policy, _) = trainer::run::load_policy(&config, &run, "latest", &[], Device::Cpu).unwrap();
     let mut reloaded =
         trainer::actors::create(&config, &p(&out), &runs.path().join("scratch"), Device::Cpu).unwrap();
     tch::manual_seed(9);
@@ -245,7 +252,8 @@ fn export_hypervla_writes_its_own_folder_and_refuses_peft() {
     let instructions = ["lift the blue can", "open the drawer"];
     let (a, _) = greedy(&mut *policy, &images, &instructions);
     let (b, _) = greedy(&mut *reloaded, &images, &instructions);
-    assert_eq!(policy.decode_actions(&a).unwrap(), reloaded.decode_actions(&b).unwrap());
+    let tasks = [TASK; 2];
+    assert_eq!(policy.decode_actions(&a, &tasks).unwrap(), reloaded.decode_actions(&b, &tasks).unwrap());
     let e = err(export(&run, &["--out", &p(&runs.path().join("x")), "--format", "peft"]), "peft of hypervla");
     assert!(e.contains("HyperVLA policy has no LoRA adapters"), "{e}");
 }

@@ -79,6 +79,20 @@ pub struct ModelConfig {
     pub value_mlp_dim: i64,
     /// `cpu`, `cuda` (the first GPU) or `cuda:N`; a CUDA device that is not there is an error.
     pub device: DeviceChoice,
+    /// The statistics key the OpenVLA actor un-normalises every task's actions with, when
+    /// `init` is a checkpoint with several (e.g. `libero_spatial_no_noops`). Empty: a LIBERO
+    /// task takes its suite's (`<suite>`, else `<suite>_no_noops`, as OpenVLA's LIBERO
+    /// evaluation), any other task the only one (`trainer::unnorm`). Left out of a written
+    /// config when empty, so run folders from before it compare equal.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub unnorm_key: String,
+}
+
+impl ModelConfig {
+    /// `unnorm_key`, if set.
+    pub fn unnorm_key(&self) -> Option<&str> {
+        Some(self.unnorm_key.as_str()).filter(|k| !k.is_empty())
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -599,6 +613,17 @@ mod tests {
         let c = TrainConfig::load(None, &["dist.timeout_s=30.0".into()]).unwrap();
         assert!(toml::to_string_pretty(&c).unwrap().contains("timeout_s = 30.0"));
         assert!(TrainConfig::load(None, &["dist.bucket_mb=0.0".into()]).is_err());
+    }
+
+    #[test]
+    fn the_unnorm_key_is_written_only_when_set() {
+        let c = TrainConfig::load(None, &[]).unwrap();
+        assert_eq!(c.model.unnorm_key(), None);
+        assert!(!toml::to_string_pretty(&c).unwrap().contains("unnorm_key"));
+        let c = TrainConfig::load(None, &["model.unnorm_key=\"libero_10_no_noops\"".into()]).unwrap();
+        assert_eq!(c.model.unnorm_key(), Some("libero_10_no_noops"));
+        let written = toml::to_string_pretty(&c).unwrap();
+        assert_eq!(toml::from_str::<TrainConfig>(&written).unwrap(), c);
     }
 
     #[test]

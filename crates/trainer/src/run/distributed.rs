@@ -26,7 +26,7 @@ use tch::{Device, Tensor};
 
 use super::{
     atomic, checkpoint, demos_stage, evaluate_and_log, finish, lock, make_env_shard, percent, rl_stage,
-    rprm_stage, sft_stage, Until,
+    rprm_stage, sft_stage, Start, Until,
 };
 use crate::actors::{self, Actor};
 use crate::config::{Advantage, DeviceChoice, TrainConfig};
@@ -73,6 +73,7 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
     let started = Instant::now();
     let (rank, ranks) = (world.rank, world.world_size);
     let task_names = tasks::resolve(&config.tasks)?;
+    let start = Start::plan(config, &task_names)?;
     check_shards(config, ranks)?;
     let device = rank_device(config, world)?;
     let run_dir = config.run_dir();
@@ -117,9 +118,9 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
         }
         atomic::write(&run_dir.join("config.toml"), toml::to_string_pretty(config)?)?;
         let mut log = EventWriter::create(&run_dir.join("tb"))?;
-        let demo_dir = demos_stage(config, &task_names, &run_dir)?;
+        let demo_dir = demos_stage(config, &task_names, &run_dir, start)?;
         if until > Until::Demos {
-            let policy = sft_stage(config, &run_dir, &demo_dir, device, &mut log)?;
+            let policy = sft_stage(config, &run_dir, demo_dir.as_deref(), device, &mut log)?;
             lead = Some((log, policy, demo_dir));
         }
     }
@@ -129,7 +130,7 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
     }
     let (mut log, mut policy, demo_dir) = match lead {
         Some((log, policy, demo_dir)) => (Some(log), policy, demo_dir),
-        None => (None, follow_sft(config, world, device)?, demo_dir(config)),
+        None => (None, follow_sft(config, world, device, start)?, follower_demos(config, start)),
     };
     let mut env = make_env_shard(config, &task_names, rank, ranks)?;
     println!(
@@ -151,12 +152,12 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
     println!("      success {}", percent(&before.overall));
     // The RPRM: rank 0 alone again (on its envs); the others then load it.
     let rprm = if world.is_main() {
-        let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, &demo_dir, device)?;
+        let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, demo_dir.as_deref(), device)?;
         group.wait_for_stage("rank 0's RPRM")?;
         rprm
     } else {
         group.wait_for_stage("rank 0's RPRM")?;
-        follow_rprm(config, &mut *policy, &mut env, &task_names, &demo_dir, world, device)?
+        follow_rprm(config, &mut *policy, &mut env, &task_names, demo_dir.as_deref(), world, device)?
     };
     let env_steps = rl_stage(
         config,
@@ -184,11 +185,14 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
     )
 }
 
-fn demo_dir(config: &TrainConfig) -> PathBuf {
-    if config.demos.dir.is_empty() {
-        config.run_dir().join("demos")
+/// The demonstrations rank 0's stage used (none when the run starts from a checkpoint).
+fn follower_demos(config: &TrainConfig, start: Start) -> Option<PathBuf> {
+    if start == Start::Checkpoint {
+        None
+    } else if config.demos.dir.is_empty() {
+        Some(config.run_dir().join("demos"))
     } else {
-        config.demos.dir.clone().into()
+        Some(config.demos.dir.clone().into())
     }
 }
 
@@ -203,10 +207,10 @@ fn unseen(world: &World, run_dir: &Path, what: &Path) -> anyhow::Error {
 }
 
 /// A rank other than 0 after rank 0's SFT: the policy from what rank 0 wrote.
-fn follow_sft(config: &TrainConfig, world: &World, device: Device) -> Result<Box<dyn Actor>> {
+fn follow_sft(config: &TrainConfig, world: &World, device: Device, start: Start) -> Result<Box<dyn Actor>> {
     let run_dir = config.run_dir();
     let sft_dir = run_dir.join("sft");
-    let init = if config.sft.steps > 0 {
+    let init = if start.sft(config) {
         if !sft_dir.join("config.json").is_file() {
             return Err(unseen(world, &run_dir, &sft_dir));
         }
@@ -223,7 +227,7 @@ fn follow_rprm(
     policy: &mut dyn Actor,
     env: &mut rollout::VecEnv,
     task_names: &[String],
-    demo_dir: &Path,
+    demo_dir: Option<&Path>,
     world: &World,
     device: Device,
 ) -> Result<Option<PathBuf>> {

@@ -83,7 +83,7 @@ pub fn export(args: ExportArgs) -> Result<()> {
     );
     // Exports run on the CPU: the weights are copied out once, whatever device trained them.
     let (mut policy, label) =
-        trainer::run::load_policy(&config, &args.run, &args.policy, tch::Device::Cpu)
+        trainer::run::load_policy(&config, &args.run, &args.policy, &[], tch::Device::Cpu)
             .with_context(|| format!("loading policy `{}` of {}", args.policy, args.run.display()))?;
     let out = &args.out;
     if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {

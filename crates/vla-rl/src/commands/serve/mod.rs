@@ -27,8 +27,9 @@ use serde_json::json;
 use tch::{Device, Tensor};
 use tiny_http::{Header, Method, Request, Response, Server};
 
-use super::predict::{choose_unnorm_key, parse_device, parse_kind, read_norm_stats};
+use super::predict::{parse_device, parse_kind};
 use batch::{next_batch, BatchPolicy};
+use openvla::checkpoint::{choose_unnorm_key, read_norm_stats};
 
 #[derive(Args)]
 pub struct ServeArgs {
