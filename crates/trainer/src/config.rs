@@ -478,6 +478,22 @@ impl From<DeviceChoice> for String {
     }
 }
 
+/// Loads the CUDA half of libtorch (`libtorch_cuda.so`, from the loader's path or the
+/// binary's rpath) once. The binary links it, but nothing in it calls a symbol of that library
+/// directly, so the linker's `--as-needed` drops it, and without it libtorch sees no GPU (its
+/// CUDA hooks register when the library loads). A CPU-only libtorch has no such file: then
+/// nothing is loaded and `tch::Cuda::device_count()` stays 0.
+pub fn load_cuda_backend() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        // SAFETY: dlopen of a library by name with a NUL-terminated literal; the handle is kept
+        // open for the life of the process.
+        unsafe {
+            libc::dlopen(c"libtorch_cuda.so".as_ptr(), libc::RTLD_NOW | libc::RTLD_GLOBAL);
+        }
+    });
+}
+
 impl DeviceChoice {
     /// The libtorch device, refusing a CUDA device this machine does not have (rather than
     /// running on the CPU without a word).
@@ -485,6 +501,7 @@ impl DeviceChoice {
         match self {
             DeviceChoice::Cpu => Ok(tch::Device::Cpu),
             DeviceChoice::Cuda(n) => {
+                load_cuda_backend();
                 let count = tch::Cuda::device_count().max(0) as usize;
                 anyhow::ensure!(
                     n < count,
