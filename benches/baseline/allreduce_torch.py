@@ -10,11 +10,15 @@ case two timings, as the Rust side measures them:
   torch._utils._flatten_dense_tensors (as DDP's reducer did before gradient views), reduced,
   divided by the world size and copied back.
 
-Rank 0 prints one JSON object on its last stdout line: the median seconds per call.
+SPEC may name a `backend` (gloo, the default, or nccl) and a `device` (cpu, the default, or
+cuda: rank k on GPU LOCAL_RANK; each timed call waits for the GPU). Before timing, an all-reduce
+of known values is checked (`correct`). Rank 0 prints one JSON object on its last stdout line:
+the median seconds per call.
 """
 
 import argparse
 import json
+import os
 import statistics
 import time
 
@@ -51,15 +55,40 @@ def main():
     p.add_argument("--spec", required=True)
     args = p.parse_args()
     spec = json.load(open(args.spec))
-    dist.init_process_group("gloo", init_method="env://")
+    backend, device = spec.get("backend", "gloo"), spec.get("device", "cpu")
+    if device.startswith("cuda"):
+        torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
+        device = torch.device("cuda", torch.cuda.current_device())
+
+        def sync():
+            torch.cuda.synchronize(device)
+    else:
+        device = torch.device(device)
+
+        def sync():
+            pass
+    dist.init_process_group(backend, init_method="env://")
     world = dist.get_world_size()
+    # Rank k contributes (k + 1) * [0, 1, ..., 999]: the sum is world (world + 1) / 2 times that.
+    known = torch.arange(1000, dtype=torch.float32, device=device) * (dist.get_rank() + 1)
+    dist.all_reduce(known)
+    sync()
+    expected = torch.arange(1000, dtype=torch.float32, device=device) * (world * (world + 1) / 2)
+    correct = bool(torch.equal(known, expected))
+
+    def timed(f):
+        def run():
+            f()
+            sync()
+        return run
+
     results = []
     for case in spec["cases"]:
         sizes = case["sizes"]
         total = sum(sizes)
-        flat = torch.ones(total, dtype=torch.float32)
-        flat_s = median_seconds(spec["reps"], lambda: dist.all_reduce(flat))
-        grads = [torch.ones(n, dtype=torch.float32) for n in sizes]
+        flat = torch.ones(total, dtype=torch.float32, device=device)
+        flat_s = median_seconds(spec["reps"], timed(lambda: dist.all_reduce(flat)))
+        grads = [torch.ones(n, dtype=torch.float32, device=device) for n in sizes]
         plan = buckets(sizes, spec["bucket_bytes"])
 
         def bucketed():
@@ -71,10 +100,12 @@ def main():
                 for t, r in zip(ts, _unflatten_dense_tensors(buf, ts)):
                     t.copy_(r)
 
-        bucketed_s = median_seconds(spec["reps"], bucketed)
-        results.append({"name": case["name"], "flat_s": flat_s, "bucketed_s": bucketed_s, "buckets": len(plan)})
+        bucketed_s = median_seconds(spec["reps"], timed(bucketed))
+        results.append({"name": case["name"], "floats": total, "flat_s": flat_s, "bucketed_s": bucketed_s,
+                        "buckets": len(plan)})
     if dist.get_rank() == 0:
-        print(json.dumps({"torch": torch.__version__, "world_size": world, "results": results}))
+        print(json.dumps({"torch": torch.__version__, "backend": backend, "device": str(device),
+                          "world_size": world, "correct": correct, "results": results}))
     dist.destroy_process_group()
 
 

@@ -6,7 +6,8 @@ LlamaForCausalLM `generate` (greedy, use_cache=True, 7 new tokens over the full 
 Timed: vision towers + projector + multimodal embedding assembly + generate, per batch.
 Inputs come from `--inputs FILE.safetensors ...` (pixel_values [B,C,S,S] f32, input_ids [B,T],
 attention_mask [B,T], left padded; written by the Rust bench so both sides see identical data)
-or, standalone, random inputs for `--batches`. Prints one JSON object on stdout.
+or, standalone, random inputs for `--batches`. `--device cuda --dtype bf16` runs the model on the
+GPU in bf16 (the bench passes its own `--device`/`--dtype`). Prints one JSON object on stdout.
 
     .venv/bin/python benches/baseline/decode_hf.py CHECKPOINT_DIR --batches 1,16 --threads 2
 """
@@ -115,10 +116,16 @@ class OpenVLA(nn.Module):
                                     pad_token_id=lcfg.pad_token_id, bos_token_id=lcfg.bos_token_id)
 
 
-def load(ckpt):
+DTYPES = {"f32": torch.float32, "bf16": torch.bfloat16}
+
+
+def load(ckpt, device="cpu", dtype=torch.float32):
     with open(os.path.join(ckpt, "config.json")) as f:
         cfg = json.load(f)
-    model = OpenVLA(cfg)
+    # Built on the device (a 7B model's random init is slow on a CPU), then cast.
+    with torch.device(device):
+        model = OpenVLA(cfg)
+    model.to(dtype)
     index = os.path.join(ckpt, "model.safetensors.index.json")
     if os.path.exists(index):
         with open(index) as f:
@@ -127,10 +134,10 @@ def load(ckpt):
         files = ["model.safetensors"]
     sd = {}
     for fn in files:
-        for k, v in load_file(os.path.join(ckpt, fn)).items():
+        for k, v in load_file(os.path.join(ckpt, fn), device=str(device)).items():
             if k.startswith("vision_backbone.featurizer."):
                 k = k.replace(".scale_factor", ".gamma")
-            sd[k] = v.float()
+            sd[k] = v.to(dtype)
     model.load_state_dict(sd, strict=True)
     return model.eval(), cfg
 
@@ -156,7 +163,7 @@ def multimodal_inputs(model, patches, ids, mask):
     [pads, BOS, patches, rest] (left padding stays on the left)."""
     emb = model.language_model.get_input_embeddings()(ids)
     first = mask.long().argmax(1).tolist()
-    ones = torch.ones(patches.shape[1], dtype=mask.dtype)
+    ones = torch.ones(patches.shape[1], dtype=mask.dtype, device=mask.device)
     embeds = torch.stack([torch.cat([emb[i, : f + 1], patches[i], emb[i, f + 1:]])
                           for i, f in enumerate(first)])
     am = torch.stack([torch.cat([mask[i, : f + 1], ones, mask[i, f + 1:]]) for i, f in enumerate(first)])
@@ -189,29 +196,40 @@ def main():
     p.add_argument("--batches", default="1,16,64", help="standalone: random inputs of these batch sizes")
     p.add_argument("--reps", type=int, default=3, help="timed runs per batch (after one warm-up)")
     p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0 = torch default)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--dtype", default="f32", choices=sorted(DTYPES), help="the model's dtype")
     a = p.parse_args()
+    device, dtype = torch.device(a.device), DTYPES[a.dtype]
+
+    def sync():
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     torch.manual_seed(0)
-    model, cfg = load(a.checkpoint)
+    model, cfg = load(a.checkpoint, device, dtype)
     if a.inputs:
         cases = [(fn, load_file(fn)) for fn in a.inputs]
     else:
         cases = [(f"random-b{b}", random_inputs(cfg, int(b), i)) for i, b in enumerate(a.batches.split(","))]
     results = []
     for name, x in cases:
-        pv, ids, mask = x["pixel_values"].float(), x["input_ids"].long(), x["attention_mask"].bool()
+        pv = x["pixel_values"].to(device, dtype)
+        ids, mask = x["input_ids"].to(device).long(), x["attention_mask"].to(device).bool()
         toks = predict(model, pv, ids, mask)
         assert toks.shape == (ids.shape[0], 7), f"generate returned {tuple(toks.shape)}"
         secs = []
         for _ in range(a.reps):
             t = time.perf_counter()
             predict(model, pv, ids, mask)
+            sync()
             secs.append(time.perf_counter() - t)
         results.append({"inputs": name, "batch": ids.shape[0], "prompt_len": ids.shape[1], "seconds": secs,
                         "median_s": statistics.median(secs), "tokens": toks.tolist()})
     print(json.dumps({"torch": torch.__version__, "transformers": transformers.__version__,
-                      "timm": timm.__version__, "threads": torch.get_num_threads(), "results": results}))
+                      "timm": timm.__version__, "threads": torch.get_num_threads(), "device": str(device),
+                      "dtype": a.dtype, "results": results}))
 
 
 if __name__ == "__main__":

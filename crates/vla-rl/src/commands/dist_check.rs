@@ -5,17 +5,19 @@
 //! loss scaling of `rl::update` matters), and the step all-reduces their gradients. Each rank
 //! writes its trained weights before and after the step to `DIR/rank-K-{before,after}.safetensors`:
 //! the test compares the ranks with each other and with the single process on the union.
+//! `--init`, `--device`, `--lora-rank` and `--json` make the same step a measurement at other
+//! sizes (scripts/device_check.sh: OpenVLA-7B shapes on a GPU).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::{ensure, Result};
 use clap::{Args, Subcommand};
 use dist::{Options, ProcessGroup, World};
 use tch::{Device, Kind, Tensor};
 use trainer::actors::{self, Actor};
-use trainer::config::TrainConfig;
+use trainer::config::{DeviceChoice, TrainConfig};
 use trainer::rl::curriculum::Curriculum;
 use trainer::rl::{Buffer, PpoTrainer};
 
@@ -36,6 +38,25 @@ pub struct PpoStepArgs {
     /// With 2 ranks: rank 0's share of the samples.
     #[arg(long, default_value_t = 10)]
     pub first_rank_samples: usize,
+    /// The policy: a built-in OpenVLA config (random weights) or a checkpoint folder.
+    #[arg(long, default_value = "tiny")]
+    pub init: String,
+    /// Where the policy runs: cpu, cuda or cuda:N (as `model.device`).
+    #[arg(long, default_value = "cpu", value_parser = crate::commands::bench::parse_device)]
+    pub device: DeviceChoice,
+    /// `ppo.lora_rank` (default: the config's).
+    #[arg(long)]
+    pub lora_rank: Option<i64>,
+    /// Optimiser steps to take (each on the same batch; the timings of all are reported, the
+    /// first one pays for the device's warm-up).
+    #[arg(long, default_value_t = 1)]
+    pub steps: usize,
+    /// Do not write the trained weights (a 7B model's adapters are hundreds of MB).
+    #[arg(long)]
+    pub no_weights: bool,
+    /// Also write what the step did and took as one JSON object here.
+    #[arg(long, value_name = "FILE.json")]
+    pub json: Option<PathBuf>,
 }
 
 pub fn run(command: DistCheckCommand) -> Result<()> {
@@ -50,7 +71,7 @@ fn trained(policy: &dyn Actor) -> Vec<(String, Tensor)> {
     for (prefix, vs) in [("actor", policy.actor_vs()), ("critic", policy.critic_vs())] {
         for (name, t) in vs.variables() {
             if t.requires_grad() {
-                out.push((format!("{prefix}.{name}"), t.detach().copy()));
+                out.push((format!("{prefix}.{name}"), t.detach().to_device(Device::Cpu).copy()));
             }
         }
     }
@@ -71,8 +92,10 @@ fn ppo_step(a: PpoStepArgs) -> Result<()> {
     let options = Options { timeout: Duration::from_secs(120), ..Options::default() };
     let group = Arc::new(ProcessGroup::new(&world, options)?);
     let s = a.samples;
-    let overrides: Vec<String> = [
-        "model.init=\"tiny\"".to_string(),
+    ensure!(a.steps >= 1, "--steps 0: take at least one step");
+    let device = a.device.resolve()?;
+    let mut overrides: Vec<String> = [
+        format!("model.init={:?}", a.init),
         format!("ppo.minibatch_size={s}"),
         "ppo.epochs=1".into(),
         "ppo.grad_accum=1".into(),
@@ -81,11 +104,14 @@ fn ppo_step(a: PpoStepArgs) -> Result<()> {
         "ppo.entropy_coef=0.01".into(),
     ]
     .into();
+    if let Some(r) = a.lora_rank {
+        overrides.push(format!("ppo.lora_rank={r}"));
+    }
     let config = TrainConfig::load(None, &overrides)?;
     // Each rank writes its own copy of the random initial weights (same seed: same weights).
     let scratch = a.out.join(format!("scratch-{rank}"));
     std::fs::create_dir_all(&scratch)?;
-    let mut policy = actors::create(&config, "tiny", &scratch, Device::Cpu)?;
+    let mut policy = actors::create(&config, &a.init, &scratch, device)?;
     policy.prepare_for_rl(&config.ppo, config.seed)?;
 
     // The fixed batch: random frames, acted on once (same seed on every rank: same samples).
@@ -96,7 +122,10 @@ fn ppo_step(a: PpoStepArgs) -> Result<()> {
         .collect();
     let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
     let envs: Vec<usize> = (0..s).collect();
+    let started = Instant::now();
     let acted = policy.act(&images, &instr, &envs, &vec![true; s], 1.0)?;
+    crate::commands::bench::sync(device);
+    let act_s = started.elapsed().as_secs_f64();
     let logp = Vec::<f32>::try_from(&acted.logp)?;
     let values = Vec::<f32>::try_from(&acted.values)?;
     let advantages: Vec<f32> = (0..s).map(|i| ((i * 7919) % 13) as f32 / 6.0 - 1.0).collect();
@@ -108,7 +137,9 @@ fn ppo_step(a: PpoStepArgs) -> Result<()> {
         _ => (a.first_rank_samples..s).collect(),
     };
 
-    save(&*policy, &a.out.join(format!("rank-{rank}-before.safetensors")))?;
+    if !a.no_weights {
+        save(&*policy, &a.out.join(format!("rank-{rank}-before.safetensors")))?;
+    }
     let mut trainer = PpoTrainer::new(
         &*policy,
         config.ppo.clone(),
@@ -118,8 +149,42 @@ fn ppo_step(a: PpoStepArgs) -> Result<()> {
         config.seed,
     )?;
     trainer.group = group.clone();
-    let stats = trainer.update(&mut *policy, &buffer, &samples, &advantages, &returns)?;
-    save(&*policy, &a.out.join(format!("rank-{rank}-after.safetensors")))?;
+    // Wall seconds of each step, the device's queue drained (the optimiser's kernels too).
+    let mut update_s = Vec::new();
+    let mut stats = None;
+    for _ in 0..a.steps {
+        let started = Instant::now();
+        stats = Some(trainer.update(&mut *policy, &buffer, &samples, &advantages, &returns)?);
+        crate::commands::bench::sync(device);
+        update_s.push(started.elapsed().as_secs_f64());
+    }
+    let stats = stats.expect("at least one step");
+    if !a.no_weights {
+        save(&*policy, &a.out.join(format!("rank-{rank}-after.safetensors")))?;
+    }
+    if let Some(path) = &a.json {
+        let numel = |vs: &tch::nn::VarStore| -> i64 {
+            vs.variables().values().filter(|t| t.requires_grad()).map(|t| t.numel() as i64).sum()
+        };
+        let v = serde_json::json!({
+            "init": a.init,
+            "device": String::from(a.device),
+            "rank": rank,
+            "world_size": ranks,
+            "samples": samples.len(),
+            "lora_rank": config.ppo.lora_rank,
+            "actor_trained_parameters": numel(policy.actor_vs()),
+            "critic_parameters": numel(policy.critic_vs()),
+            "act_s": act_s,
+            "update_s": update_s,
+            "policy_loss": stats.policy_loss,
+            "value_loss": stats.value_loss,
+            "grad_norm": stats.grad_norm,
+            "skipped_minibatches": stats.skipped,
+            "peak_host_rss_mib": crate::commands::bench::peak_rss_mib(),
+        });
+        crate::commands::bench::write_json(path, &v)?;
+    }
     println!(
         "rank {rank} of {ranks}: {} of {s} samples, policy loss {:+.6}, value loss {:.6}, grad norm {:.6}, actor {:016x}, critic {:016x}",
         samples.len(),

@@ -17,8 +17,9 @@ use trainer::actors::hypervla::HyperPolicy;
 use trainer::actors::openvla::Policy;
 use trainer::actors::Actor;
 
-use super::time_median;
-use crate::commands::model_configs::{medium_config, small_config};
+use super::{parse_device, sync, time_median, write_json};
+use crate::commands::model_configs::{medium_config, resolve_config, small_config};
+use trainer::config::DeviceChoice;
 
 #[derive(Args)]
 pub struct ActorBenchArgs {
@@ -39,6 +40,12 @@ pub struct ActorBenchArgs {
     /// Timed steps per case (after one warm-up); the median is reported.
     #[arg(long, default_value_t = 5)]
     pub reps: usize,
+    /// Where both actors run: cpu, cuda or cuda:N (as `model.device`).
+    #[arg(long, default_value = "cpu", value_parser = parse_device)]
+    pub device: DeviceChoice,
+    /// Also write the results as one JSON object here.
+    #[arg(long, value_name = "FILE.json")]
+    pub json: Option<PathBuf>,
     /// Also write the markdown report here.
     #[arg(long, value_name = "FILE.md")]
     pub out: Option<PathBuf>,
@@ -63,7 +70,7 @@ fn openvla_config(name: &str) -> Result<OpenVlaConfig> {
     match name {
         "small" => Ok(small_config()),
         "medium" => Ok(medium_config()),
-        _ => OpenVlaConfig::builtin(name),
+        _ => Ok(resolve_config(std::path::Path::new(name))?.1),
     }
 }
 
@@ -78,6 +85,7 @@ pub fn run(args: ActorBenchArgs) -> Result<()> {
     if let Some(n) = args.threads {
         tch::set_num_threads(n);
     }
+    let device = args.device.resolve()?;
     let scratch = tempfile::tempdir()?;
     let mut rows = Vec::new();
     let mut params = Vec::new();
@@ -86,10 +94,18 @@ pub fn run(args: ActorBenchArgs) -> Result<()> {
             pair.split_once(':').with_context(|| format!("--pairs {pair:?}: expected OPENVLA:HYPERVLA"))?;
         let ov_config = openvla_config(ov_name)?;
         let hv_config = HyperVlaConfig::builtin(hv_name)?;
-        let dir = scratch.path().join(ov_name);
-        openvla::checkpoint::init_random_with_seed(&ov_config, &dir, 0)?;
-        let mut openvla = Policy::create(&dir.to_string_lossy(), scratch.path(), 128, Device::Cpu, 0)?;
-        let mut hyper = HyperPolicy::create(hv_name, scratch.path(), 128, Device::Cpu, 0)?;
+        // An OpenVLA checkpoint folder is used as it is (a 7B one is written once, by
+        // `vla-rl init-model`); a config gets random weights here.
+        let given = std::path::Path::new(ov_name);
+        let dir = if given.join(openvla::checkpoint::CONFIG_FILE).is_file() {
+            given.to_path_buf()
+        } else {
+            let dir = scratch.path().join(ov_name);
+            openvla::checkpoint::init_random_with_seed(&ov_config, &dir, 0)?;
+            dir
+        };
+        let mut openvla = Policy::create(&dir.to_string_lossy(), scratch.path(), 128, device, 0)?;
+        let mut hyper = HyperPolicy::create(hv_name, scratch.path(), 128, device, 0)?;
         let prompt = openvla.prompts(&[INSTRUCTION])?.input_ids.size()[1];
         params.push((
             pair.clone(),
@@ -105,12 +121,20 @@ pub fn run(args: ActorBenchArgs) -> Result<()> {
             let (fresh, warm) = (vec![true; b as usize], vec![false; b as usize]);
             let envs: Vec<usize> = (0..b as usize).collect();
             let openvla_ms = median_ms(args.reps, || {
-                Actor::act(&mut openvla, &images, &instr, &envs, &warm, 1.0).map(drop)
+                Actor::act(&mut openvla, &images, &instr, &envs, &warm, 1.0)?;
+                sync(device);
+                Ok(())
             })?;
-            let hypervla_ms =
-                median_ms(args.reps, || hyper.act(&images, &instr, &envs, &warm, 1.0).map(drop))?;
-            let with_generation =
-                median_ms(args.reps, || hyper.act(&images, &instr, &envs, &fresh, 1.0).map(drop))?;
+            let hypervla_ms = median_ms(args.reps, || {
+                hyper.act(&images, &instr, &envs, &warm, 1.0)?;
+                sync(device);
+                Ok(())
+            })?;
+            let with_generation = median_ms(args.reps, || {
+                hyper.act(&images, &instr, &envs, &fresh, 1.0)?;
+                sync(device);
+                Ok(())
+            })?;
             rows.push(Row {
                 pair: pair.clone(),
                 batch: b,
@@ -124,13 +148,50 @@ pub fn run(args: ActorBenchArgs) -> Result<()> {
             );
         }
     }
-    let report = report(&rows, &params, args.threads, args.reps)?;
+    let report = report(&rows, &params, args.device, args.threads, args.reps)?;
     println!("\n{report}");
     if let Some(out) = &args.out {
         std::fs::write(out, &report).with_context(|| format!("writing {}", out.display()))?;
         println!("written: {}", out.display());
     }
+    if let Some(path) = &args.json {
+        write_json(path, &actor_json(&rows, &params, args.device))?;
+    }
     Ok(())
+}
+
+/// The rows and the measured pairs' parameters as one JSON object (`--json`).
+fn actor_json(rows: &[Row], params: &[(String, i64, i64, i64)], device: DeviceChoice) -> serde_json::Value {
+    let steps: Vec<serde_json::Value> = rows
+        .iter()
+        .map(|r| {
+            serde_json::json!({
+                "pair": r.pair,
+                "batch": r.batch,
+                "openvla_ms_per_step": r.openvla_ms,
+                "hypervla_ms_per_step": r.hypervla_ms,
+                "speedup": r.openvla_ms / r.hypervla_ms,
+                "hypervla_generation_ms_per_episode": r.generate_ms,
+            })
+        })
+        .collect();
+    let activated: Vec<serde_json::Value> = params
+        .iter()
+        .map(|(pair, ov, hv, generated)| {
+            serde_json::json!({
+                "pair": pair,
+                "openvla_activated": ov,
+                "hypervla_activated": hv,
+                "hypervla_generated": generated,
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "device": String::from(device),
+        "threads": tch::get_num_threads(),
+        "cases": steps,
+        "activated_parameters": activated,
+    })
 }
 
 fn millions(n: i64) -> String {
@@ -146,6 +207,7 @@ fn millions(n: i64) -> String {
 fn report(
     rows: &[Row],
     params: &[(String, i64, i64, i64)],
+    device: DeviceChoice,
     threads: Option<i32>,
     reps: usize,
 ) -> Result<String> {
@@ -154,7 +216,8 @@ fn report(
         threads.map_or_else(|| format!("libtorch default ({})", tch::get_num_threads()), |t| t.to_string());
     writeln!(
         s,
-        "CPU f32, random weights, intra-op threads: {threads}, median of {reps} steps after a warm-up.\n"
+        "{}, random weights, intra-op threads: {threads}, median of {reps} steps after a warm-up.\n",
+        super::setting(device, super::BenchDtype::F32)
     )?;
     writeln!(s, "| pair (OpenVLA : HyperVLA) | envs | OpenVLA ms/step | HyperVLA ms/step | speed-up | HyperVLA generation ms/episode |")?;
     writeln!(s, "|---|---:|---:|---:|---:|---:|")?;

@@ -13,7 +13,7 @@ use openvla::{LoadOptions, OpenVlaConfig, SampleOptions};
 use serde_json::Value;
 use tch::{Device, Kind, Tensor};
 
-use super::{baseline_json, default_python, time_median, workspace_path, BenchCaseArgs};
+use super::{baseline_json, default_python, sync, time_median, workspace_path, write_json, BenchCaseArgs};
 use crate::commands::model_configs::resolve_config;
 
 #[derive(Args)]
@@ -105,6 +105,8 @@ pub fn run(args: DecodeBenchArgs) -> Result<()> {
         tch::set_num_threads(n);
     }
     let threads = tch::get_num_threads();
+    let device = args.case.device.resolve()?;
+    let kind = args.case.dtype.kind();
     let python = args.python.clone().unwrap_or_else(default_python);
     let script = workspace_path("benches/baseline/decode_hf.py");
     let mut cases = Vec::new();
@@ -112,9 +114,16 @@ pub fn run(args: DecodeBenchArgs) -> Result<()> {
     for name in &args.case.configs {
         let (_, config) = resolve_config(Path::new(name))?;
         let tmp = tempfile::tempdir().context("creating a temporary folder")?;
-        let dir = tmp.path().join("checkpoint");
-        openvla::checkpoint::init_random_with_seed(&config, &dir, args.case.seed)?;
-        let ck = openvla::load(&dir, LoadOptions::default())?;
+        // A checkpoint folder is benchmarked as it is (a 7B one is written once, by
+        // `vla-rl init-model`); a config gets random weights here.
+        let dir = if Path::new(name).join(openvla::checkpoint::CONFIG_FILE).is_file() {
+            PathBuf::from(name)
+        } else {
+            let dir = tmp.path().join("checkpoint");
+            openvla::checkpoint::init_random_with_seed(&config, &dir, args.case.seed)?;
+            dir
+        };
+        let ck = openvla::load(&dir, LoadOptions { device, kind })?;
         let tok = ck.tokenizer.as_ref().context("bench checkpoint has no tokenizer")?;
         let m = &ck.model;
         let (size, fused) = (m.dims.image_size, m.config.use_fused_vision_backbone);
@@ -127,21 +136,29 @@ pub fn run(args: DecodeBenchArgs) -> Result<()> {
             let images = Tensor::randint(256, [b, size, size, 3], (Kind::Uint8, Device::Cpu));
             let pixels = openvla::preprocess_images(&images, size, fused)?;
             let instr: Vec<&str> = (0..b as usize).map(|i| INSTRUCTIONS[i % INSTRUCTIONS.len()]).collect();
-            let prompts = tok.encode_batch(&instr, Device::Cpu)?;
+            let prompts = tok.encode_batch(&instr, device)?;
             let seq = prompts.input_ids.size()[1];
             let full = SampleOptions { temperature: 0.0, restrict_to_actions: false, action_dim: 7 };
             let actor = SampleOptions { temperature: 0.0, ..Default::default() };
             let mut tokens = Tensor::new();
             let rust_s = time_median(args.case.reps, || {
                 tokens = m.sample(&pixels, &prompts, &full)?.tokens;
+                sync(device);
                 Ok(())
             })?;
-            let actor_s = time_median(args.case.reps, || m.sample(&pixels, &prompts, &actor).map(|_| ()))?;
+            let actor_s = time_median(args.case.reps, || {
+                m.sample(&pixels, &prompts, &actor)?;
+                sync(device);
+                Ok(())
+            })?;
             let file = tmp.path().join(format!("inputs-b{b}.safetensors"));
             let named = [
                 ("pixel_values", pixels.contiguous()),
-                ("input_ids", prompts.input_ids.contiguous()),
-                ("attention_mask", prompts.attention_mask.to_kind(Kind::Int64).contiguous()),
+                ("input_ids", prompts.input_ids.to_device(Device::Cpu).contiguous()),
+                (
+                    "attention_mask",
+                    prompts.attention_mask.to_device(Device::Cpu).to_kind(Kind::Int64).contiguous(),
+                ),
             ];
             Tensor::write_safetensors(&named, &file)
                 .with_context(|| format!("writing {}", file.display()))?;
@@ -155,10 +172,13 @@ pub fn run(args: DecodeBenchArgs) -> Result<()> {
                 flops_actor: action_flops(&config, seq, m.config.n_action_bins, 7)?.total() * b as f64,
                 rust_s,
                 actor_s,
-                rust_tokens: Vec::try_from(tokens.flatten(0, 1))?,
+                rust_tokens: Vec::try_from(tokens.flatten(0, 1).to_device(Device::Cpu))?,
                 hf: None,
             });
         }
+        // The baseline loads its own copy: free this one's device memory first (a 7B model and
+        // its cached buffers would otherwise share the GPU with it).
+        drop(ck);
         if args.no_baseline {
             continue;
         }
@@ -170,6 +190,10 @@ pub fn run(args: DecodeBenchArgs) -> Result<()> {
             .arg(args.case.reps.to_string())
             .arg("--threads")
             .arg(threads.to_string())
+            .arg("--device")
+            .arg(String::from(args.case.device))
+            .arg("--dtype")
+            .arg(args.case.dtype.name())
             .arg("--inputs")
             .args(&inputs)
             .stderr(Stdio::inherit())
@@ -197,10 +221,14 @@ pub fn run(args: DecodeBenchArgs) -> Result<()> {
             case.hf = Some((secs, toks));
         }
     }
-    let report = decode_report(&cases, threads, versions.as_deref(), args.case.reps);
+    let setting = super::setting(args.case.device, args.case.dtype);
+    let report = decode_report(&cases, &setting, threads, versions.as_deref(), args.case.reps);
     print!("{report}");
     if let Some(path) = &args.case.out {
         std::fs::write(path, &report).with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(path) = &args.case.json {
+        write_json(path, &decode_json(&cases, &args, threads, versions.as_deref()))?;
     }
     let bad: usize = cases.iter().map(mismatches).sum();
     if bad > 0 {
@@ -219,11 +247,47 @@ fn mismatches(c: &Case) -> usize {
     }
 }
 
-fn decode_report(cases: &[Case], threads: i32, versions: Option<&str>, reps: usize) -> String {
+/// The cases as one JSON object (`--json`): per batch, milliseconds per batched sampling call
+/// (one env step of B envs) and actions/s of each side, and the greedy tokens that differ.
+fn decode_json(cases: &[Case], args: &DecodeBenchArgs, threads: i32, versions: Option<&str>) -> Value {
+    let rows: Vec<Value> = cases
+        .iter()
+        .map(|c| {
+            let b = c.batch as f64;
+            let hf = c.hf.as_ref().map(|(secs, _)| *secs);
+            serde_json::json!({
+                "config": c.config,
+                "params": c.params,
+                "batch": c.batch,
+                "prompt_plus_patches": c.seq,
+                "gflop_per_action": c.flops / b / 1e9,
+                "rust_ms_per_step": c.rust_s * 1e3,
+                "rust_actions_per_s": b / c.rust_s,
+                "rust_actor_ms_per_step": c.actor_s * 1e3,
+                "rust_actor_actions_per_s": b / c.actor_s,
+                "hf_ms_per_step": hf.map(|s| s * 1e3),
+                "hf_actions_per_s": hf.map(|s| b / s),
+                "rust_vs_hf": hf.map(|s| s / c.rust_s),
+                "token_mismatches": c.hf.as_ref().map(|_| mismatches(c)),
+                "tokens": c.rust_tokens.len(),
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "device": String::from(args.case.device),
+        "dtype": args.case.dtype.name(),
+        "threads": threads,
+        "reps": args.case.reps,
+        "baseline": versions,
+        "cases": rows,
+    })
+}
+
+fn decode_report(cases: &[Case], setting: &str, threads: i32, versions: Option<&str>, reps: usize) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "CPU f32, random weights, intra-op threads: {threads}, greedy 7 tokens/action, median of {reps} \
+        "{setting}, random weights, intra-op threads: {threads}, greedy 7 tokens/action, median of {reps} \
          runs after a warm-up. Baseline: {}.\n",
         versions.unwrap_or("not run")
     );

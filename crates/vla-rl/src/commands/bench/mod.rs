@@ -11,8 +11,10 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{ensure, Context, Result};
-use clap::{Args, Subcommand};
+use clap::{Args, Subcommand, ValueEnum};
 use serde_json::Value;
+use tch::{Device, Kind};
+use trainer::config::DeviceChoice;
 
 #[derive(Subcommand)]
 pub enum BenchCommand {
@@ -47,9 +49,76 @@ pub struct BenchCaseArgs {
     pub reps: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: i64,
+    /// Where the model runs: cpu, cuda or cuda:N (as `model.device`).
+    #[arg(long, default_value = "cpu", value_parser = parse_device)]
+    pub device: DeviceChoice,
+    /// The model's dtype (weights and activations).
+    #[arg(long, value_enum, default_value_t = BenchDtype::F32)]
+    pub dtype: BenchDtype,
+    /// Also write the results as one JSON object here.
+    #[arg(long, value_name = "FILE.json")]
+    pub json: Option<PathBuf>,
     /// Also write the markdown report here.
     #[arg(long, value_name = "FILE.md")]
     pub out: Option<PathBuf>,
+}
+
+/// `--dtype` of the model benchmarks.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum BenchDtype {
+    F32,
+    Bf16,
+}
+
+impl BenchDtype {
+    pub fn kind(self) -> Kind {
+        match self {
+            BenchDtype::F32 => Kind::Float,
+            BenchDtype::Bf16 => Kind::BFloat16,
+        }
+    }
+
+    /// The name the Python baselines take (`--dtype`).
+    pub fn name(self) -> &'static str {
+        match self {
+            BenchDtype::F32 => "f32",
+            BenchDtype::Bf16 => "bf16",
+        }
+    }
+}
+
+/// "CPU f32", "cuda:0 bf16": the reports' first words.
+pub fn setting(device: DeviceChoice, dtype: BenchDtype) -> String {
+    match device {
+        DeviceChoice::Cpu => format!("CPU {}", dtype.name()),
+        DeviceChoice::Cuda(n) => format!("cuda:{n} {}", dtype.name()),
+    }
+}
+
+/// `--device`: the typed `model.device` choice (checked against the machine at run time).
+pub fn parse_device(s: &str) -> std::result::Result<DeviceChoice, String> {
+    DeviceChoice::try_from(s.to_string())
+}
+
+/// Waits for the device's queued kernels (CUDA runs them asynchronously), so a timed closure
+/// measures its work and not only the launches.
+pub fn sync(device: Device) {
+    if let Device::Cuda(i) = device {
+        tch::Cuda::synchronize(i as i64);
+    }
+}
+
+/// The process's peak resident memory so far (Linux `VmHWM`), in MiB.
+pub fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// Writes `value` to `path` as one line of JSON (the `--json` of the benchmarks).
+pub fn write_json(path: &Path, value: &Value) -> Result<()> {
+    std::fs::write(path, format!("{value}\n")).with_context(|| format!("writing {}", path.display()))
 }
 
 pub fn run(command: BenchCommand) -> Result<()> {

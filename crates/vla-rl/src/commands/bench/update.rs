@@ -9,7 +9,7 @@ use openvla::{LoadOptions, SampleOptions};
 use tch::{Device, Kind, Tensor};
 
 use super::decode::INSTRUCTIONS;
-use super::{time_median, BenchCaseArgs};
+use super::{sync, time_median, write_json, BenchCaseArgs};
 use crate::commands::model_configs::resolve_config;
 
 /// Samples/s of the update's scoring pass both ways. The full path runs both vision towers and
@@ -19,6 +19,9 @@ pub fn run(args: BenchCaseArgs) -> Result<()> {
     if let Some(n) = args.threads {
         tch::set_num_threads(n);
     }
+    let device = args.device.resolve()?;
+    let kind = args.dtype.kind();
+    let mut rows = Vec::new();
     let mut report = String::from(
         "| config | batch | from images, vision trained (samples/s) | from cached patches, vision frozen (samples/s) | speed-up |\n|---|---|---|---|---|\n"
     );
@@ -27,7 +30,7 @@ pub fn run(args: BenchCaseArgs) -> Result<()> {
         let tmp = tempfile::tempdir().context("creating a temporary folder")?;
         let dir = tmp.path().join("checkpoint");
         openvla::checkpoint::init_random_with_seed(&config, &dir, args.seed)?;
-        let ck = openvla::load(&dir, LoadOptions::default())?;
+        let ck = openvla::load(&dir, LoadOptions { device, kind })?;
         let tok = ck.tokenizer.as_ref().context("bench checkpoint has no tokenizer")?;
         let m = &ck.model;
         let (size, fused) = (m.dims.image_size, m.config.use_fused_vision_backbone);
@@ -38,8 +41,9 @@ pub fn run(args: BenchCaseArgs) -> Result<()> {
             let images = Tensor::randint(256, [b, size, size, 3], (Kind::Uint8, Device::Cpu));
             let pixels = openvla::preprocess_images(&images, size, fused)?;
             let instr: Vec<&str> = (0..b as usize).map(|i| INSTRUCTIONS[i % INSTRUCTIONS.len()]).collect();
-            let prompts = tok.encode_batch(&instr, Device::Cpu)?;
-            let tokens = Tensor::randint_low(start, start + bins, [b, 7], (Kind::Int64, Device::Cpu));
+            let prompts = tok.encode_batch(&instr, device)?;
+            let tokens = Tensor::randint_low(start, start + bins, [b, 7], (Kind::Int64, Device::Cpu))
+                .to_device(device);
             let step = |out: openvla::ActionOutput| -> Result<()> {
                 out.log_probs.sum(Kind::Float).backward();
                 for (_, v) in ck.vs.variables() {
@@ -47,6 +51,7 @@ pub fn run(args: BenchCaseArgs) -> Result<()> {
                         let _ = v.grad().zero_();
                     }
                 }
+                sync(device);
                 Ok(())
             };
             // As the trainer: everything trains except the input embeddings.
@@ -71,6 +76,12 @@ pub fn run(args: BenchCaseArgs) -> Result<()> {
                 b as f64 / cached,
                 full / cached
             );
+            rows.push(serde_json::json!({
+                "config": name,
+                "batch": b,
+                "from_images_samples_per_s": b as f64 / full,
+                "from_patches_samples_per_s": b as f64 / cached,
+            }));
         }
     }
     let _ = writeln!(
@@ -82,6 +93,15 @@ pub fn run(args: BenchCaseArgs) -> Result<()> {
     print!("{report}");
     if let Some(out) = &args.out {
         std::fs::write(out, &report).with_context(|| format!("writing {}", out.display()))?;
+    }
+    if let Some(path) = &args.json {
+        let v = serde_json::json!({
+            "device": String::from(args.device),
+            "dtype": args.dtype.name(),
+            "reps": args.reps,
+            "cases": rows,
+        });
+        write_json(path, &v)?;
     }
     Ok(())
 }
