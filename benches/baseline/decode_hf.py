@@ -122,10 +122,16 @@ DTYPES = {"f32": torch.float32, "bf16": torch.bfloat16}
 def load(ckpt, device="cpu", dtype=torch.float32):
     with open(os.path.join(ckpt, "config.json")) as f:
         cfg = json.load(f)
-    # Built on the device (a 7B model's random init is slow on a CPU), then cast.
-    with torch.device(device):
-        model = OpenVLA(cfg)
-    model.to(dtype)
+    # Built on the device (a 7B model's random init is slow on a CPU) in the model's dtype, as
+    # transformers' from_pretrained(torch_dtype=...) does: buffers made explicitly in f32 (RoPE's
+    # inverse frequencies) stay f32, and a bf16 7B model never exists in f32.
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        with torch.device(device):
+            model = OpenVLA(cfg)
+    finally:
+        torch.set_default_dtype(previous)
     index = os.path.join(ckpt, "model.safetensors.index.json")
     if os.path.exists(index):
         with open(index) as f:
