@@ -132,7 +132,7 @@ step decode 200 "$BIN" bench decode --configs "$CK" --batches "$BATCHES" --reps 
 # One PPO minibatch update of the trainer (LoRA r 32 on the LLM and the LM head, the critic,
 # AdamW), on SAMPLES samples the policy acted on, twice: the first pays for the warm-up.
 step ppo_update 150 "$BIN" dist-check ppo-step --out "$WORK/ppo-step" --init "$CK" --device "$DEVICE" \
-    --lora-rank 32 --samples "$SAMPLES" --first-rank-samples "$SAMPLES" --steps 2 --no-weights --json "$STEPS/ppo_update.json"
+    --lora-rank 32 --samples "$SAMPLES" --steps 2 --no-weights --json "$STEPS/ppo_update.json"
 
 # OpenVLA (the checkpoint above, the RL actor) vs HyperVLA (paper scale) per env step.
 step actor 110 "$BIN" bench actor --pairs "$CK:$HYPER" --batches 1,8 --reps "$ACTOR_REPS" \
@@ -152,7 +152,7 @@ step allreduce 90 "$PY" -m torch.distributed.run --standalone --nproc-per-node 1
 # The trainer's own route (torch.distributed inside the binary's embedded Python 3.11).
 if [ "$DRY" = 1 ]; then
     step allreduce_embedded 90 "$PY" -m torch.distributed.run --standalone --nproc-per-node 1 --no-python \
-        "$BIN" dist-check ppo-step --out "$WORK/ppo-step-dist" --samples 4 --first-rank-samples 4 --no-weights \
+        "$BIN" dist-check ppo-step --out "$WORK/ppo-step-dist" --samples 4 --no-weights \
         --json "$STEPS/allreduce_embedded.json"
 else
     skip allreduce_embedded "the binary embeds Python 3.11, whose torch.distributed would have to import a Python 3.11 torch (~2 GB); the device has Python 3.12's: the allreduce step ran NCCL from that Python instead"

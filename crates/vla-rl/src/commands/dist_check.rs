@@ -88,7 +88,7 @@ fn ppo_step(a: PpoStepArgs) -> Result<()> {
     let world = World::from_env()?;
     let (rank, ranks) = (world.rank, world.world_size);
     ensure!(ranks <= 2, "dist-check ppo-step splits over 1 or 2 ranks");
-    ensure!(a.first_rank_samples <= a.samples, "--first-rank-samples > --samples");
+    ensure!(ranks == 1 || a.first_rank_samples <= a.samples, "--first-rank-samples > --samples");
     let options = Options { timeout: Duration::from_secs(120), ..Options::default() };
     let group = Arc::new(ProcessGroup::new(&world, options)?);
     let s = a.samples;
