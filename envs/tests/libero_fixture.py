@@ -110,8 +110,10 @@ def write(out: str) -> dict:
                     d.attrs["num_samples"] = len(ACTIONS[rows])
                     d.attrs["init_state"] = rec["states"][rows][0]
         paths[variant] = path
+    # What `native` makes of the frames: the adapter's turn, before any resize.
+    native = np.ascontiguousarray(rec["agentview_rgb"][:, ::-1, ::-1])
     np.savez(os.path.join(out, "steps.npz"), actions=ACTIONS.astype(np.float32), image=rec["image"],
-             proprio=rec["proprio"])
+             native=native, proprio=rec["proprio"])
     with open(os.path.join(out, "fixture.json"), "w") as f:
         json.dump(paths, f)
     return paths

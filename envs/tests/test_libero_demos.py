@@ -15,6 +15,7 @@ from PIL import Image
 
 from vla_rl_envs import libero
 from vla_rl_envs import libero_demos as LD
+from vla_rl_envs import openvla_image as OI
 from vla_rl_envs.record import load_episode
 
 import libero_fixture as F
@@ -65,11 +66,19 @@ def test_both_layouts_import_as_the_adapter_observed_them(files, tmp_path):
 
 def test_frames_are_resized_after_the_flip(files, tmp_path):
     out, paths, steps = files
-    LD.import_files([paths["no_noops"]], str(tmp_path), image_size=64, progress=False)
+    # `native`: turned, then PIL's Lanczos to the run's size.
+    LD.import_files([paths["no_noops"]], str(tmp_path), image_size=64, progress=False, protocol="native")
     t, meta = load_episode(str(tmp_path / f"{paths['task']}/0000.safetensors"))
-    want = np.stack([np.asarray(Image.fromarray(f).resize((64, 64), Image.LANCZOS)) for f in steps["image"]])
+    want = np.stack([np.asarray(Image.fromarray(f).resize((64, 64), Image.LANCZOS)) for f in steps["native"]])
     np.testing.assert_array_equal(t["images"], want)
-    assert meta["image_size"] == "64"
+    assert (meta["image_size"], meta["libero_protocol"]) == ("64", "native")
+    # OpenVLA's protocol (the default): its evaluation's pipeline on the file's frames.
+    with h5py.File(paths["no_noops"], "r") as f:
+        raw = f["data/demo_0/obs/agentview_rgb"][()]
+    LD.import_files([paths["no_noops"]], str(tmp_path / "ov"), image_size=64, progress=False)
+    t, meta = load_episode(str(tmp_path / f"ov/{paths['task']}/0000.safetensors"))
+    np.testing.assert_array_equal(t["images"], np.stack([OI.libero_image(f, 64) for f in raw]))
+    assert meta["libero_protocol"] == "openvla"
 
 
 def test_bad_files_are_named(files, tmp_path):

@@ -64,12 +64,19 @@ def task_of_file(path: Path, data_attrs=None) -> str:
     return matches[0]
 
 
-def to_observation_image(frames: np.ndarray, image_size: int) -> np.ndarray:
-    """HDF5 frames [T, H, W, 3] (as robosuite renders them, upside down) -> the env's observation
-    images [T, S, S, 3]: flipped [::-1, ::-1] as the adapter's `image` (and OpenVLA's RLDS
-    conversion), then, when the size differs, resized to `image_size` with Lanczos (antialiased,
-    as OpenVLA's `resize_image`, experiments/robot/libero/libero_utils.py lines 33-47, without
-    its JPEG round trip)."""
+def to_observation_image(frames: np.ndarray, image_size: int, protocol: str = "openvla") -> np.ndarray:
+    """HDF5 frames [T, H, W, 3] (as robosuite renders them, upside down) -> the images the
+    adapter gives the policy under `protocol` (`libero.PROTOCOLS`), so SFT trains on what RL and
+    evaluation show: "openvla" (default) and "openvla_center_crop" turn, JPEG-round-trip and
+    lanczos3-resize each frame as OpenVLA's evaluation does (`openvla_image.libero_image`, the
+    crop too with the latter); "native" turns it [::-1, ::-1] and resizes with PIL's Lanczos
+    where the size differs."""
+    if protocol not in ("openvla", "openvla_center_crop", "native"):
+        raise ValueError(f"protocol {protocol!r}: expected openvla, openvla_center_crop or native")
+    if protocol != "native":
+        from .openvla_image import libero_image
+        crop = protocol == "openvla_center_crop"
+        return np.stack([libero_image(f, image_size, crop=crop) for f in frames])
     from PIL import Image
     flipped = np.ascontiguousarray(frames[:, ::-1, ::-1])
     if flipped.shape[1:3] == (image_size, image_size):
@@ -89,7 +96,7 @@ def gripper_events(actions: np.ndarray) -> np.ndarray:
     return np.asarray(events, dtype=np.int64)
 
 
-def _episode(demo, where: str, image_size: int) -> tuple[dict, bool]:
+def _episode(demo, where: str, image_size: int, protocol: str) -> tuple[dict, bool]:
     def need(name):
         if name not in demo:
             raise ValueError(f"{where}: no dataset {name!r} (LIBERO's layout has data/demo_N/actions and "
@@ -107,7 +114,7 @@ def _episode(demo, where: str, image_size: int) -> tuple[dict, bool]:
     # LIBERO pairs frame t with action t in both variants (its own robomimic loader and OpenVLA's
     # RLDS conversion read them so); the original's frame is the one after the action
     # (create_dataset.py records the observation env.step returns), which is kept as it is.
-    out = {"images": to_observation_image(frames, image_size), "actions": actions,
+    out = {"images": to_observation_image(frames, image_size, protocol), "actions": actions,
            "executed_actions": actions.copy(), "gripper_events": gripper_events(actions)}
     obs = demo["obs"]
     if "ee_states" in obs:
@@ -130,10 +137,12 @@ def _episode(demo, where: str, image_size: int) -> tuple[dict, bool]:
     return out, success
 
 
-def import_files(paths, out_dir: str, image_size: int = 224, progress: bool = True) -> list[dict]:
+def import_files(paths, out_dir: str, image_size: int = 224, progress: bool = True,
+                 protocol: str = "openvla") -> list[dict]:
     """Converts LIBERO demo files (or folders of them) into `out_dir` in the demonstrations format:
     `out_dir/<suite>/<bddl name>/<episode:04d>.safetensors` and `out_dir/index.json`, episodes
-    numbered per task in file order then `demo_N` order. Returns the index entries."""
+    numbered per task in file order then `demo_N` order, frames as the adapter shows them under
+    `protocol` (`to_observation_image`). Returns the index entries."""
     import h5py
     from safetensors.numpy import save_file
     from tqdm import tqdm
@@ -163,12 +172,12 @@ def import_files(paths, out_dir: str, image_size: int = 224, progress: bool = Tr
             folder = os.path.join(out_dir, suite, short)
             os.makedirs(folder, exist_ok=True)
             for key in demos:
-                tensors, ok = _episode(data[key], f"{path}: data/{key}", image_size)
+                tensors, ok = _episode(data[key], f"{path}: data/{key}", image_size, protocol)
                 e = counts.get(name, 0)
                 counts[name] = e + 1
                 meta = {"task": name, "suite": suite, "instruction": info["instruction"],
                         "success": "true" if ok else "false", "init_state": "demo", "seed": "",
-                        "image_size": str(image_size), "noise_std": "0", "source": f"{path.name}:data/{key}"}
+                        "image_size": str(image_size), "libero_protocol": protocol, "noise_std": "0", "source": f"{path.name}:data/{key}"}
                 rel = os.path.join(suite, short, f"{e:04d}.safetensors")
                 save_file(tensors, os.path.join(out_dir, rel), metadata=meta)
                 index.append({"path": rel, "task": name, "length": int(len(tensors["actions"])), "success": ok})
@@ -184,9 +193,11 @@ def main(argv=None):
     ap.add_argument("paths", nargs="+", help="LIBERO *_demo.hdf5 files or folders of them")
     ap.add_argument("--out", required=True)
     ap.add_argument("--image-size", type=int, default=224)
+    ap.add_argument("--libero-protocol", default="openvla", choices=["openvla", "openvla_center_crop", "native"])
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
-    idx = import_files(a.paths, a.out, image_size=a.image_size, progress=not a.no_progress)
+    idx = import_files(a.paths, a.out, image_size=a.image_size, progress=not a.no_progress,
+                       protocol=a.libero_protocol)
     print(f"imported {len(idx)} episodes ({sum(e['success'] for e in idx)} successful) into {a.out}")
 
 

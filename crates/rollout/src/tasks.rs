@@ -131,6 +131,7 @@ pub fn import_libero_demos(
     paths: &[std::path::PathBuf],
     out: &std::path::Path,
     image_size: u32,
+    protocol: crate::LiberoProtocol,
 ) -> Result<usize> {
     python::init()?;
     Python::attach(|py| -> Result<usize> {
@@ -138,6 +139,7 @@ pub fn import_libero_demos(
         let paths: Vec<String> = paths.iter().map(|p| p.to_string_lossy().into_owned()).collect();
         let kwargs = pyo3::types::PyDict::new(py);
         kwargs.set_item("image_size", image_size)?;
+        kwargs.set_item("protocol", protocol.as_str())?;
         kwargs.set_item("progress", true)?;
         let index = module
             .call_method("import_files", (paths, out.to_string_lossy().as_ref()), Some(&kwargs))

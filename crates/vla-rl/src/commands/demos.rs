@@ -41,6 +41,15 @@ pub struct ImportLiberoArgs {
     /// Image side the frames are resized to: the run's env.image_size.
     #[arg(long, default_value_t = 224)]
     pub image_size: u32,
+    /// The frames as the env shows them to the policy under this protocol (the run's
+    /// env.libero_protocol): openvla, openvla_center_crop or native (envs/README.md).
+    #[arg(long, default_value = "openvla", value_parser = parse_protocol)]
+    pub libero_protocol: rollout::LiberoProtocol,
+}
+
+fn parse_protocol(s: &str) -> Result<rollout::LiberoProtocol, String> {
+    serde_json::from_value(serde_json::Value::String(s.to_string()))
+        .map_err(|_| format!("`{s}`: expected openvla, openvla_center_crop or native"))
 }
 
 pub fn import_libero(args: ImportLiberoArgs) -> Result<()> {
@@ -58,7 +67,8 @@ pub fn import_libero(args: ImportLiberoArgs) -> Result<()> {
     );
     let mut episodes = 0;
     atomic::folder(out, |tmp| {
-        episodes = rollout::tasks::import_libero_demos(&args.paths, tmp, args.image_size)?;
+        episodes =
+            rollout::tasks::import_libero_demos(&args.paths, tmp, args.image_size, args.libero_protocol)?;
         // The statistics SFT computes from the same folder (`DemoSet::action_stats`), written as
         // OpenVLA's dataset_statistics.json, under the key the SFT policy will carry.
         let (action, transitions, trajectories) = trainer::demos::folder_action_stats(tmp)?;
@@ -71,8 +81,12 @@ pub fn import_libero(args: ImportLiberoArgs) -> Result<()> {
         atomic::write(&tmp.join(STATS_FILE), serde_json::to_string_pretty(&stats)?)
     })?;
     println!("imported {episodes} episodes into {}", out.display());
+    let protocol = match args.libero_protocol {
+        rollout::LiberoProtocol::Openvla => String::new(),
+        p => format!(" --set env.libero_protocol='\"{}\"'", p.as_str()),
+    };
     println!(
-        "train on them: vla-rl --tasks TASKS --set demos.dir={:?} --set env.image_size={}",
+        "train on them: vla-rl --tasks TASKS --set demos.dir={:?} --set env.image_size={}{protocol}",
         out.display().to_string(),
         args.image_size
     );
