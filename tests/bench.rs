@@ -242,6 +242,9 @@ fn envs_bench_writes_a_row_per_worker_count() {
         let cells = row(&table, &format!("{workers} |"));
         assert_eq!(cells[1], "2", "{cells:?}");
         positive(number(cells[3]), "env-steps/s");
-        assert!(cells[6].starts_with("0 restarts"), "{cells:?}");
+        // Start + reset and memory per env, then the faults.
+        assert!(cells[6].ends_with(" s") && cells[7].ends_with(" MB"), "{cells:?}");
+        positive(number(cells[7].trim_end_matches(" MB")), "MB per env");
+        assert!(cells[8].starts_with("0 restarts"), "{cells:?}");
     }
 }

@@ -351,3 +351,29 @@ fn unknown_tasks_and_suites_list_the_valid_names() {
         VecEnv::new(config(&["tabletop_goal/nope"], 1)).err().expect("an unknown task fails").to_string();
     assert!(err.contains("tabletop_goal/nope"), "{err}");
 }
+
+/// `max_episode_steps` ends every episode at the cap, as truncated, and reports the capped limit;
+/// a cap above the task's own limit changes nothing.
+#[test]
+fn a_step_cap_truncates_episodes_at_the_cap() {
+    let mut c = config(&[LIFT], 1);
+    c.max_episode_steps = 5;
+    let mut env = VecEnv::new(c).unwrap();
+    env.reset(&[spec(LIFT, 0)]).unwrap();
+    assert_eq!(env.max_steps(0), 5);
+    let still = [[0.0f32, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]];
+    for round in 0..2 {
+        for step in 1..=5 {
+            let out = env.step(&still, &[spec(LIFT, 1)]).unwrap();
+            assert_eq!((out[0].episode_step, out[0].reset), (step, step == 5), "round {round}: {:?}", out[0]);
+            assert_eq!(out[0].truncated, step == 5);
+            assert!(!out[0].terminated && out[0].fault.is_none());
+        }
+    }
+    let mut c = config(&[LIFT], 1);
+    c.max_episode_steps = 100_000;
+    let mut env = VecEnv::new(c).unwrap();
+    env.reset(&[spec(LIFT, 0)]).unwrap();
+    let own = VecEnv::new(config(&[LIFT], 1)).unwrap().max_steps(0);
+    assert_eq!(env.max_steps(0), own);
+}

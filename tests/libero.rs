@@ -295,19 +295,15 @@ print(json.dumps({'q01': np.quantile(a, 0.01, axis=0).tolist(), 'q99': np.quanti
 }
 
 /// The LIBERO RL smoke: the whole main job (SFT, evaluation, 2 PPO iterations of 8 steps on 2
-/// envs, evaluation) on real LIBERO from imported demo files, tiny model. Not in `make test`:
-/// its two evaluations run LIBERO's full 220-step episodes (2 envs x 2 x 220 steps at ~0.3 s
-/// a step): 15 min here beside other jobs (load 8 on 2 cores), 5 min 50 s of CPU with the
-/// fixture. Run it with `cargo test --release -p vla-rl --test libero -- --ignored`.
+/// envs, evaluation) on real LIBERO from imported demo files, tiny model, with episodes cut at
+/// 12 steps (`env.max_episode_steps`; LIBERO's own 220 would make each evaluation minutes).
 #[test]
-#[ignore = "minutes of LIBERO stepping"]
 fn the_main_job_runs_on_imported_libero_demos() {
     let tmp = tempfile::tempdir().unwrap();
     let (task, _, demos) = import_fixture(tmp.path());
     let runs = tempfile::tempdir().unwrap();
     let demos_set = format!("demos.dir={:?}", demos.to_str().unwrap());
-    // One evaluation episode (up to the suite's 220 steps), 2 iterations of 8 steps on 2 envs,
-    // and the evaluation again.
+    // One evaluation episode (12 steps), 2 iterations of 8 steps on 2 envs, the evaluation again.
     let rl = [
         demos_set.as_str(),
         "sft.steps=2",
@@ -315,6 +311,7 @@ fn the_main_job_runs_on_imported_libero_demos() {
         "env.num_envs=2",
         "env.workers=2",
         "env.step_timeout_s=120.0",
+        "env.max_episode_steps=12",
         "ppo.iterations=2",
         "ppo.rollout_steps=8",
         "ppo.advantage=\"gae\"",
@@ -340,4 +337,7 @@ fn the_main_job_runs_on_imported_libero_demos() {
     let after: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("eval_after.json")).unwrap()).unwrap();
     assert_eq!(after["tasks"][&task]["episodes"], 1, "{after}");
+    // The cap ended the episodes: 2 envs x 8 steps per iteration, none longer than 12 steps.
+    let last: serde_json::Value = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
+    assert_eq!(last["env_steps"], 32, "{metrics}");
 }

@@ -68,6 +68,9 @@ pub enum Request {
         layout: SlotLayout,
         slots: Vec<usize>,
         tasks: Vec<String>,
+        /// Episodes end as truncated after this many steps if the task's own limit is longer
+        /// (0: the task's own).
+        max_episode_steps: u32,
     },
     /// Reset each listed slot.
     Reset {

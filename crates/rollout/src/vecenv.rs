@@ -61,6 +61,9 @@ pub struct VecEnvConfig {
     /// Attempts in a row to restart one worker (start it and reset its envs) after which the
     /// engine gives up and returns the error.
     pub max_restarts: usize,
+    /// 0, or a step limit shorter than the tasks' own: an episode then ends as truncated after
+    /// this many steps (smoke runs on LIBERO's long episodes).
+    pub max_episode_steps: u32,
 }
 
 impl VecEnvConfig {
@@ -76,6 +79,7 @@ impl VecEnvConfig {
             out_of_range: OutOfRange::Reject,
             worker_exe: None,
             max_restarts: 3,
+            max_episode_steps: 0,
         }
     }
 }
@@ -576,6 +580,7 @@ impl VecEnv {
             layout: self.shm.layout(),
             slots: slots.clone().collect(),
             tasks,
+            max_episode_steps: self.config.max_episode_steps,
         };
         let deadline = deadline_after(self.config.start_timeout);
         let reply = encode_message(&init)

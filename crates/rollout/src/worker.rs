@@ -57,10 +57,10 @@ pub fn main() -> Result<()> {
     let mut worker: Option<Worker> = None;
     while let Some(request) = read_message::<Request>(&mut input)? {
         let response = match request {
-            Request::Init { shm_fd, total_slots, layout, slots, tasks } => {
+            Request::Init { shm_fd, total_slots, layout, slots, tasks, max_episode_steps } => {
                 // SAFETY: the engine passes its observation memory's inherited descriptor.
                 let shm = unsafe { SharedObs::from_inherited_fd(shm_fd, layout, total_slots)? };
-                match Worker::create(shm, &slots, &tasks) {
+                match Worker::create(shm, &slots, &tasks, max_episode_steps) {
                     Ok((w, infos)) => {
                         worker = Some(w);
                         Response::Ready { infos }
@@ -106,19 +106,35 @@ struct Env {
 struct Worker {
     shm: SharedObs,
     envs: Vec<Env>,
+    /// 0, or the step after which every episode ends as truncated (`VecEnvConfig`).
+    max_episode_steps: u32,
 }
 
 impl Worker {
-    fn create(shm: SharedObs, slots: &[usize], tasks: &[String]) -> Result<(Self, Vec<SlotInfo>)> {
+    fn create(
+        shm: SharedObs,
+        slots: &[usize],
+        tasks: &[String],
+        max_episode_steps: u32,
+    ) -> Result<(Self, Vec<SlotInfo>)> {
         let layout = shm.layout();
-        let mut worker = Worker { shm, envs: Vec::new() };
+        let mut worker = Worker { shm, envs: Vec::new(), max_episode_steps };
         let mut infos = Vec::new();
         for (&slot, task) in slots.iter().zip(tasks) {
-            let (handle, info) = make_env(slot, task, layout)?;
+            let (handle, mut info) = make_env(slot, task, layout)?;
+            info.max_steps = worker.cap(info.max_steps);
             worker.envs.push(Env { slot, task: task.clone(), handle, next: None });
             infos.push(info);
         }
         Ok((worker, infos))
+    }
+
+    /// A task's step limit under the cap.
+    fn cap(&self, task_max_steps: u32) -> u32 {
+        match self.max_episode_steps {
+            0 => task_max_steps,
+            cap => task_max_steps.min(cap),
+        }
     }
 
     fn env_index(&self, slot: usize) -> Result<usize> {
@@ -155,7 +171,7 @@ impl Worker {
             Ok(SlotInfo {
                 slot,
                 instruction: env.getattr("instruction")?.extract()?,
-                max_steps: env.getattr("max_steps")?.extract()?,
+                max_steps: self.cap(env.getattr("max_steps")?.extract()?),
             })
         })
     }
@@ -204,6 +220,9 @@ impl Worker {
                 return Ok(SlotStep { slot, truncated: true, reset: true, error, ..SlotStep::default() });
             }
         };
+        // The cap ends an episode the task would let go on, as its own limit does.
+        let cap = self.max_episode_steps;
+        let truncated = truncated || (!terminated && cap > 0 && episode_step >= cap);
         let done = terminated || truncated;
         if done {
             self.finish_episode(i)?;

@@ -119,6 +119,15 @@ pub struct EnvConfig {
     /// "Evaluation protocol".
     #[serde(default)]
     pub libero_protocol: rollout::LiberoProtocol,
+    /// 0 (the default): every task's own step limit. Otherwise episodes end as truncated after
+    /// at most this many steps, in RL and evaluation: smoke runs on LIBERO's 220-520-step
+    /// episodes. Left out of a written config at 0, so run folders from before it compare equal.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub max_episode_steps: u32,
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

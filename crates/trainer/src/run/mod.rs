@@ -481,6 +481,7 @@ pub fn make_env_shard(
         config.env.workers,
     );
     env_config.step_timeout = Duration::from_secs_f64(config.env.step_timeout_s);
+    env_config.max_episode_steps = config.env.max_episode_steps;
     env_config.out_of_range = OutOfRange::Clip;
     env_config.libero_protocol = config.env.libero_protocol;
     VecEnv::new(env_config)
