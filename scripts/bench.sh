@@ -79,6 +79,13 @@ else
   section serve "$bin" bench serve --clients 1,16 --seconds 10 --threads "$threads"
 fi
 
+# PPO at 1 and 2 ranks (torchrun, Gloo): minutes, so not in the quick sitting.
+if [ -z "${BENCH_QUICK:-}" ]; then
+  section ranks bash scripts/bench_ranks.sh
+else
+  echo "_Not measured in the quick sitting (\`bash scripts/bench_ranks.sh\`)._" >"$tmp/ranks.md"
+fi
+
 # Machine and software, written last so that the load average covers the whole sitting.
 versions="$("$python" - <<'PY'
 import importlib
