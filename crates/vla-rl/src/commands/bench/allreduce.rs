@@ -13,7 +13,7 @@
 use std::fmt::Write as _;
 use std::path::PathBuf;
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::{ensure, Context, Result};
 use clap::Args;
@@ -23,7 +23,7 @@ use tch::{Device, Kind, Tensor};
 use trainer::actors;
 use trainer::config::TrainConfig;
 
-use super::{baseline_json, default_python, median, workspace_path};
+use super::{baseline_json, default_python, median, time_median, workspace_path};
 
 #[derive(Args)]
 pub struct AllreduceBenchArgs {
@@ -240,28 +240,18 @@ fn worker(spec_path: &PathBuf) -> Result<()> {
             ..Options::default()
         },
     )?;
-    let time = |f: &mut dyn FnMut() -> Result<()>| -> Result<f64> {
-        f()?;
-        let mut secs = Vec::with_capacity(reps);
-        for _ in 0..reps.max(1) {
-            let t = Instant::now();
-            f()?;
-            secs.push(t.elapsed().as_secs_f64());
-        }
-        Ok(median(secs))
-    };
     let mut results = Vec::new();
     for case in spec["cases"].as_array().context("cases")? {
         let sizes: Vec<usize> = serde_json::from_value(case["sizes"].clone())?;
         let total: usize = sizes.iter().sum();
         let flat = Tensor::ones([total as i64], (Kind::Float, Device::Cpu));
-        let flat_s = time(&mut || group.all_reduce_sum(std::slice::from_ref(&flat)))?;
+        let flat_s = time_median(reps, || group.all_reduce_sum(std::slice::from_ref(&flat)))?;
         let grads: Vec<Tensor> =
             sizes.iter().map(|&n| Tensor::ones([n as i64], (Kind::Float, Device::Cpu))).collect();
         let before = group.collectives();
         group.all_reduce_mean(&grads)?;
         let buckets = group.collectives() - before;
-        let bucketed_s = time(&mut || group.all_reduce_mean(&grads))?;
+        let bucketed_s = time_median(reps, || group.all_reduce_mean(&grads))?;
         results.push(
             json!({"name": case["name"], "flat_s": flat_s, "bucketed_s": bucketed_s, "buckets": buckets}),
         );
