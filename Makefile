@@ -28,10 +28,13 @@ run: build
 	@target/release/vla-rl --resume
 
 ## Every test: formatting and lints, the Rust tests (unit, integration, parity), the Python envs.
+## The tests run several vla-rl processes at once on few cores: OpenMP's default busy-wait makes
+## them spin against one another (tests/reliability.rs took 419 s without it in a fresh-clone
+## `make test` on 2 cores, 129 s with it).
 test: setup libero
 	cargo fmt --all -- --check
 	cargo clippy --release --workspace --all-targets -- -D warnings
-	cargo test --release --workspace
+	OMP_WAIT_POLICY=PASSIVE cargo test --release --workspace
 	$(PYTHON) -m pytest -q envs/tests
 
 lint: setup
