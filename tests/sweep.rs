@@ -19,7 +19,8 @@ set = [
   'tasks="tabletop_goal/lift_blue_can"',
   "env.num_envs=2", "env.workers=1", "env.image_size=64",
   "demos.episodes_per_task=2", "sft.steps=4", "sft.batch_size=4",
-  "ppo.iterations=2", "ppo.group_size=2", "ppo.rollout_steps=37", "ppo.minibatch_size=8",
+  "env.max_episode_steps=12",
+  "ppo.iterations=2", "ppo.group_size=2", "ppo.rollout_steps=12", "ppo.minibatch_size=8",
   "ppo.critic_warmup_iterations=1", "eval.episodes_per_task=2",
   'reward.kind="rprm_potential"', "rprm.train.steps=10", "rprm.train.rollout_episodes=4",
   "rprm.train.val_every=2",
@@ -137,7 +138,7 @@ fn a_killed_sweep_reruns_only_what_is_unfinished_and_reports() {
         let first_iteration: serde_json::Value =
             serde_json::from_str(metrics.lines().next().unwrap()).unwrap();
         let steps = first_iteration["env_steps"].as_u64().unwrap();
-        assert!((2..=2 * 37).contains(&steps), "{steps} env steps in the first iteration");
+        assert!((2..=2 * 12).contains(&steps), "{steps} env steps in the first iteration");
         assert!(row.contains(&format!(",0,{steps},")), "{csv}");
     }
     assert!(text(&report).contains("| env steps to 0% |"), "{}", text(&report));

@@ -9,7 +9,9 @@ pub const EXE: &str = env!("CARGO_BIN_EXE_vla-rl");
 
 /// A run of a few seconds per stage: one task, `envs` envs in `workers` worker processes (with 2
 /// workers the rollout overlaps: one worker's envs step while the other's actions are
-/// inferred), 3 PPO iterations with a checkpoint each.
+/// inferred), 3 PPO iterations with a checkpoint each. Episodes are capped at 12 steps
+/// (`env.max_episode_steps`), so each env ends one episode in each 12-step rollout: these runs
+/// test the machinery (stages, checkpoints, resume), not learning, and the cap halves their time.
 pub fn tiny_args_with(runs: &Path, run_name: &str, envs: usize, workers: usize) -> Vec<String> {
     let sets = [
         "tasks=\"tabletop_goal/lift_blue_can\"".to_string(),
@@ -22,9 +24,10 @@ pub fn tiny_args_with(runs: &Path, run_name: &str, envs: usize, workers: usize) 
         "sft.steps=4".into(),
         "sft.batch_size=4".into(),
         "ppo.iterations=3".into(),
-        // Group advantages (the default) with groups of 2; 37 steps cover a whole lift episode.
+        "env.max_episode_steps=12".into(),
+        // Group advantages (the default) with groups of 2; 12 steps cover a whole capped episode.
         "ppo.group_size=2".into(),
-        "ppo.rollout_steps=37".into(),
+        "ppo.rollout_steps=12".into(),
         "ppo.minibatch_size=8".into(),
         "ppo.critic_warmup_iterations=1".into(),
         "ppo.checkpoint_every=1".into(),
