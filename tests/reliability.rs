@@ -87,8 +87,20 @@ fn kill_9_at_every_stage_boundary_then_rerun_gives_the_uninterrupted_run() {
 
     let done = vla_rl(&args);
     assert!(done.status.success(), "{}", text(&done));
+    assert!(text(&done).contains("resuming from"), "{}", text(&done));
     assert!(!torn.exists(), "the torn checkpoint was not cleaned up");
-    assert_eq!(read(dir.join("metrics.jsonl")), read(whole_dir.join("metrics.jsonl")));
+    let whole_metrics = read(whole_dir.join("metrics.jsonl"));
+    assert_eq!(whole_metrics.lines().count(), 3, "{whole_metrics}");
+    assert_eq!(read(dir.join("metrics.jsonl")), whole_metrics);
+    // keep_checkpoints = 2: the oldest of the three is gone, in both runs.
+    for run in [&whole_dir, &dir] {
+        let mut kept: Vec<String> = std::fs::read_dir(run.join("checkpoints"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        kept.sort();
+        assert_eq!(kept, ["iter-000002", "iter-000003"], "{}", run.display());
+    }
     for f in ["eval_before.json", "eval_after.json"] {
         assert_eq!(table(&read(dir.join(f))), table(&read(whole_dir.join(f))), "{f}");
     }
@@ -129,15 +141,19 @@ fn workers_of(pid: u32) -> Vec<i32> {
 /// again, and the table equals the uninterrupted evaluation's.
 #[test]
 fn an_env_worker_killed_during_evaluation_does_not_change_the_table() {
+    // A copy of the uninterrupted run (evaluating writes into the run folder).
     let runs = tempfile::tempdir().unwrap();
-    let mut args = tiny_args(runs.path(), "evaluated");
-    args.extend(["--set".into(), "ppo.iterations=1".into()]);
-    let trained = vla_rl(&args);
-    assert!(trained.status.success(), "{}", text(&trained));
-    let eval_args = with(args.clone(), &["eval", "--set", "eval.episodes_per_task=40"]);
+    let status = std::process::Command::new("cp")
+        .arg("-a")
+        .arg(whole().join("whole"))
+        .arg(runs.path())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let eval_args = with(tiny_args(runs.path(), "whole"), &["eval", "--set", "eval.episodes_per_task=40"]);
     let clean = vla_rl(&eval_args);
     assert!(clean.status.success(), "{}", text(&clean));
-    let written = runs.path().join("evaluated/eval-iter-000001-t0.json");
+    let written = runs.path().join("whole/eval-iter-000003-t0.json");
     let reference = read(written.clone());
 
     let mut child = command(&eval_args).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();

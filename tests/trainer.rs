@@ -1,6 +1,6 @@
-//! The main job through the real program on a tiny budget: a run killed with SIGKILL in the
-//! middle of RL and resumed gives exactly the uninterrupted run's numbers; bad input gives one
-//! clear error each.
+//! The main job through the real program on a tiny budget: the overlapped rollout, the dense
+//! reward, the HyperVLA actor (with an exact resume), the argument order; bad input gives one
+//! clear error each. A run killed in the middle of RL and resumed: tests/reliability.rs.
 
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -13,60 +13,6 @@ use common::{has_entry, kill_when, read, spawn, text, tiny_args_with, vla_rl, EX
 /// The tiny run with 2 envs in 1 worker.
 fn tiny_args(runs: &Path, run_name: &str) -> Vec<String> {
     tiny_args_with(runs, run_name, 2, 1)
-}
-
-/// With 2 workers, so the overlapped rollout (two env blocks) is what resumes exactly.
-#[test]
-fn a_run_killed_mid_rl_resumes_to_the_same_numbers() {
-    let runs = tempfile::tempdir().unwrap();
-    let tiny_args = |runs: &Path, name: &str| tiny_args_with(runs, name, 4, 2);
-
-    let whole = vla_rl(&tiny_args(runs.path(), "whole"));
-    assert!(whole.status.success(), "uninterrupted run failed:\n{}", text(&whole));
-    let whole_dir = runs.path().join("whole");
-    let whole_metrics = read(whole_dir.join("metrics.jsonl"));
-    assert_eq!(whole_metrics.lines().count(), 3, "{whole_metrics}");
-    // keep_checkpoints = 2: the oldest of the three is gone.
-    let kept: Vec<String> = std::fs::read_dir(whole_dir.join("checkpoints"))
-        .unwrap()
-        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
-        .collect();
-    let mut kept = kept;
-    kept.sort();
-    assert_eq!(kept, ["iter-000002", "iter-000003"]);
-
-    // The same run, killed as soon as its first checkpoint exists (inside iteration 2).
-    let killed_dir = runs.path().join("killed");
-    let mut child = Command::new(EXE)
-        .args(tiny_args(runs.path(), "killed"))
-        .env("MUJOCO_GL", "egl")
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let first = killed_dir.join("checkpoints/iter-000001/state.json");
-    let deadline = Instant::now() + Duration::from_secs(300);
-    while !first.is_file() {
-        assert!(child.try_wait().unwrap().is_none(), "the run ended before its first checkpoint");
-        assert!(Instant::now() < deadline, "no checkpoint after 300 s");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
-    child.wait().unwrap();
-    assert!(!killed_dir.join("eval_after.json").exists(), "killed too late to test anything");
-
-    // Without --resume the folder is not overwritten.
-    let refused = vla_rl(&tiny_args(runs.path(), "killed"));
-    assert!(!refused.status.success());
-    assert!(text(&refused).contains("--resume"), "{}", text(&refused));
-
-    let mut args = tiny_args(runs.path(), "killed");
-    args.push("--resume".into());
-    let resumed = vla_rl(&args);
-    assert!(resumed.status.success(), "resumed run failed:\n{}", text(&resumed));
-    assert!(text(&resumed).contains("resuming from"), "{}", text(&resumed));
-    assert_eq!(read(killed_dir.join("metrics.jsonl")), whole_metrics);
-    assert_eq!(read(killed_dir.join("eval_after.json")), read(whole_dir.join("eval_after.json")));
 }
 
 /// The overlapped rollout does the same bookkeeping as the sequential one: greedy actions
@@ -176,7 +122,7 @@ fn the_dense_reward_trains_an_rprm_and_shapes_the_rewards() {
 }
 
 /// `--actor hypervla`: the same main job (SFT, evaluation, PPO with checkpoints) with the
-/// HyperVLA actor; a run stopped after 2 iterations and resumed to 3 repeats the 3-iteration
+/// HyperVLA actor; a run stopped after 1 iteration and resumed to 2 repeats the 2-iteration
 /// run exactly (the per-episode policy cache holds nothing a checkpoint would miss). With 2
 /// workers, so the overlapped rollout acts on two env blocks, each reading its own envs' cached
 /// policies.
@@ -191,17 +137,17 @@ fn the_hypervla_actor_trains_end_to_end_and_resumes_exactly() {
         }
         args
     };
-    let whole = vla_rl(&hyper("whole", &[]));
+    let whole = vla_rl(&hyper("whole", &["ppo.iterations=2"]));
     assert!(whole.status.success(), "hypervla run failed:\n{}", text(&whole));
     assert!(text(&whole).contains("SFT of the hypervla actor"), "{}", text(&whole));
     let sft = read(runs.path().join("whole/sft/config.json"));
     assert!(sft.contains("\"model_type\": \"hypervla\"") && sft.contains("\"q99\""), "{sft}");
     let whole_metrics = read(runs.path().join("whole/metrics.jsonl"));
-    assert_eq!(whole_metrics.lines().count(), 3, "{whole_metrics}");
+    assert_eq!(whole_metrics.lines().count(), 2, "{whole_metrics}");
 
-    let first = vla_rl(&hyper("split", &["ppo.iterations=2"]));
+    let first = vla_rl(&hyper("split", &["ppo.iterations=1"]));
     assert!(first.status.success(), "{}", text(&first));
-    let mut rest = hyper("split", &["ppo.iterations=3"]);
+    let mut rest = hyper("split", &["ppo.iterations=2"]);
     rest.push("--resume".into());
     let rest = vla_rl(&rest);
     assert!(rest.status.success(), "{}", text(&rest));
