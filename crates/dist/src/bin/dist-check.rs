@@ -3,7 +3,8 @@
 //!
 //! - `dist-check collectives OUT`: sums and means of known tensors of several kinds across
 //!   bucket boundaries (and one non-contiguous tensor), broadcast from rank 1, the f64
-//!   statistics, all-gather, barrier, checksums; writes `OUT/rank-K.txt` = "ok ..." or panics.
+//!   statistics, all-gather, barrier, checksums; writes `OUT/rank-K.txt` = "ok ..." (with the
+//!   launcher and the rank's place) or panics.
 //! - `dist-check kill OUT`: after one all-reduce works, rank 1 leaves abruptly (`_exit(0)`, no
 //!   clean-up); rank 0's next all-reduce must fail within the timeout: it writes the error and
 //!   the seconds it took to `OUT/rank-0.txt`.
@@ -42,7 +43,12 @@ fn main() -> Result<()> {
     match mode {
         "collectives" => {
             let summary = collectives(&group)?;
-            std::fs::write(&report, format!("ok {summary}\n"))?;
+            // Which launcher's variables made this world, and its place on the node.
+            let place = format!(
+                "launcher={:?} rank={}/{} local_rank={}/{}",
+                world.launcher, world.rank, world.world_size, world.local_rank, world.local_world_size
+            );
+            std::fs::write(&report, format!("ok {summary} {place}\n"))?;
         }
         "kill" | "hang" => {
             group.all_reduce_sum(&[Tensor::ones([4], (Kind::Float, Device::Cpu))])?;
