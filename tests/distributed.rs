@@ -79,6 +79,79 @@ fn one_step_on_two_ranks_equals_one_process_on_the_union() {
     assert!(diff < 1e-5, "2 ranks vs one process on the union: max |Δ| = {diff} (the step moved {moved})");
 }
 
+/// The logged scalars of `dist-check sft-step` (step by step, name by name) and its final loss.
+fn sft_log(path: &Path) -> (Vec<(String, f64)>, f64) {
+    let v: serde_json::Value = serde_json::from_str(&read(path)).unwrap();
+    let mut out = Vec::new();
+    for step in v["steps"].as_array().unwrap() {
+        for (name, x) in step["scalars"].as_object().unwrap() {
+            out.push((format!("{}/{name}", step["step"]), x.as_f64().unwrap()));
+        }
+    }
+    (out, v["final_loss"].as_f64().unwrap())
+}
+
+/// A few SFT steps with each batch split over 2 ranks are the single process's steps on the
+/// whole batches, and the logged losses are the whole batches' means: OpenVLA on a batch cut
+/// short by a 7-sample demo set (3 steps on slices of 4 and 3: the loss scaling matters),
+/// HyperVLA in one step on equal slices (a batch of 8 from 24 samples). HyperVLA's attention
+/// key biases have a zero gradient in exact arithmetic, and AdamW turns the rounding noise
+/// there into moves of a fraction of the learning rate: 1.4e-5 after 3 steps here.
+#[test]
+fn sft_steps_on_two_ranks_equal_one_process() {
+    for (actor, samples, steps) in [("openvla", "7", 3), ("hypervla", "24", 1)] {
+        let steps_arg = steps.to_string();
+        let args = [
+            "dist-check",
+            "sft-step",
+            "--actor",
+            actor,
+            "--samples",
+            samples,
+            "--steps",
+            &steps_arg,
+            "--out",
+        ];
+        let single = tempfile::tempdir().unwrap();
+        let out = Command::new(EXE).args(args).arg(single.path()).output().unwrap();
+        assert!(out.status.success(), "{actor}, single process:\n{}", text(&out));
+        let two = tempfile::tempdir().unwrap();
+        let out = torchrun(2).args(args).arg(two.path()).output().unwrap();
+        assert!(out.status.success(), "{actor}, 2 ranks:\n{}", text(&out));
+
+        let start = weights(&single.path().join("rank-0-before.safetensors"));
+        let union = weights(&single.path().join("rank-0-after.safetensors"));
+        let (r0, r1) = (
+            weights(&two.path().join("rank-0-after.safetensors")),
+            weights(&two.path().join("rank-1-after.safetensors")),
+        );
+        assert_eq!(max_diff(&start, &weights(&two.path().join("rank-1-before.safetensors"))), 0.0);
+        let moved = max_diff(&start, &union);
+        assert!(moved > 1e-4, "{actor}: SFT moved the weights by only {moved}");
+        assert_eq!(max_diff(&r0, &r1), 0.0, "{actor}: the two ranks took different steps");
+        let diff = max_diff(&r0, &union);
+        assert!(diff < 1e-5, "{actor}: 2 ranks vs one process: max |Δ| = {diff} (SFT moved {moved})");
+
+        let (want, want_final) = sft_log(&single.path().join("rank-0-sft.json"));
+        assert_eq!(want.len(), steps * if actor == "openvla" { 2 } else { 3 }, "{want:?}");
+        for rank in 0..2 {
+            let (got, got_final) = sft_log(&two.path().join(format!("rank-{rank}-sft.json")));
+            assert_eq!(
+                got.iter().map(|g| &g.0).collect::<Vec<_>>(),
+                want.iter().map(|w| &w.0).collect::<Vec<_>>()
+            );
+            for ((name, g), (_, w)) in
+                got.iter().zip(&want).chain([(&(String::new(), got_final), &(String::new(), want_final))])
+            {
+                assert!(
+                    (g - w).abs() <= 1e-5 * w.abs().max(1.0),
+                    "{actor}, rank {rank}, {name}: {g} vs one process {w}"
+                );
+            }
+        }
+    }
+}
+
 /// A tiny main job: one task, 4 envs (2 per rank), 2 PPO iterations of GAE (every row a
 /// sample), no SFT.
 fn tiny_job(runs: &Path, run_name: &str, extra: &[&str]) -> Vec<String> {

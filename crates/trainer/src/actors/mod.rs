@@ -168,13 +168,17 @@ pub trait Actor {
     /// Writes the policy as the SFT stage's output folder.
     fn save(&self, dir: &Path) -> Result<()>;
 
-    /// Supervised fine-tuning on demonstrations; returns the final loss.
+    /// Supervised fine-tuning on demonstrations; returns the final loss. With several ranks
+    /// (`group`) every rank holds the whole demo set and steps on its slice of each step's
+    /// batch, the gradients averaged over the ranks (`dist::batch`): the steps, the logged
+    /// scalars and the returned loss are one process's on the whole batch.
     fn behaviour_cloning(
         &mut self,
         demos: &DemoSet,
         config: &SftConfig,
         seed: u64,
         log: SftLog<'_>,
+        group: &dist::ProcessGroup,
     ) -> Result<f64>;
 
     /// An RL rollout starts (`true`) or ends: an actor may act with a rollout-only sampler

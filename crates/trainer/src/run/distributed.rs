@@ -28,7 +28,7 @@ use super::{
     atomic, checkpoint, demos_stage, evaluate_and_log, finish, lock, make_env_shard, percent, rl_stage,
     rprm_stage, sft_stage, Start, Until,
 };
-use crate::actors::{self, Actor};
+use crate::actors::Actor;
 use crate::config::{Advantage, DeviceChoice, TrainConfig};
 use crate::run::tensorboard::EventWriter;
 
@@ -50,8 +50,12 @@ fn rank_device(config: &TrainConfig, world: &World) -> Result<Device> {
     }
 }
 
-/// The checks of a data-parallel config: the envs and their groups divide over the ranks.
-fn check_shards(config: &TrainConfig, ranks: usize) -> Result<()> {
+/// The checks of a data-parallel config: the envs and their groups divide over the ranks, and
+/// so does each SFT batch.
+fn check_shards(config: &TrainConfig, start: Start, ranks: usize) -> Result<()> {
+    if start.sft(config) {
+        dist::check_batch_size("sft.batch_size", config.sft.batch_size, usize::MAX, ranks)?;
+    }
     let (n, p) = (config.env.num_envs, &config.ppo);
     ensure!(
         n.is_multiple_of(ranks),
@@ -74,7 +78,7 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
     let (rank, ranks) = (world.rank, world.world_size);
     let task_names = tasks::resolve(&config.tasks)?;
     let start = Start::plan(config, &task_names)?;
-    check_shards(config, ranks)?;
+    check_shards(config, start, ranks)?;
     let device = rank_device(config, world)?;
     let run_dir = config.run_dir();
     if until == Until::All && !resume {
@@ -108,8 +112,9 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
     );
     tch::manual_seed(config.seed as i64);
 
-    // Demonstrations and SFT: rank 0 alone, as a single process runs them.
-    let mut lead = None;
+    // Demonstrations: rank 0 alone, as a single process records them; then every rank reads them.
+    let mut log = None;
+    let mut demo_dir = None;
     let mut _lock = None;
     if world.is_main() {
         _lock = Some(lock::RunLock::acquire(&run_dir)?);
@@ -117,21 +122,24 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
             atomic::clean(&dir)?;
         }
         atomic::write(&run_dir.join("config.toml"), toml::to_string_pretty(config)?)?;
-        let mut log = EventWriter::create(&run_dir.join("tb"))?;
-        let demo_dir = demos_stage(config, &task_names, &run_dir, start)?;
-        if until > Until::Demos {
-            let policy = sft_stage(config, &run_dir, demo_dir.as_deref(), device, &mut log)?;
-            lead = Some((log, policy, demo_dir));
+        log = Some(EventWriter::create(&run_dir.join("tb"))?);
+        demo_dir = demos_stage(config, &task_names, &run_dir, start)?;
+    }
+    group.wait_for_stage("rank 0's demonstrations")?;
+    if until == Until::Demos {
+        return Ok(());
+    }
+    if !world.is_main() {
+        demo_dir = follower_demos(config, start);
+        if let Some(dir) = demo_dir.as_deref().filter(|d| !d.join("index.json").is_file()) {
+            return Err(unseen(world, &run_dir, dir));
         }
     }
-    group.wait_for_stage("rank 0's demonstrations and SFT")?;
+    // SFT: data-parallel, each rank on its slice of every batch; rank 0 writes `sft/`.
+    let mut policy = sft_stage(config, &run_dir, demo_dir.as_deref(), device, log.as_mut(), &group)?;
     if until < Until::All {
         return Ok(());
     }
-    let (mut log, mut policy, demo_dir) = match lead {
-        Some((log, policy, demo_dir)) => (Some(log), policy, demo_dir),
-        None => (None, follow_sft(config, world, device, start)?, follower_demos(config, start)),
-    };
     let mut env = make_env_shard(config, &task_names, rank, ranks)?;
     println!(
         "[3/4] evaluating the SFT policy: {} episodes per task from random init states (seeds {}..), \
@@ -204,21 +212,6 @@ fn unseen(world: &World, run_dir: &Path, what: &Path) -> anyhow::Error {
         what.display(),
         run_dir.display()
     )
-}
-
-/// A rank other than 0 after rank 0's SFT: the policy from what rank 0 wrote.
-fn follow_sft(config: &TrainConfig, world: &World, device: Device, start: Start) -> Result<Box<dyn Actor>> {
-    let run_dir = config.run_dir();
-    let sft_dir = run_dir.join("sft");
-    let init = if start.sft(config) {
-        if !sft_dir.join("config.json").is_file() {
-            return Err(unseen(world, &run_dir, &sft_dir));
-        }
-        sft_dir.to_string_lossy().into_owned()
-    } else {
-        config.initial_actor().to_string()
-    };
-    actors::create(config, &init, &run_dir, device)
 }
 
 /// A rank other than 0 after rank 0's RPRM stage: the reward model rank 0 trained.

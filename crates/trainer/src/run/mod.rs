@@ -83,7 +83,8 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
     if until == Until::Demos {
         return Ok(());
     }
-    let mut policy = sft_stage(config, &run_dir, demo_dir.as_deref(), device, &mut log)?;
+    let group = Arc::new(ProcessGroup::single());
+    let mut policy = sft_stage(config, &run_dir, demo_dir.as_deref(), device, Some(&mut log), &group)?;
     if until == Until::Sft {
         if start.sft(config) {
             println!("SFT policy: {}", run_dir.join("sft").display());
@@ -96,7 +97,6 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
         "[3/4] evaluating the SFT policy: {} episodes per task from random init states (seeds {}..)",
         config.eval.episodes_per_task, config.eval.seed
     );
-    let group = Arc::new(ProcessGroup::single());
     let before = evaluate_and_log(
         config,
         &mut *policy,
@@ -295,45 +295,97 @@ fn demos_stage(
 }
 
 /// Stage 2: the SFT policy (`<run>/sft`, cached), or the initial actor when `sft.steps = 0` or
-/// there are no demonstrations (`demo_dir` None: a LIBERO run from a checkpoint).
+/// there are no demonstrations (`demo_dir` None: a LIBERO run from a checkpoint). With several
+/// ranks (`group`) every rank trains on its slice of each batch (`Actor::behaviour_cloning`)
+/// and ends with the same weights; rank 0 alone writes `<run>/sft` and TensorBoard (`log` is
+/// `None` on the others).
 fn sft_stage(
     config: &TrainConfig,
     run_dir: &Path,
     demo_dir: Option<&Path>,
     device: Device,
-    log: &mut EventWriter,
+    mut log: Option<&mut EventWriter>,
+    group: &ProcessGroup,
 ) -> Result<Box<dyn Actor>> {
     let sft_dir = run_dir.join("sft");
     let Some(demo_dir) = demo_dir.filter(|_| config.sft.steps > 0) else {
         if demo_dir.is_none() {
             println!("[2/4] SFT: none, RL starts from {}", config.initial_actor());
         }
-        return actors::create(config, config.initial_actor(), run_dir, device);
+        return initial_actor(config, run_dir, device, group);
     };
-    if sft_dir.join("config.json").is_file() {
+    let cached = sft_dir.join("config.json").is_file();
+    group.ensure_same(
+        u64::from(cached),
+        &format!(
+            "whether {} holds an SFT policy (the run folder must be on a file system every rank sees)",
+            sft_dir.display()
+        ),
+    )?;
+    if cached {
         println!("[2/4] SFT {} policy: {} (cached)", config.model.actor, sft_dir.display());
         return actors::create(config, &sft_dir.to_string_lossy(), run_dir, device);
     }
-    let mut policy = actors::create(config, config.initial_actor(), run_dir, device)?;
+    let mut policy = initial_actor(config, run_dir, device, group)?;
     let demos = DemoSet::load(demo_dir)?;
+    let ranks = group.world_size();
     println!(
-        "[2/4] SFT of the {} actor on {} steps of {} demonstrations",
+        "[2/4] SFT of the {} actor on {} steps of {} demonstrations{}",
         policy.kind(),
         demos.len(),
-        demos.episodes
+        demos.episodes,
+        if ranks > 1 {
+            format!(
+                ", batches of {} ({} per rank, {ranks} ranks)",
+                config.sft.batch_size,
+                config.sft.batch_size / ranks
+            )
+        } else {
+            String::new()
+        }
     );
     let sft_started = Instant::now();
     let mut write = |step: usize, scalars: &[(&str, f64)]| -> Result<()> {
-        for (tag, value) in scalars {
-            log.add_scalar(tag, *value as f32, step as i64)?;
+        if let Some(log) = log.as_deref_mut() {
+            for (tag, value) in scalars {
+                log.add_scalar(tag, *value as f32, step as i64)?;
+            }
         }
         Ok(())
     };
-    let loss = policy.behaviour_cloning(&demos, &config.sft, config.seed, &mut write)?;
-    log.flush()?;
+    let loss = policy.behaviour_cloning(&demos, &config.sft, config.seed, &mut write, group)?;
+    if let Some(log) = log {
+        log.flush()?;
+    }
     println!("      final loss {loss:.3} ({:.0} s)", sft_started.elapsed().as_secs_f64());
-    atomic::folder(&sft_dir, |tmp| policy.save(tmp))?;
+    if group.is_distributed() {
+        let sum = distributed::weights_checksum(&*policy);
+        println!("      rank {} SFT weights: {sum:016x}", group.rank());
+        group.ensure_same(sum, "the SFT weights")?;
+    }
+    if group.world().is_main() {
+        atomic::folder(&sft_dir, |tmp| policy.save(tmp))?;
+    }
+    group.wait_for_stage("rank 0's writing of the SFT policy")?;
     Ok(policy)
+}
+
+/// The run's initial actor (`model.init`); with several ranks rank 0 creates it first, since a
+/// built-in config is written into the run folder on first use.
+fn initial_actor(
+    config: &TrainConfig,
+    run_dir: &Path,
+    device: Device,
+    group: &ProcessGroup,
+) -> Result<Box<dyn Actor>> {
+    let main = group.world().is_main();
+    let policy =
+        if main { Some(actors::create(config, config.initial_actor(), run_dir, device)?) } else { None };
+    group.wait_for_stage("rank 0's initial actor")?;
+    match policy {
+        Some(policy) => Ok(policy),
+        None => actors::create(config, config.initial_actor(), run_dir, device),
+    }
 }
 
 /// The dense reward's model (`reward.kind` other than sparse), trained on demos and the SFT

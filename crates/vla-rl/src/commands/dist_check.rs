@@ -7,17 +7,23 @@
 //! the test compares the ranks with each other and with the single process on the union.
 //! `--init`, `--device`, `--lora-rank` and `--json` make the same step a measurement at other
 //! sizes (scripts/device_check.sh: OpenVLA-7B shapes on a GPU).
+//!
+//! `vla-rl dist-check sft-step --out DIR`: a few SFT steps (`Actor::behaviour_cloning`) on a
+//! small synthetic demo set, alone or with each step's batch split over the ranks. Each rank
+//! writes its weights before and after to the same files, and the scalars it logged at every
+//! step to `DIR/rank-K-sft.json`.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{ensure, Result};
-use clap::{Args, Subcommand};
+use clap::{Args, Subcommand, ValueEnum};
 use dist::{Options, ProcessGroup, World};
 use tch::{Device, Kind, Tensor};
 use trainer::actors::{self, Actor};
-use trainer::config::{DeviceChoice, TrainConfig};
+use trainer::config::{ActorKind, DeviceChoice, SftConfig, TrainConfig};
+use trainer::demos::DemoSet;
 use trainer::rl::curriculum::Curriculum;
 use trainer::rl::{Buffer, PpoTrainer};
 
@@ -25,6 +31,43 @@ use trainer::rl::{Buffer, PpoTrainer};
 pub enum DistCheckCommand {
     /// One optimiser step on a fixed batch, split over the ranks.
     PpoStep(PpoStepArgs),
+    /// A few SFT steps on a synthetic demo set, each batch split over the ranks.
+    SftStep(SftStepArgs),
+}
+
+/// `model.actor` of `dist-check sft-step` (its built-in tiny config).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum CheckActor {
+    Openvla,
+    Hypervla,
+}
+
+impl From<CheckActor> for ActorKind {
+    fn from(a: CheckActor) -> Self {
+        match a {
+            CheckActor::Openvla => ActorKind::Openvla,
+            CheckActor::Hypervla => ActorKind::Hypervla,
+        }
+    }
+}
+
+#[derive(Args)]
+pub struct SftStepArgs {
+    /// Where every rank writes its weights and logged scalars.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The actor, at the default config's built-in tiny size.
+    #[arg(long, value_enum, default_value = "openvla")]
+    pub actor: CheckActor,
+    /// Samples (demo steps) in the synthetic demo set, in episodes of 8 steps (the last shorter).
+    #[arg(long, default_value_t = 24)]
+    pub samples: usize,
+    /// `sft.steps`.
+    #[arg(long, default_value_t = 3)]
+    pub steps: usize,
+    /// `sft.batch_size` (the global batch; a demo set smaller than it makes the batch the whole set).
+    #[arg(long, default_value_t = 8)]
+    pub batch_size: usize,
 }
 
 #[derive(Args)]
@@ -62,6 +105,7 @@ pub struct PpoStepArgs {
 pub fn run(command: DistCheckCommand) -> Result<()> {
     match command {
         DistCheckCommand::PpoStep(args) => ppo_step(args),
+        DistCheckCommand::SftStep(args) => sft_step(args),
     }
 }
 
@@ -193,6 +237,62 @@ fn ppo_step(a: PpoStepArgs) -> Result<()> {
         stats.grad_norm,
         dist::checksum(policy.actor_vs()),
         dist::checksum(policy.critic_vs())
+    );
+    Ok(())
+}
+
+/// `samples` demo steps of random frames and actions, in episodes of 8 steps, two instructions.
+fn synthetic_demos(samples: usize) -> DemoSet {
+    tch::manual_seed(4321);
+    let n = samples as i64;
+    let images = Tensor::randint(256, [n, 64, 64, 3], (Kind::Uint8, Device::Cpu));
+    let motion = Tensor::randn([n, 6], (Kind::Float, Device::Cpu)).clamp(-1.0, 1.0) * 0.8;
+    let gripper = Tensor::randn([n, 1], (Kind::Float, Device::Cpu)).sign();
+    let episode_rows: Vec<(usize, usize)> =
+        (0..samples).map(|i| (i / 8 * 8, (i / 8 * 8 + 8).min(samples))).collect();
+    DemoSet {
+        images,
+        actions: Tensor::cat(&[motion, gripper], 1),
+        instruction_ids: (0..samples).map(|i| (i / 8) % 2).collect(),
+        instructions: vec!["pick up the blue can".into(), "put the red block in the bowl".into()],
+        episodes: samples.div_ceil(8),
+        episode_rows,
+    }
+}
+
+fn sft_step(a: SftStepArgs) -> Result<()> {
+    let world = World::from_env()?;
+    let rank = world.rank;
+    let options = Options { timeout: Duration::from_secs(120), ..Options::default() };
+    let group = ProcessGroup::new(&world, options)?;
+    ensure!(a.samples > 0 && a.steps > 0, "--samples and --steps must be at least 1");
+    let actor = ActorKind::from(a.actor);
+    let overrides = vec![format!("model.actor={:?}", actor.name())];
+    let config = TrainConfig::load(None, &overrides)?;
+    let scratch = a.out.join(format!("scratch-{rank}"));
+    std::fs::create_dir_all(&scratch)?;
+    let mut policy = actors::create(&config, config.initial_actor(), &scratch, Device::Cpu)?;
+    let demos = synthetic_demos(a.samples);
+    save(&*policy, &a.out.join(format!("rank-{rank}-before.safetensors")))?;
+    let sft = SftConfig { steps: a.steps, batch_size: a.batch_size, ..config.sft.clone() };
+    let mut logged: Vec<serde_json::Value> = Vec::new();
+    let mut log = |step: usize, scalars: &[(&str, f64)]| -> Result<()> {
+        let values: serde_json::Map<String, serde_json::Value> =
+            scalars.iter().map(|(k, v)| (k.to_string(), serde_json::json!(v))).collect();
+        logged.push(serde_json::json!({ "step": step, "scalars": values }));
+        Ok(())
+    };
+    let loss = policy.behaviour_cloning(&demos, &sft, config.seed, &mut log, &group)?;
+    save(&*policy, &a.out.join(format!("rank-{rank}-after.safetensors")))?;
+    let report = serde_json::json!({ "final_loss": loss, "steps": logged });
+    crate::commands::bench::write_json(&a.out.join(format!("rank-{rank}-sft.json")), &report)?;
+    println!(
+        "rank {rank} of {}: {} SFT steps of {} from {} samples, final loss {loss:.6}, actor {:016x}",
+        world.world_size,
+        a.steps,
+        a.batch_size.min(a.samples),
+        a.samples,
+        dist::checksum(policy.actor_vs())
     );
     Ok(())
 }

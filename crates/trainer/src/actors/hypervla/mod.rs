@@ -381,8 +381,9 @@ impl Actor for HyperPolicy {
         config: &crate::config::SftConfig,
         seed: u64,
         log: actors::SftLog<'_>,
+        group: &dist::ProcessGroup,
     ) -> Result<f64> {
-        sft::train(self, demos, config, seed, log)
+        sft::train(self, demos, config, seed, log, group)
     }
 }
 

@@ -1,8 +1,11 @@
 //! Behaviour cloning of the HyperVLA actor: MSE on the normalised continuous actions and BCE on
 //! the gripper logit, for every step of the action chunk, each sample through the policy its
-//! episode's context generates.
+//! episode's context generates. With several ranks each takes its slice of every step's batch
+//! (`dist::batch`); every sample has the same chunk of actions, so both means are means over
+//! samples and the ranks' slice means combine by their sample counts.
 
 use anyhow::Result;
+use dist::{check_batch_size, BatchShard, ProcessGroup};
 use rand::seq::index::sample;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -23,7 +26,12 @@ pub fn train(
     config: &SftConfig,
     seed: u64,
     log: SftLog<'_>,
+    group: &ProcessGroup,
 ) -> Result<f64> {
+    let ranks = group.world_size();
+    if group.is_distributed() {
+        check_batch_size("sft.batch_size", config.batch_size, demos.len(), ranks)?;
+    }
     let stats = demos.action_stats();
     policy.set_action_stats(stats.clone());
     let c = policy.model().config.clone();
@@ -45,7 +53,9 @@ pub fn train(
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut tracker = LossTracker::new(config.steps);
     for step in 0..config.steps {
-        let idx: Vec<usize> = sample(&mut rng, demos.len(), config.batch_size.min(demos.len())).into_vec();
+        let batch: Vec<usize> = sample(&mut rng, demos.len(), config.batch_size.min(demos.len())).into_vec();
+        let shard = BatchShard::new(batch.len(), group.rank(), ranks);
+        let idx = shard.take(&batch);
         let b = idx.len() as i64;
         let firsts: Vec<i64> = idx.iter().map(|&i| demos.episode_rows[i].0 as i64).collect();
         let rows: Vec<i64> = idx.iter().map(|&i| i as i64).collect();
@@ -76,18 +86,19 @@ pub fn train(
         );
         let loss = &mse + &bce;
         opt.zero_grad();
-        loss.backward();
+        let scale = shard.loss_scale();
+        if scale == 1.0 {
+            loss.backward()
+        } else {
+            (&loss * scale).backward()
+        }
+        group.mean_gradients(&[&policy.checkpoint.vs], "SFT")?;
         opt.clip_grad_norm(1.0);
         opt.step();
-        let loss = loss.double_value(&[]);
-        log(
-            step,
-            &[
-                ("sft/loss", loss),
-                ("sft/action_mse", mse.double_value(&[])),
-                ("sft/gripper_bce", bce.double_value(&[])),
-            ],
-        )?;
+        let mut scalars = [loss.double_value(&[]), mse.double_value(&[]), bce.double_value(&[])];
+        group.global_means(&mut scalars, &shard)?;
+        let [loss, mse, bce] = scalars;
+        log(step, &[("sft/loss", loss), ("sft/action_mse", mse), ("sft/gripper_bce", bce)])?;
         tracker.step(loss);
     }
     Ok(tracker.finish())

@@ -506,8 +506,9 @@ impl actors::Actor for Policy {
         config: &crate::config::SftConfig,
         seed: u64,
         log: actors::SftLog<'_>,
+        group: &dist::ProcessGroup,
     ) -> Result<f64> {
-        sft::train(self, demos, config, seed, log)
+        sft::train(self, demos, config, seed, log, group)
     }
 
     fn as_openvla(&self) -> Option<&Policy> {

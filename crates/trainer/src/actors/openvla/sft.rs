@@ -1,7 +1,11 @@
 //! Behaviour cloning of the OpenVLA actor on demonstrations: cross-entropy on the 7 action
 //! tokens (the negative log-likelihood of the expert's tokens under the temperature-1 policy).
+//! With several ranks each takes its slice of every step's batch (`dist::batch`); every sample
+//! has the same 7 tokens, so the mean over tokens is the mean over samples and the ranks'
+//! slice means combine by their sample counts.
 
 use anyhow::Result;
+use dist::{check_batch_size, BatchShard, ProcessGroup};
 use rand::seq::index::sample;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -21,7 +25,12 @@ pub fn train(
     config: &SftConfig,
     seed: u64,
     log: SftLog<'_>,
+    group: &ProcessGroup,
 ) -> Result<f64> {
+    let ranks = group.world_size();
+    if group.is_distributed() {
+        check_batch_size("sft.batch_size", config.batch_size, demos.len(), ranks)?;
+    }
     let stats = demos.action_stats();
     let tokens = demos.action_tokens(&stats, &policy.action_tokenizer)?;
     policy.set_action_stats(stats);
@@ -29,25 +38,34 @@ pub fn train(
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut tracker = LossTracker::new(config.steps);
     for step in 0..config.steps {
-        let idx: Vec<i64> = sample(&mut rng, demos.len(), config.batch_size.min(demos.len()))
+        let batch: Vec<i64> = sample(&mut rng, demos.len(), config.batch_size.min(demos.len()))
             .iter()
             .map(|i| i as i64)
             .collect();
-        let idx_t = Tensor::from_slice(&idx);
+        let shard = BatchShard::new(batch.len(), group.rank(), ranks);
+        let idx = shard.take(&batch);
+        let idx_t = Tensor::from_slice(idx);
         let images = demos.images.index_select(0, &idx_t);
         let instructions: Vec<&str> =
             idx.iter().map(|&i| demos.instructions[demos.instruction_ids[i as usize]].as_str()).collect();
         let acted = policy.score(&images, &instructions, &tokens.index_select(0, &idx_t), 1.0)?;
         let loss = -acted.out.log_probs.mean(Kind::Float);
         opt.zero_grad();
-        loss.backward();
+        let scale = shard.loss_scale();
+        if scale == 1.0 {
+            loss.backward()
+        } else {
+            (&loss * scale).backward()
+        }
+        group.mean_gradients(&[&policy.checkpoint.vs], "SFT")?;
         opt.clip_grad_norm(1.0);
         opt.step();
-        let loss = loss.double_value(&[]);
         // Fraction of the batch's tokens the greedy policy would get right: probability > 1/2
         // guarantees the argmax, so this is a lower bound that needs no extra forward pass.
-        let confident =
-            acted.out.log_probs.gt((0.5f64).ln()).to_kind(Kind::Float).mean(Kind::Float).double_value(&[]);
+        let confident = acted.out.log_probs.gt((0.5f64).ln()).to_kind(Kind::Float).mean(Kind::Float);
+        let mut scalars = [loss.double_value(&[]), confident.double_value(&[])];
+        group.global_means(&mut scalars, &shard)?;
+        let [loss, confident] = scalars;
         log(step, &[("sft/loss", loss), ("sft/confident_token_fraction", confident)])?;
         tracker.step(loss);
     }
