@@ -1,6 +1,7 @@
 //! Data parallelism through the real program, Gloo on loopback, 2 ranks started by torchrun:
-//! one PPO step on a batch split over the ranks is the single process's step on the union;
-//! a 2-rank main job keeps the ranks' weights equal, shares its evaluation, and with a rank
+//! one PPO step on a batch split over the ranks is the single process's step on the union, and
+//! so are a few SFT steps; a 2-rank main job trains SFT to equal weights, keeps the ranks'
+//! weights equal through PPO, shares its evaluation, and with a rank
 //! killed under `torchrun --max-restarts 1` restarts to the same metrics; without
 //! launcher variables the main job is the single process it was (a golden metrics file); the
 //! all-reduce benchmark runs both its sides.
@@ -152,8 +153,8 @@ fn sft_steps_on_two_ranks_equal_one_process() {
     }
 }
 
-/// A tiny main job: one task, 4 envs (2 per rank), 2 PPO iterations of GAE (every row a
-/// sample), no SFT.
+/// A tiny main job: one task, 4 envs (2 per rank), 2 SFT steps on batches of 4 (2 per rank),
+/// 2 PPO iterations of GAE (every row a sample).
 fn tiny_job(runs: &Path, run_name: &str, extra: &[&str]) -> Vec<String> {
     let mut sets = vec![
         "tasks=\"tabletop_goal/lift_blue_can\"".to_string(),
@@ -163,7 +164,8 @@ fn tiny_job(runs: &Path, run_name: &str, extra: &[&str]) -> Vec<String> {
         "env.workers=1".into(),
         "env.image_size=64".into(),
         "demos.episodes_per_task=1".into(),
-        "sft.steps=0".into(),
+        "sft.steps=2".into(),
+        "sft.batch_size=4".into(),
         "ppo.iterations=2".into(),
         "ppo.advantage=\"gae\"".into(),
         "ppo.rollout_steps=12".into(),
@@ -218,6 +220,14 @@ fn a_two_rank_run_keeps_equal_weights_and_a_killed_rank_restarts_to_the_same_met
     assert_eq!(c0.len(), 2, "rank 0's log:\n{log0}");
     assert_eq!(c0, c1, "the ranks' weights differ:\nrank 0:\n{log0}\nrank 1:\n{log1}");
     assert!(log1.contains("2 of 4 envs") && log0.contains("2 of 4 envs"), "{log1}");
+    // SFT ran on both ranks, on half of each batch, to the same weights; rank 0 wrote them.
+    let sft = |log: &str| -> String {
+        assert!(log.contains("batches of 4 (2 per rank, 2 ranks)") && log.contains("final loss"), "{log}");
+        let line = log.lines().find(|l| l.contains("SFT weights: ")).unwrap_or_else(|| panic!("{log}"));
+        line.split(": ").last().unwrap().to_string()
+    };
+    assert_eq!(sft(&log0), sft(&log1), "the ranks' SFT weights differ");
+    assert!(a.join("sft/config.json").is_file());
     // One writer: two metrics lines, not four; one TensorBoard file; rank 0's checkpoints.
     let metrics = read(&a.join("metrics.jsonl"));
     assert_eq!(metrics.lines().count(), 2, "{metrics}");
