@@ -1,6 +1,6 @@
 //! Data parallelism through the real program, Gloo on loopback, 2 ranks started by torchrun:
 //! one PPO step on a batch split over the ranks is the single process's step on the union, and
-//! so are a few SFT steps; a 2-rank main job trains SFT to equal weights, keeps the ranks'
+//! so are a few SFT steps and RPRM training steps; a 2-rank main job trains SFT to equal weights, keeps the ranks'
 //! weights equal through PPO, shares its evaluation, and with a rank
 //! killed under `torchrun --max-restarts 1` restarts to the same metrics; without
 //! launcher variables the main job is the single process it was (a golden metrics file); the
@@ -149,6 +149,49 @@ fn sft_steps_on_two_ranks_equal_one_process() {
                     "{actor}, rank {rank}, {name}: {g} vs one process {w}"
                 );
             }
+        }
+    }
+}
+
+/// A few RPRM training steps with each batch split over 2 ranks are the single process's steps
+/// and losses: 3 steps on a batch cut short by 7 frames (slices of 4 and 3).
+#[test]
+fn rprm_steps_on_two_ranks_equal_one_process() {
+    let args = ["dist-check", "rprm-step", "--frames", "7", "--out"];
+    let single = tempfile::tempdir().unwrap();
+    let out = Command::new(EXE).args(args).arg(single.path()).output().unwrap();
+    assert!(out.status.success(), "single process:\n{}", text(&out));
+    let two = tempfile::tempdir().unwrap();
+    let out = torchrun(2).args(args).arg(two.path()).output().unwrap();
+    assert!(out.status.success(), "2 ranks:\n{}", text(&out));
+
+    let start = weights(&single.path().join("rank-0-before.safetensors"));
+    let union = weights(&single.path().join("rank-0-after.safetensors"));
+    let (r0, r1) = (
+        weights(&two.path().join("rank-0-after.safetensors")),
+        weights(&two.path().join("rank-1-after.safetensors")),
+    );
+    assert_eq!(max_diff(&start, &weights(&two.path().join("rank-1-before.safetensors"))), 0.0);
+    let moved = max_diff(&start, &union);
+    assert!(moved > 1e-4, "training moved the weights by only {moved}");
+    assert_eq!(max_diff(&r0, &r1), 0.0, "the two ranks took different steps");
+    let diff = max_diff(&r0, &union);
+    assert!(diff < 1e-5, "2 ranks vs one process: max |Δ| = {diff} (training moved {moved})");
+    let losses = |dir: &Path, rank: usize| -> Vec<f64> {
+        let v: serde_json::Value =
+            serde_json::from_str(&read(&dir.join(format!("rank-{rank}-rprm.json")))).unwrap();
+        v["losses"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+    };
+    let want = losses(single.path(), 0);
+    assert_eq!(want.len(), 3);
+    for rank in 0..2 {
+        let got = losses(two.path(), rank);
+        assert_eq!(got.len(), want.len());
+        for (g, w) in got.iter().zip(&want) {
+            assert!(
+                (g - w).abs() <= 1e-5 * w.abs().max(1.0),
+                "rank {rank}: losses {got:?} vs one process {want:?}"
+            );
         }
     }
 }

@@ -1,6 +1,7 @@
 //! Training and validating the RPRM on labelled frames (expert demos and policy rollouts).
 
 use anyhow::{ensure, Result};
+use dist::{check_batch_size, BatchShard, ProcessGroup};
 use openvla::optim::AdamW;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -124,9 +125,22 @@ fn frames(rprm: &Rprm, episodes: &[LabelledEpisode]) -> Result<Frames> {
 }
 
 /// Trains with binary cross-entropy on the soft progress labels; returns the loss per step.
-pub fn train(rprm: &mut Rprm, episodes: &[LabelledEpisode], settings: &TrainSettings) -> Result<Vec<f64>> {
+/// With several ranks (`group`) every rank holds all the frames, draws each step's batch as one
+/// process does and trains on its slice of it (`dist::batch`: one BCE per frame, so the slice
+/// means combine by their frame counts), the gradients averaged over the ranks before
+/// clipping: every rank takes one process's steps and returns the whole batches' losses.
+pub fn train(
+    rprm: &mut Rprm,
+    episodes: &[LabelledEpisode],
+    settings: &TrainSettings,
+    group: &ProcessGroup,
+) -> Result<Vec<f64>> {
     let data = frames(rprm, episodes)?;
     let n = data.instructions.len();
+    let ranks = group.world_size();
+    if group.is_distributed() {
+        check_batch_size("rprm.train.batch_size", settings.batch_size, n, ranks)?;
+    }
     let mut opts: Vec<AdamW> =
         rprm.trained_stores().into_iter().map(|vs| AdamW::new(vs, settings.lr, 0.0)).collect();
     let mut rng = ChaCha8Rng::seed_from_u64(settings.seed);
@@ -146,23 +160,39 @@ pub fn train(rprm: &mut Rprm, episodes: &[LabelledEpisode], settings: &TrainSett
             order.shuffle(&mut rng);
             cursor = 0;
         }
-        let idx: Vec<i64> =
+        let batch: Vec<i64> =
             order[cursor..(cursor + settings.batch_size).min(n)].iter().map(|&i| i as i64).collect();
         cursor += settings.batch_size;
-        let rows = Tensor::from_slice(&idx).to_device(rprm.device());
+        let shard = BatchShard::new(batch.len(), group.rank(), ranks);
+        let idx = shard.take(&batch);
+        let rows = Tensor::from_slice(idx).to_device(rprm.device());
         let instr: Vec<&str> = idx.iter().map(|&i| data.instructions[i as usize].as_str()).collect();
         let inputs = data.inputs.index_select(0, &rows.to_device(data.inputs.device()));
         let patches = if rprm.vision_frozen() { inputs } else { rprm.patch_embeddings_with_grad(&inputs)? };
         let logits = rprm.logits_from_patches(&patches, &instr)?;
         let target = data.targets.index_select(0, &rows);
         let loss = logits.binary_cross_entropy_with_logits::<Tensor>(&target, None, None, Reduction::Mean);
-        let value = loss.double_value(&[]);
-        if !value.is_finite() {
+        let mut value = loss.double_value(&[]);
+        // With several ranks: the batch's mean loss, and whether any rank's was not finite
+        // (then every rank skips the step).
+        let mut finite = value.is_finite();
+        if group.is_distributed() {
+            let mut global = [value, f64::from(u8::from(!finite))];
+            group.global_means(&mut global, &shard)?;
+            (value, finite) = (global[0], global[1] == 0.0);
+        }
+        if !finite {
             eprintln!("[rprm] non-finite loss at step {step}: update skipped");
             opts.iter_mut().for_each(AdamW::zero_grad);
             continue;
         }
-        loss.backward();
+        let scale = shard.loss_scale();
+        if scale == 1.0 {
+            loss.backward()
+        } else {
+            (&loss * scale).backward()
+        }
+        group.mean_gradients(&rprm.trained_stores(), "the RPRM")?;
         for opt in opts.iter_mut() {
             opt.clip_grad_norm(1.0);
             opt.step();

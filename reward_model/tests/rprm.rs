@@ -42,7 +42,7 @@ fn rprm_learns_progress_and_round_trips_through_its_checkpoint() {
     };
     let before = validate(&mut rprm, &held_out).unwrap();
     let settings = TrainSettings { steps: 150, batch_size: 32, lr: 1e-3, seed: 0 };
-    let losses = train(&mut rprm, &data, &settings).unwrap();
+    let losses = train(&mut rprm, &data, &settings, &dist::ProcessGroup::single()).unwrap();
     let after = validate(&mut rprm, &held_out).unwrap();
     assert!(
         losses.last().unwrap() < &losses[0],

@@ -51,10 +51,15 @@ fn rank_device(config: &TrainConfig, world: &World) -> Result<Device> {
 }
 
 /// The checks of a data-parallel config: the envs and their groups divide over the ranks, and
-/// so does each SFT batch.
+/// so does each SFT and RPRM batch.
 fn check_shards(config: &TrainConfig, start: Start, ranks: usize) -> Result<()> {
     if start.sft(config) {
         dist::check_batch_size("sft.batch_size", config.sft.batch_size, usize::MAX, ranks)?;
+    }
+    let trained_rprm = super::rprm::model_dir(config).join(reward_model::model::META_FILE).is_file();
+    if config.reward.kind != reward_model::shaping::Kind::Sparse && !trained_rprm {
+        let t = &config.rprm.train;
+        dist::check_batch_size("rprm.train.batch_size", t.batch_size, usize::MAX, ranks)?;
     }
     let (n, p) = (config.env.num_envs, &config.ppo);
     ensure!(
@@ -158,15 +163,8 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
         &group,
     )?;
     println!("      success {}", percent(&before.overall));
-    // The RPRM: rank 0 alone again (on its envs); the others then load it.
-    let rprm = if world.is_main() {
-        let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, demo_dir.as_deref(), device)?;
-        group.wait_for_stage("rank 0's RPRM")?;
-        rprm
-    } else {
-        group.wait_for_stage("rank 0's RPRM")?;
-        follow_rprm(config, &mut *policy, &mut env, &task_names, demo_dir.as_deref(), world, device)?
-    };
+    // The RPRM: rank 0 records the SFT policy's episodes, then every rank trains on its slice.
+    let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, demo_dir.as_deref(), device, &group)?;
     let env_steps = rl_stage(
         config,
         &mut *policy,
@@ -212,26 +210,6 @@ fn unseen(world: &World, run_dir: &Path, what: &Path) -> anyhow::Error {
         what.display(),
         run_dir.display()
     )
-}
-
-/// A rank other than 0 after rank 0's RPRM stage: the reward model rank 0 trained.
-fn follow_rprm(
-    config: &TrainConfig,
-    policy: &mut dyn Actor,
-    env: &mut rollout::VecEnv,
-    task_names: &[String],
-    demo_dir: Option<&Path>,
-    world: &World,
-    device: Device,
-) -> Result<Option<PathBuf>> {
-    if config.reward.kind == reward_model::shaping::Kind::Sparse {
-        return Ok(None);
-    }
-    let model = super::rprm::model_dir(config);
-    if !model.join(reward_model::model::META_FILE).is_file() {
-        return Err(unseen(world, &config.run_dir(), &model));
-    }
-    rprm_stage(config, policy, env, task_names, demo_dir, device)
 }
 
 /// The trained variables (actor's, then critic's, each in name order) the ranks keep equal.

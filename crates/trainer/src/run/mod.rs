@@ -109,7 +109,7 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
         &group,
     )?;
     println!("      success {}", percent(&before.overall));
-    let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, demo_dir.as_deref(), device)?;
+    let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, demo_dir.as_deref(), device, &group)?;
     let env_steps = rl_stage(
         config,
         &mut *policy,
@@ -389,7 +389,7 @@ fn initial_actor(
 }
 
 /// The dense reward's model (`reward.kind` other than sparse), trained on demos and the SFT
-/// policy's own episodes (cached).
+/// policy's own episodes (cached); data-parallel training with several ranks (`rprm::build`).
 fn rprm_stage(
     config: &TrainConfig,
     policy: &mut dyn Actor,
@@ -397,6 +397,7 @@ fn rprm_stage(
     task_names: &[String],
     demo_dir: Option<&Path>,
     device: Device,
+    group: &ProcessGroup,
 ) -> Result<Option<PathBuf>> {
     if config.reward.kind == RewardKind::Sparse {
         return Ok(None);
@@ -404,7 +405,7 @@ fn rprm_stage(
     // `Start::plan` refuses a dense reward without demonstrations.
     let demo_dir = demo_dir.context("the RPRM needs demonstrations (demos.dir)")?;
     println!("[3/4] RPRM for reward.kind = {:?}", config.reward.kind);
-    rprm::build(config, policy, env, task_names, demo_dir, device).map(Some)
+    rprm::build(config, policy, env, task_names, demo_dir, device, group).map(Some)
 }
 
 /// Every (task, init state) RL episodes start from: the fixed init states, or

@@ -1,10 +1,12 @@
 //! The RPRM stage of the main job and the `vla-rl rprm` commands: record the SFT policy's own
 //! episodes (mostly failures: the negative examples), label demos and rollouts, train the
 //! progress model, validate it on held-out whole episodes, save it as a checkpoint folder.
+//! With several ranks the training is data-parallel (`build`).
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
+use dist::ProcessGroup;
 use reward_model::labels::label_episode;
 use reward_model::train::{images_tensor, train, validate, LabelledEpisode, TrainSettings, Validation};
 use reward_model::Rprm;
@@ -106,13 +108,17 @@ pub fn labelled_episodes(
 }
 
 /// Trains an RPRM from `init_dir` (a VLM checkpoint) on `dirs`, validates it, saves it to `out`.
+/// With several ranks (`group`) every rank reads all of `dirs` and trains on its slice of each
+/// batch (`reward_model::train::train`); only the rank given an `out` (rank 0) validates and
+/// saves, and only it returns the validation.
 pub fn train_rprm(
     config: &TrainConfig,
     init_dir: &Path,
     dirs: &[PathBuf],
-    out: &Path,
+    out: Option<&Path>,
     device: Device,
-) -> Result<Validation> {
+    group: &ProcessGroup,
+) -> Result<Option<Validation>> {
     let t = &config.rprm.train;
     let (train_set, val_set) = labelled_episodes(config, dirs)?;
     if train_set.is_empty() || val_set.is_empty() {
@@ -141,7 +147,8 @@ pub fn train_rprm(
         config.seed,
     )?;
     let settings = TrainSettings { steps: t.steps, batch_size: t.batch_size, lr: t.lr, seed: config.seed };
-    let losses = train(&mut rprm, &train_set, &settings)?;
+    let losses = train(&mut rprm, &train_set, &settings, group)?;
+    let Some(out) = out else { return Ok(None) };
     let validation = validate(&mut rprm, &val_set)?;
     let tail = &losses[losses.len().saturating_sub(100)..];
     let meta = serde_json::json!({
@@ -160,7 +167,7 @@ pub fn train_rprm(
     rprm.save(out, meta)?;
     print_validation(&validation);
     write_validation(&validation, &out.join("validation"))?;
-    Ok(validation)
+    Ok(Some(validation))
 }
 
 pub fn print_validation(v: &Validation) {
@@ -208,7 +215,10 @@ pub fn init_dir(config: &TrainConfig) -> Result<PathBuf> {
     Ok(dir)
 }
 
-/// The main job's RPRM stage (cached): the SFT policy's episodes, then the model.
+/// The main job's RPRM stage (cached): the SFT policy's episodes, then the model. With several
+/// ranks (`group`) rank 0 alone records the episodes (on its envs, as one process would on
+/// all of them); then every rank trains on its slice of each batch, and rank 0 validates and
+/// writes the model, which the others wait for.
 pub fn build(
     config: &TrainConfig,
     policy: &mut dyn Actor,
@@ -216,9 +226,18 @@ pub fn build(
     tasks: &[String],
     demo_dir: &Path,
     device: Device,
+    group: &ProcessGroup,
 ) -> Result<PathBuf> {
     let out = model_dir(config);
-    if out.join(reward_model::model::META_FILE).is_file() {
+    let cached = out.join(reward_model::model::META_FILE).is_file();
+    group.ensure_same(
+        u64::from(cached),
+        &format!(
+            "whether {} holds an RPRM (the run folder must be on a file system every rank sees)",
+            out.display()
+        ),
+    )?;
+    if cached {
         println!("      RPRM: {} (cached)", out.display());
         return Ok(out);
     }
@@ -229,13 +248,39 @@ pub fn build(
         reward_model::model::META_FILE
     );
     let rollouts = rprm_dir(config).join("rollouts");
-    if !rollouts.join("index.json").is_file() {
-        super::atomic::folder(&rollouts, |tmp| collect(config, policy, env, tasks, tmp))?;
+    let main = group.world().is_main();
+    // Rank 0 first: the rollouts, and the initial VLM a built-in config writes on first use.
+    let init = if main {
+        if !rollouts.join("index.json").is_file() {
+            super::atomic::folder(&rollouts, |tmp| collect(config, policy, env, tasks, tmp))?;
+        }
+        Some(init_dir(config)?)
+    } else {
+        None
+    };
+    group.wait_for_stage("rank 0's RPRM rollouts")?;
+    let init = match init {
+        Some(init) => init,
+        None => {
+            anyhow::ensure!(
+                rollouts.join("index.json").is_file(),
+                "rank {} does not see {}, which rank 0 wrote: the run folder must be on a file system \
+                 every node shares",
+                group.rank(),
+                rollouts.display()
+            );
+            init_dir(config)?
+        }
+    };
+    let dirs = [demo_dir.to_path_buf(), rollouts.clone()];
+    if main {
+        super::atomic::folder(&out, |tmp| {
+            train_rprm(config, &init, &dirs, Some(tmp), device, group).map(drop)
+        })?;
+    } else {
+        train_rprm(config, &init, &dirs, None, device, group)?;
     }
-    let init = init_dir(config)?;
-    super::atomic::folder(&out, |tmp| {
-        train_rprm(config, &init, &[demo_dir.to_path_buf(), rollouts.clone()], tmp, device).map(drop)
-    })?;
+    group.wait_for_stage("rank 0's writing of the RPRM")?;
     Ok(out)
 }
 
@@ -277,7 +322,7 @@ pub fn train_command(config: &TrainConfig, data: &[PathBuf], out: Option<&Path>)
     }
     let out = out.map_or_else(|| model_dir(config), Path::to_path_buf);
     let device = config.model.device.resolve()?;
-    train_rprm(config, &init_dir(config)?, &data, &out, device)?;
+    train_rprm(config, &init_dir(config)?, &data, Some(&out), device, &ProcessGroup::single())?;
     println!("RPRM: {}", out.display());
     Ok(())
 }

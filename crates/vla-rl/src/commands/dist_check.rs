@@ -12,6 +12,11 @@
 //! small synthetic demo set, alone or with each step's batch split over the ranks. Each rank
 //! writes its weights before and after to the same files, and the scalars it logged at every
 //! step to `DIR/rank-K-sft.json`.
+//!
+//! `vla-rl dist-check rprm-step --out DIR`: the same for a few RPRM training steps
+//! (`reward_model::train::train`, the config's `[rprm.train]` on the tiny VLM) on synthetic
+//! labelled frames: the trained variables to `DIR/rank-K-{before,after}.safetensors`, the
+//! losses to `DIR/rank-K-rprm.json`.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -20,6 +25,8 @@ use std::time::{Duration, Instant};
 use anyhow::{ensure, Result};
 use clap::{Args, Subcommand, ValueEnum};
 use dist::{Options, ProcessGroup, World};
+use reward_model::train::{train, LabelledEpisode, TrainSettings};
+use reward_model::Rprm;
 use tch::{Device, Kind, Tensor};
 use trainer::actors::{self, Actor};
 use trainer::config::{ActorKind, DeviceChoice, SftConfig, TrainConfig};
@@ -33,6 +40,24 @@ pub enum DistCheckCommand {
     PpoStep(PpoStepArgs),
     /// A few SFT steps on a synthetic demo set, each batch split over the ranks.
     SftStep(SftStepArgs),
+    /// A few RPRM training steps on synthetic frames, each batch split over the ranks.
+    RprmStep(RprmStepArgs),
+}
+
+#[derive(Args)]
+pub struct RprmStepArgs {
+    /// Where every rank writes its trained variables and losses.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Labelled frames, in episodes of 10 (the last shorter).
+    #[arg(long, default_value_t = 40)]
+    pub frames: usize,
+    /// Training steps.
+    #[arg(long, default_value_t = 3)]
+    pub steps: usize,
+    /// `rprm.train.batch_size` (the global batch; fewer frames make the batch all of them).
+    #[arg(long, default_value_t = 8)]
+    pub batch_size: usize,
 }
 
 /// `model.actor` of `dist-check sft-step` (its built-in tiny config).
@@ -106,6 +131,7 @@ pub fn run(command: DistCheckCommand) -> Result<()> {
     match command {
         DistCheckCommand::PpoStep(args) => ppo_step(args),
         DistCheckCommand::SftStep(args) => sft_step(args),
+        DistCheckCommand::RprmStep(args) => rprm_step(args),
     }
 }
 
@@ -293,6 +319,75 @@ fn sft_step(a: SftStepArgs) -> Result<()> {
         a.batch_size.min(a.samples),
         a.samples,
         dist::checksum(policy.actor_vs())
+    );
+    Ok(())
+}
+
+/// `frames` frames in episodes of 10 whose brightness grows with their progress label.
+fn synthetic_frames(frames: usize) -> Vec<LabelledEpisode> {
+    tch::manual_seed(2468);
+    (0..frames.div_ceil(10))
+        .map(|k| {
+            let len = (frames - 10 * k).min(10);
+            let targets: Vec<f32> = (0..len).map(|t| (t as f32 + 1.0) / 10.0).collect();
+            let level = Tensor::from_slice(&targets).view([-1, 1, 1, 1]) * 200.0 + 20.0;
+            let noise = Tensor::randn([len as i64, 64, 64, 3], (Kind::Float, Device::Cpu)) * 8.0;
+            LabelledEpisode {
+                name: format!("synthetic/{k}"),
+                instruction: ["pick up the blue can", "put the red block in the bowl"][k % 2].into(),
+                success: true,
+                images: (level + noise).clamp(0.0, 255.0).to_kind(Kind::Uint8),
+                targets,
+            }
+        })
+        .collect()
+}
+
+fn save_stores(stores: &[&tch::nn::VarStore], path: &Path) -> Result<()> {
+    let mut named = Vec::new();
+    for (k, vs) in stores.iter().enumerate() {
+        for (name, t) in vs.variables() {
+            if t.requires_grad() {
+                named.push((format!("{k}.{name}"), t.detach().copy()));
+            }
+        }
+    }
+    Tensor::write_safetensors(&named, path)?;
+    Ok(())
+}
+
+fn rprm_step(a: RprmStepArgs) -> Result<()> {
+    let world = World::from_env()?;
+    let rank = world.rank;
+    let options = Options { timeout: Duration::from_secs(120), ..Options::default() };
+    let group = ProcessGroup::new(&world, options)?;
+    ensure!(a.frames > 0 && a.steps > 0, "--frames and --steps must be at least 1");
+    let config = TrainConfig::load(None, &[])?;
+    let t = &config.rprm.train;
+    let vlm = a.out.join(format!("scratch-{rank}"));
+    openvla::checkpoint::init_random_with_seed(&openvla::OpenVlaConfig::builtin("tiny")?, &vlm, 0)?;
+    let mut rprm = Rprm::from_vlm(
+        &vlm,
+        Device::Cpu,
+        t.head_mlp_dim,
+        t.lora_rank,
+        t.lora_alpha,
+        t.train_vision,
+        config.seed,
+    )?;
+    save_stores(&rprm.trained_stores(), &a.out.join(format!("rank-{rank}-before.safetensors")))?;
+    let settings = TrainSettings { steps: a.steps, batch_size: a.batch_size, lr: t.lr, seed: config.seed };
+    let losses = train(&mut rprm, &synthetic_frames(a.frames), &settings, &group)?;
+    save_stores(&rprm.trained_stores(), &a.out.join(format!("rank-{rank}-after.safetensors")))?;
+    let report = serde_json::json!({ "losses": losses });
+    crate::commands::bench::write_json(&a.out.join(format!("rank-{rank}-rprm.json")), &report)?;
+    println!(
+        "rank {rank} of {}: {} RPRM steps of {} from {} frames, last loss {:.6}",
+        world.world_size,
+        a.steps,
+        a.batch_size.min(a.frames),
+        a.frames,
+        losses.last().copied().unwrap_or(f64::NAN)
     );
     Ok(())
 }
