@@ -367,7 +367,7 @@ impl ProcessGroup {
     }
 
     /// A barrier with the stage timeout (a Gloo group of its own): the other ranks wait here
-    /// while rank 0 runs a stage alone (SFT, evaluation), however long it takes up to
+    /// while rank 0 runs a stage alone (demonstrations, writing a checkpoint), however long it takes up to
     /// `stage_timeout`; `what` names the stage in the error. A rank that dies meanwhile makes
     /// the others fail at once.
     pub fn wait_for_stage(&self, what: &str) -> Result<()> {

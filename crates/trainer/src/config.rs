@@ -44,7 +44,8 @@ pub struct DistConfig {
     /// Seconds a collective waits for the other ranks before it fails, naming itself and the
     /// rank (a dead or stalled rank never hangs the others).
     pub timeout_s: f64,
-    /// Seconds the other ranks wait while rank 0 alone runs the stages before RL.
+    /// Seconds the other ranks wait while rank 0 alone runs a stage: recording demonstrations or
+    /// the RPRM's rollouts, writing the SFT policy or the RPRM.
     pub stage_timeout_s: f64,
     /// The largest flat bucket of the gradient all-reduce, in MiB.
     pub bucket_mb: f64,

@@ -1,8 +1,17 @@
 //! The main job with several ranks (started by torchrun or srun; docs/DISTRIBUTED.md).
 //!
-//! - Rank 0 alone runs the demonstrations, SFT and the RPRM exactly as a single process
-//!   would, writing the run folder; the other ranks wait (`dist.stage_timeout_s`), then load
-//!   what it wrote: the run folder must be on a file system every node sees.
+//! - Demonstrations: rank 0 records them (or finds `demos.dir`) as a single process would; the
+//!   other ranks wait (`dist.stage_timeout_s`), then read the same folder: the run folder
+//!   must be on a file system every node sees.
+//! - SFT: every rank loads the whole demo set and draws each step's batch of `sft.batch_size`
+//!   exactly as a single process does; rank r trains on the r-th contiguous slice of it
+//!   (`sft.batch_size / W` samples: the batch size must be a multiple of W), the gradients
+//!   are averaged before clipping (`dist::batch`), so every rank takes the single process's
+//!   steps and logs the whole batch's losses. The ranks then compare weight checksums, and
+//!   rank 0 writes `sft/`.
+//! - The RPRM: rank 0 records the SFT policy's episodes on its envs (the others wait); then
+//!   every rank trains on its slice of each `rprm.train.batch_size` batch, as for SFT, and
+//!   rank 0 validates the model and writes it.
 //! - Both evaluations are shared: each rank runs its shard of the held-out episodes
 //!   (`eval::Shard`) on its envs, and rank 0 writes the union's table.
 //! - RL: each rank steps `env.num_envs / W` envs (groups never split) in its own env workers,

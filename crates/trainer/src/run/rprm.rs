@@ -216,8 +216,8 @@ pub fn init_dir(config: &TrainConfig) -> Result<PathBuf> {
 }
 
 /// The main job's RPRM stage (cached): the SFT policy's episodes, then the model. With several
-/// ranks (`group`) rank 0 alone records the episodes (on its envs, as one process would on
-/// all of them); then every rank trains on its slice of each batch, and rank 0 validates and
+/// ranks (`group`) rank 0 alone records the episodes, on its `env.num_envs / W` envs (the
+/// others wait); then every rank trains on its slice of each batch, and rank 0 validates and
 /// writes the model, which the others wait for.
 pub fn build(
     config: &TrainConfig,
