@@ -333,6 +333,15 @@ fn groups_are_never_split_across_ranks() {
     assert!(text(&out).contains("not a whole number of groups of ppo.group_size = 4"), "{}", text(&out));
 }
 
+#[test]
+fn an_sft_batch_that_does_not_divide_over_the_ranks_is_refused() {
+    let runs = tempfile::tempdir().unwrap();
+    let out = torchrun(2).args(tiny_job(runs.path(), "odd", &["sft.batch_size=3"])).output().unwrap();
+    assert!(!out.status.success());
+    assert!(text(&out).contains("sft.batch_size = 3 does not divide over 2 ranks"), "{}", text(&out));
+    assert!(!runs.path().join("odd/demos").exists(), "refused before anything ran");
+}
+
 /// The single-process main job is what it was before distribution: the golden metrics were
 /// written by the binary of the commit before `dist` (reshape, ef024e9) with these settings on
 /// the machine the tests were developed on (x86-64 AVX2, libtorch 2.11 CPU kernels): counts
