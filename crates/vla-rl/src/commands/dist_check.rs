@@ -34,6 +34,8 @@ use trainer::demos::DemoSet;
 use trainer::rl::curriculum::Curriculum;
 use trainer::rl::{Buffer, PpoTrainer};
 
+// The variants name the subcommands: ppo-step, sft-step, rprm-step.
+#[allow(clippy::enum_variant_names)]
 #[derive(Subcommand)]
 pub enum DistCheckCommand {
     /// One optimiser step on a fixed batch, split over the ranks.
