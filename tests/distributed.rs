@@ -1,6 +1,7 @@
 //! Data parallelism through the real program, Gloo on loopback, 2 ranks started by torchrun:
-//! one PPO step on a batch split over the ranks is the single process's step on the union;
-//! a 2-rank main job keeps the ranks' weights equal, shares its evaluation, and with a rank
+//! one PPO step on a batch split over the ranks is the single process's step on the union, and
+//! so are a few SFT steps and RPRM training steps; a 2-rank main job trains SFT to equal weights, keeps the ranks'
+//! weights equal through PPO, shares its evaluation, and with a rank
 //! killed under `torchrun --max-restarts 1` restarts to the same metrics; without
 //! launcher variables the main job is the single process it was (a golden metrics file); the
 //! all-reduce benchmark runs both its sides.
@@ -79,8 +80,124 @@ fn one_step_on_two_ranks_equals_one_process_on_the_union() {
     assert!(diff < 1e-5, "2 ranks vs one process on the union: max |Δ| = {diff} (the step moved {moved})");
 }
 
-/// A tiny main job: one task, 4 envs (2 per rank), 2 PPO iterations of GAE (every row a
-/// sample), no SFT.
+/// The logged scalars of `dist-check sft-step` (step by step, name by name) and its final loss.
+fn sft_log(path: &Path) -> (Vec<(String, f64)>, f64) {
+    let v: serde_json::Value = serde_json::from_str(&read(path)).unwrap();
+    let mut out = Vec::new();
+    for step in v["steps"].as_array().unwrap() {
+        for (name, x) in step["scalars"].as_object().unwrap() {
+            out.push((format!("{}/{name}", step["step"]), x.as_f64().unwrap()));
+        }
+    }
+    (out, v["final_loss"].as_f64().unwrap())
+}
+
+/// A few SFT steps with each batch split over 2 ranks are the single process's steps on the
+/// whole batches, and the logged losses are the whole batches' means: OpenVLA on a batch cut
+/// short by a 7-sample demo set (3 steps on slices of 4 and 3: the loss scaling matters),
+/// HyperVLA in one step on equal slices (a batch of 8 from 24 samples). HyperVLA's attention
+/// key biases have a zero gradient in exact arithmetic, and AdamW turns the rounding noise
+/// there into moves of a fraction of the learning rate: 1.4e-5 after 3 steps here.
+#[test]
+fn sft_steps_on_two_ranks_equal_one_process() {
+    for (actor, samples, steps) in [("openvla", "7", 3), ("hypervla", "24", 1)] {
+        let steps_arg = steps.to_string();
+        let args = [
+            "dist-check",
+            "sft-step",
+            "--actor",
+            actor,
+            "--samples",
+            samples,
+            "--steps",
+            &steps_arg,
+            "--out",
+        ];
+        let single = tempfile::tempdir().unwrap();
+        let out = Command::new(EXE).args(args).arg(single.path()).output().unwrap();
+        assert!(out.status.success(), "{actor}, single process:\n{}", text(&out));
+        let two = tempfile::tempdir().unwrap();
+        let out = torchrun(2).args(args).arg(two.path()).output().unwrap();
+        assert!(out.status.success(), "{actor}, 2 ranks:\n{}", text(&out));
+
+        let start = weights(&single.path().join("rank-0-before.safetensors"));
+        let union = weights(&single.path().join("rank-0-after.safetensors"));
+        let (r0, r1) = (
+            weights(&two.path().join("rank-0-after.safetensors")),
+            weights(&two.path().join("rank-1-after.safetensors")),
+        );
+        assert_eq!(max_diff(&start, &weights(&two.path().join("rank-1-before.safetensors"))), 0.0);
+        let moved = max_diff(&start, &union);
+        assert!(moved > 1e-4, "{actor}: SFT moved the weights by only {moved}");
+        assert_eq!(max_diff(&r0, &r1), 0.0, "{actor}: the two ranks took different steps");
+        let diff = max_diff(&r0, &union);
+        assert!(diff < 1e-5, "{actor}: 2 ranks vs one process: max |Δ| = {diff} (SFT moved {moved})");
+
+        let (want, want_final) = sft_log(&single.path().join("rank-0-sft.json"));
+        assert_eq!(want.len(), steps * if actor == "openvla" { 2 } else { 3 }, "{want:?}");
+        for rank in 0..2 {
+            let (got, got_final) = sft_log(&two.path().join(format!("rank-{rank}-sft.json")));
+            assert_eq!(
+                got.iter().map(|g| &g.0).collect::<Vec<_>>(),
+                want.iter().map(|w| &w.0).collect::<Vec<_>>()
+            );
+            for ((name, g), (_, w)) in
+                got.iter().zip(&want).chain([(&(String::new(), got_final), &(String::new(), want_final))])
+            {
+                assert!(
+                    (g - w).abs() <= 1e-5 * w.abs().max(1.0),
+                    "{actor}, rank {rank}, {name}: {g} vs one process {w}"
+                );
+            }
+        }
+    }
+}
+
+/// A few RPRM training steps with each batch split over 2 ranks are the single process's steps
+/// and losses: 3 steps on a batch cut short by 7 frames (slices of 4 and 3).
+#[test]
+fn rprm_steps_on_two_ranks_equal_one_process() {
+    let args = ["dist-check", "rprm-step", "--frames", "7", "--out"];
+    let single = tempfile::tempdir().unwrap();
+    let out = Command::new(EXE).args(args).arg(single.path()).output().unwrap();
+    assert!(out.status.success(), "single process:\n{}", text(&out));
+    let two = tempfile::tempdir().unwrap();
+    let out = torchrun(2).args(args).arg(two.path()).output().unwrap();
+    assert!(out.status.success(), "2 ranks:\n{}", text(&out));
+
+    let start = weights(&single.path().join("rank-0-before.safetensors"));
+    let union = weights(&single.path().join("rank-0-after.safetensors"));
+    let (r0, r1) = (
+        weights(&two.path().join("rank-0-after.safetensors")),
+        weights(&two.path().join("rank-1-after.safetensors")),
+    );
+    assert_eq!(max_diff(&start, &weights(&two.path().join("rank-1-before.safetensors"))), 0.0);
+    let moved = max_diff(&start, &union);
+    assert!(moved > 1e-4, "training moved the weights by only {moved}");
+    assert_eq!(max_diff(&r0, &r1), 0.0, "the two ranks took different steps");
+    let diff = max_diff(&r0, &union);
+    assert!(diff < 1e-5, "2 ranks vs one process: max |Δ| = {diff} (training moved {moved})");
+    let losses = |dir: &Path, rank: usize| -> Vec<f64> {
+        let v: serde_json::Value =
+            serde_json::from_str(&read(&dir.join(format!("rank-{rank}-rprm.json")))).unwrap();
+        v["losses"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()
+    };
+    let want = losses(single.path(), 0);
+    assert_eq!(want.len(), 3);
+    for rank in 0..2 {
+        let got = losses(two.path(), rank);
+        assert_eq!(got.len(), want.len());
+        for (g, w) in got.iter().zip(&want) {
+            assert!(
+                (g - w).abs() <= 1e-5 * w.abs().max(1.0),
+                "rank {rank}: losses {got:?} vs one process {want:?}"
+            );
+        }
+    }
+}
+
+/// A tiny main job: one task, 4 envs (2 per rank), 2 SFT steps on batches of 4 (2 per rank),
+/// 2 PPO iterations of GAE (every row a sample).
 fn tiny_job(runs: &Path, run_name: &str, extra: &[&str]) -> Vec<String> {
     let mut sets = vec![
         "tasks=\"tabletop_goal/lift_blue_can\"".to_string(),
@@ -90,7 +207,8 @@ fn tiny_job(runs: &Path, run_name: &str, extra: &[&str]) -> Vec<String> {
         "env.workers=1".into(),
         "env.image_size=64".into(),
         "demos.episodes_per_task=1".into(),
-        "sft.steps=0".into(),
+        "sft.steps=2".into(),
+        "sft.batch_size=4".into(),
         "ppo.iterations=2".into(),
         "ppo.advantage=\"gae\"".into(),
         "ppo.rollout_steps=12".into(),
@@ -145,6 +263,14 @@ fn a_two_rank_run_keeps_equal_weights_and_a_killed_rank_restarts_to_the_same_met
     assert_eq!(c0.len(), 2, "rank 0's log:\n{log0}");
     assert_eq!(c0, c1, "the ranks' weights differ:\nrank 0:\n{log0}\nrank 1:\n{log1}");
     assert!(log1.contains("2 of 4 envs") && log0.contains("2 of 4 envs"), "{log1}");
+    // SFT ran on both ranks, on half of each batch, to the same weights; rank 0 wrote them.
+    let sft = |log: &str| -> String {
+        assert!(log.contains("batches of 4 (2 per rank, 2 ranks)") && log.contains("final loss"), "{log}");
+        let line = log.lines().find(|l| l.contains("SFT weights: ")).unwrap_or_else(|| panic!("{log}"));
+        line.split(": ").last().unwrap().to_string()
+    };
+    assert_eq!(sft(&log0), sft(&log1), "the ranks' SFT weights differ");
+    assert!(a.join("sft/config.json").is_file());
     // One writer: two metrics lines, not four; one TensorBoard file; rank 0's checkpoints.
     let metrics = read(&a.join("metrics.jsonl"));
     assert_eq!(metrics.lines().count(), 2, "{metrics}");
@@ -205,6 +331,15 @@ fn groups_are_never_split_across_ranks() {
     let out = torchrun(2).args(args).output().unwrap();
     assert!(!out.status.success());
     assert!(text(&out).contains("not a whole number of groups of ppo.group_size = 4"), "{}", text(&out));
+}
+
+#[test]
+fn an_sft_batch_that_does_not_divide_over_the_ranks_is_refused() {
+    let runs = tempfile::tempdir().unwrap();
+    let out = torchrun(2).args(tiny_job(runs.path(), "odd", &["sft.batch_size=3"])).output().unwrap();
+    assert!(!out.status.success());
+    assert!(text(&out).contains("sft.batch_size = 3 does not divide over 2 ranks"), "{}", text(&out));
+    assert!(!runs.path().join("odd/demos").exists(), "refused before anything ran");
 }
 
 /// The single-process main job is what it was before distribution: the golden metrics were

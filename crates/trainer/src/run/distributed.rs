@@ -1,8 +1,17 @@
 //! The main job with several ranks (started by torchrun or srun; docs/DISTRIBUTED.md).
 //!
-//! - Rank 0 alone runs the demonstrations, SFT and the RPRM exactly as a single process
-//!   would, writing the run folder; the other ranks wait (`dist.stage_timeout_s`), then load
-//!   what it wrote: the run folder must be on a file system every node sees.
+//! - Demonstrations: rank 0 records them (or finds `demos.dir`) as a single process would; the
+//!   other ranks wait (`dist.stage_timeout_s`), then read the same folder: the run folder
+//!   must be on a file system every node sees.
+//! - SFT: every rank loads the whole demo set and draws each step's batch of `sft.batch_size`
+//!   exactly as a single process does; rank r trains on the r-th contiguous slice of it
+//!   (`sft.batch_size / W` samples: the batch size must be a multiple of W), the gradients
+//!   are averaged before clipping (`dist::batch`), so every rank takes the single process's
+//!   steps and logs the whole batch's losses. The ranks then compare weight checksums, and
+//!   rank 0 writes `sft/`.
+//! - The RPRM: rank 0 records the SFT policy's episodes on its envs (the others wait); then
+//!   every rank trains on its slice of each `rprm.train.batch_size` batch, as for SFT, and
+//!   rank 0 validates the model and writes it.
 //! - Both evaluations are shared: each rank runs its shard of the held-out episodes
 //!   (`eval::Shard`) on its envs, and rank 0 writes the union's table.
 //! - RL: each rank steps `env.num_envs / W` envs (groups never split) in its own env workers,
@@ -28,7 +37,7 @@ use super::{
     atomic, checkpoint, demos_stage, evaluate_and_log, finish, lock, make_env_shard, percent, rl_stage,
     rprm_stage, sft_stage, Start, Until,
 };
-use crate::actors::{self, Actor};
+use crate::actors::Actor;
 use crate::config::{Advantage, DeviceChoice, TrainConfig};
 use crate::run::tensorboard::EventWriter;
 
@@ -50,8 +59,17 @@ fn rank_device(config: &TrainConfig, world: &World) -> Result<Device> {
     }
 }
 
-/// The checks of a data-parallel config: the envs and their groups divide over the ranks.
-fn check_shards(config: &TrainConfig, ranks: usize) -> Result<()> {
+/// The checks of a data-parallel config: the envs and their groups divide over the ranks, and
+/// so does each SFT and RPRM batch.
+fn check_shards(config: &TrainConfig, start: Start, ranks: usize) -> Result<()> {
+    if start.sft(config) {
+        dist::check_batch_size("sft.batch_size", config.sft.batch_size, usize::MAX, ranks)?;
+    }
+    let trained_rprm = super::rprm::model_dir(config).join(reward_model::model::META_FILE).is_file();
+    if config.reward.kind != reward_model::shaping::Kind::Sparse && !trained_rprm {
+        let t = &config.rprm.train;
+        dist::check_batch_size("rprm.train.batch_size", t.batch_size, usize::MAX, ranks)?;
+    }
     let (n, p) = (config.env.num_envs, &config.ppo);
     ensure!(
         n.is_multiple_of(ranks),
@@ -74,7 +92,7 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
     let (rank, ranks) = (world.rank, world.world_size);
     let task_names = tasks::resolve(&config.tasks)?;
     let start = Start::plan(config, &task_names)?;
-    check_shards(config, ranks)?;
+    check_shards(config, start, ranks)?;
     let device = rank_device(config, world)?;
     let run_dir = config.run_dir();
     if until == Until::All && !resume {
@@ -108,8 +126,9 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
     );
     tch::manual_seed(config.seed as i64);
 
-    // Demonstrations and SFT: rank 0 alone, as a single process runs them.
-    let mut lead = None;
+    // Demonstrations: rank 0 alone, as a single process records them; then every rank reads them.
+    let mut log = None;
+    let mut demo_dir = None;
     let mut _lock = None;
     if world.is_main() {
         _lock = Some(lock::RunLock::acquire(&run_dir)?);
@@ -117,21 +136,24 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
             atomic::clean(&dir)?;
         }
         atomic::write(&run_dir.join("config.toml"), toml::to_string_pretty(config)?)?;
-        let mut log = EventWriter::create(&run_dir.join("tb"))?;
-        let demo_dir = demos_stage(config, &task_names, &run_dir, start)?;
-        if until > Until::Demos {
-            let policy = sft_stage(config, &run_dir, demo_dir.as_deref(), device, &mut log)?;
-            lead = Some((log, policy, demo_dir));
+        log = Some(EventWriter::create(&run_dir.join("tb"))?);
+        demo_dir = demos_stage(config, &task_names, &run_dir, start)?;
+    }
+    group.wait_for_stage("rank 0's demonstrations")?;
+    if until == Until::Demos {
+        return Ok(());
+    }
+    if !world.is_main() {
+        demo_dir = follower_demos(config, start);
+        if let Some(dir) = demo_dir.as_deref().filter(|d| !d.join("index.json").is_file()) {
+            return Err(unseen(world, &run_dir, dir));
         }
     }
-    group.wait_for_stage("rank 0's demonstrations and SFT")?;
+    // SFT: data-parallel, each rank on its slice of every batch; rank 0 writes `sft/`.
+    let mut policy = sft_stage(config, &run_dir, demo_dir.as_deref(), device, log.as_mut(), &group)?;
     if until < Until::All {
         return Ok(());
     }
-    let (mut log, mut policy, demo_dir) = match lead {
-        Some((log, policy, demo_dir)) => (Some(log), policy, demo_dir),
-        None => (None, follow_sft(config, world, device, start)?, follower_demos(config, start)),
-    };
     let mut env = make_env_shard(config, &task_names, rank, ranks)?;
     println!(
         "[3/4] evaluating the SFT policy: {} episodes per task from random init states (seeds {}..), \
@@ -150,15 +172,8 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
         &group,
     )?;
     println!("      success {}", percent(&before.overall));
-    // The RPRM: rank 0 alone again (on its envs); the others then load it.
-    let rprm = if world.is_main() {
-        let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, demo_dir.as_deref(), device)?;
-        group.wait_for_stage("rank 0's RPRM")?;
-        rprm
-    } else {
-        group.wait_for_stage("rank 0's RPRM")?;
-        follow_rprm(config, &mut *policy, &mut env, &task_names, demo_dir.as_deref(), world, device)?
-    };
+    // The RPRM: rank 0 records the SFT policy's episodes, then every rank trains on its slice.
+    let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, demo_dir.as_deref(), device, &group)?;
     let env_steps = rl_stage(
         config,
         &mut *policy,
@@ -204,41 +219,6 @@ fn unseen(world: &World, run_dir: &Path, what: &Path) -> anyhow::Error {
         what.display(),
         run_dir.display()
     )
-}
-
-/// A rank other than 0 after rank 0's SFT: the policy from what rank 0 wrote.
-fn follow_sft(config: &TrainConfig, world: &World, device: Device, start: Start) -> Result<Box<dyn Actor>> {
-    let run_dir = config.run_dir();
-    let sft_dir = run_dir.join("sft");
-    let init = if start.sft(config) {
-        if !sft_dir.join("config.json").is_file() {
-            return Err(unseen(world, &run_dir, &sft_dir));
-        }
-        sft_dir.to_string_lossy().into_owned()
-    } else {
-        config.initial_actor().to_string()
-    };
-    actors::create(config, &init, &run_dir, device)
-}
-
-/// A rank other than 0 after rank 0's RPRM stage: the reward model rank 0 trained.
-fn follow_rprm(
-    config: &TrainConfig,
-    policy: &mut dyn Actor,
-    env: &mut rollout::VecEnv,
-    task_names: &[String],
-    demo_dir: Option<&Path>,
-    world: &World,
-    device: Device,
-) -> Result<Option<PathBuf>> {
-    if config.reward.kind == reward_model::shaping::Kind::Sparse {
-        return Ok(None);
-    }
-    let model = super::rprm::model_dir(config);
-    if !model.join(reward_model::model::META_FILE).is_file() {
-        return Err(unseen(world, &config.run_dir(), &model));
-    }
-    rprm_stage(config, policy, env, task_names, demo_dir, device)
 }
 
 /// The trained variables (actor's, then critic's, each in name order) the ranks keep equal.

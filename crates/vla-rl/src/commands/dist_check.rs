@@ -7,24 +7,94 @@
 //! the test compares the ranks with each other and with the single process on the union.
 //! `--init`, `--device`, `--lora-rank` and `--json` make the same step a measurement at other
 //! sizes (scripts/device_check.sh: OpenVLA-7B shapes on a GPU).
+//!
+//! `vla-rl dist-check sft-step --out DIR`: a few SFT steps (`Actor::behaviour_cloning`) on a
+//! small synthetic demo set, alone or with each step's batch split over the ranks. Each rank
+//! writes its weights before and after to the same files, and the scalars it logged at every
+//! step to `DIR/rank-K-sft.json`.
+//!
+//! `vla-rl dist-check rprm-step --out DIR`: the same for a few RPRM training steps
+//! (`reward_model::train::train`, the config's `[rprm.train]` on the tiny VLM) on synthetic
+//! labelled frames: the trained variables to `DIR/rank-K-{before,after}.safetensors`, the
+//! losses to `DIR/rank-K-rprm.json`.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{ensure, Result};
-use clap::{Args, Subcommand};
+use clap::{Args, Subcommand, ValueEnum};
 use dist::{Options, ProcessGroup, World};
+use reward_model::train::{train, LabelledEpisode, TrainSettings};
+use reward_model::Rprm;
 use tch::{Device, Kind, Tensor};
 use trainer::actors::{self, Actor};
-use trainer::config::{DeviceChoice, TrainConfig};
+use trainer::config::{ActorKind, DeviceChoice, SftConfig, TrainConfig};
+use trainer::demos::DemoSet;
 use trainer::rl::curriculum::Curriculum;
 use trainer::rl::{Buffer, PpoTrainer};
 
+// The variants name the subcommands: ppo-step, sft-step, rprm-step.
+#[allow(clippy::enum_variant_names)]
 #[derive(Subcommand)]
 pub enum DistCheckCommand {
     /// One optimiser step on a fixed batch, split over the ranks.
     PpoStep(PpoStepArgs),
+    /// A few SFT steps on a synthetic demo set, each batch split over the ranks.
+    SftStep(SftStepArgs),
+    /// A few RPRM training steps on synthetic frames, each batch split over the ranks.
+    RprmStep(RprmStepArgs),
+}
+
+#[derive(Args)]
+pub struct RprmStepArgs {
+    /// Where every rank writes its trained variables and losses.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Labelled frames, in episodes of 10 (the last shorter).
+    #[arg(long, default_value_t = 40)]
+    pub frames: usize,
+    /// Training steps.
+    #[arg(long, default_value_t = 3)]
+    pub steps: usize,
+    /// `rprm.train.batch_size` (the global batch; fewer frames make the batch all of them).
+    #[arg(long, default_value_t = 8)]
+    pub batch_size: usize,
+}
+
+/// `model.actor` of `dist-check sft-step` (its built-in tiny config).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum CheckActor {
+    Openvla,
+    Hypervla,
+}
+
+impl From<CheckActor> for ActorKind {
+    fn from(a: CheckActor) -> Self {
+        match a {
+            CheckActor::Openvla => ActorKind::Openvla,
+            CheckActor::Hypervla => ActorKind::Hypervla,
+        }
+    }
+}
+
+#[derive(Args)]
+pub struct SftStepArgs {
+    /// Where every rank writes its weights and logged scalars.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The actor, at the default config's built-in tiny size.
+    #[arg(long, value_enum, default_value = "openvla")]
+    pub actor: CheckActor,
+    /// Samples (demo steps) in the synthetic demo set, in episodes of 8 steps (the last shorter).
+    #[arg(long, default_value_t = 24)]
+    pub samples: usize,
+    /// `sft.steps`.
+    #[arg(long, default_value_t = 3)]
+    pub steps: usize,
+    /// `sft.batch_size` (the global batch; a demo set smaller than it makes the batch the whole set).
+    #[arg(long, default_value_t = 8)]
+    pub batch_size: usize,
 }
 
 #[derive(Args)]
@@ -62,6 +132,8 @@ pub struct PpoStepArgs {
 pub fn run(command: DistCheckCommand) -> Result<()> {
     match command {
         DistCheckCommand::PpoStep(args) => ppo_step(args),
+        DistCheckCommand::SftStep(args) => sft_step(args),
+        DistCheckCommand::RprmStep(args) => rprm_step(args),
     }
 }
 
@@ -193,6 +265,131 @@ fn ppo_step(a: PpoStepArgs) -> Result<()> {
         stats.grad_norm,
         dist::checksum(policy.actor_vs()),
         dist::checksum(policy.critic_vs())
+    );
+    Ok(())
+}
+
+/// `samples` demo steps of random frames and actions, in episodes of 8 steps, two instructions.
+fn synthetic_demos(samples: usize) -> DemoSet {
+    tch::manual_seed(4321);
+    let n = samples as i64;
+    let images = Tensor::randint(256, [n, 64, 64, 3], (Kind::Uint8, Device::Cpu));
+    let motion = Tensor::randn([n, 6], (Kind::Float, Device::Cpu)).clamp(-1.0, 1.0) * 0.8;
+    let gripper = Tensor::randn([n, 1], (Kind::Float, Device::Cpu)).sign();
+    let episode_rows: Vec<(usize, usize)> =
+        (0..samples).map(|i| (i / 8 * 8, (i / 8 * 8 + 8).min(samples))).collect();
+    DemoSet {
+        images,
+        actions: Tensor::cat(&[motion, gripper], 1),
+        instruction_ids: (0..samples).map(|i| (i / 8) % 2).collect(),
+        instructions: vec!["pick up the blue can".into(), "put the red block in the bowl".into()],
+        episodes: samples.div_ceil(8),
+        episode_rows,
+    }
+}
+
+fn sft_step(a: SftStepArgs) -> Result<()> {
+    let world = World::from_env()?;
+    let rank = world.rank;
+    let options = Options { timeout: Duration::from_secs(120), ..Options::default() };
+    let group = ProcessGroup::new(&world, options)?;
+    ensure!(a.samples > 0 && a.steps > 0, "--samples and --steps must be at least 1");
+    let actor = ActorKind::from(a.actor);
+    let overrides = vec![format!("model.actor={:?}", actor.name())];
+    let config = TrainConfig::load(None, &overrides)?;
+    let scratch = a.out.join(format!("scratch-{rank}"));
+    std::fs::create_dir_all(&scratch)?;
+    let mut policy = actors::create(&config, config.initial_actor(), &scratch, Device::Cpu)?;
+    let demos = synthetic_demos(a.samples);
+    save(&*policy, &a.out.join(format!("rank-{rank}-before.safetensors")))?;
+    let sft = SftConfig { steps: a.steps, batch_size: a.batch_size, ..config.sft.clone() };
+    let mut logged: Vec<serde_json::Value> = Vec::new();
+    let mut log = |step: usize, scalars: &[(&str, f64)]| -> Result<()> {
+        let values: serde_json::Map<String, serde_json::Value> =
+            scalars.iter().map(|(k, v)| (k.to_string(), serde_json::json!(v))).collect();
+        logged.push(serde_json::json!({ "step": step, "scalars": values }));
+        Ok(())
+    };
+    let loss = policy.behaviour_cloning(&demos, &sft, config.seed, &mut log, &group)?;
+    save(&*policy, &a.out.join(format!("rank-{rank}-after.safetensors")))?;
+    let report = serde_json::json!({ "final_loss": loss, "steps": logged });
+    crate::commands::bench::write_json(&a.out.join(format!("rank-{rank}-sft.json")), &report)?;
+    println!(
+        "rank {rank} of {}: {} SFT steps of {} from {} samples, final loss {loss:.6}, actor {:016x}",
+        world.world_size,
+        a.steps,
+        a.batch_size.min(a.samples),
+        a.samples,
+        dist::checksum(policy.actor_vs())
+    );
+    Ok(())
+}
+
+/// `frames` frames in episodes of 10 whose brightness grows with their progress label.
+fn synthetic_frames(frames: usize) -> Vec<LabelledEpisode> {
+    tch::manual_seed(2468);
+    (0..frames.div_ceil(10))
+        .map(|k| {
+            let len = (frames - 10 * k).min(10);
+            let targets: Vec<f32> = (0..len).map(|t| (t as f32 + 1.0) / 10.0).collect();
+            let level = Tensor::from_slice(&targets).view([-1, 1, 1, 1]) * 200.0 + 20.0;
+            let noise = Tensor::randn([len as i64, 64, 64, 3], (Kind::Float, Device::Cpu)) * 8.0;
+            LabelledEpisode {
+                name: format!("synthetic/{k}"),
+                instruction: ["pick up the blue can", "put the red block in the bowl"][k % 2].into(),
+                success: true,
+                images: (level + noise).clamp(0.0, 255.0).to_kind(Kind::Uint8),
+                targets,
+            }
+        })
+        .collect()
+}
+
+fn save_stores(stores: &[&tch::nn::VarStore], path: &Path) -> Result<()> {
+    let mut named = Vec::new();
+    for (k, vs) in stores.iter().enumerate() {
+        for (name, t) in vs.variables() {
+            if t.requires_grad() {
+                named.push((format!("{k}.{name}"), t.detach().copy()));
+            }
+        }
+    }
+    Tensor::write_safetensors(&named, path)?;
+    Ok(())
+}
+
+fn rprm_step(a: RprmStepArgs) -> Result<()> {
+    let world = World::from_env()?;
+    let rank = world.rank;
+    let options = Options { timeout: Duration::from_secs(120), ..Options::default() };
+    let group = ProcessGroup::new(&world, options)?;
+    ensure!(a.frames > 0 && a.steps > 0, "--frames and --steps must be at least 1");
+    let config = TrainConfig::load(None, &[])?;
+    let t = &config.rprm.train;
+    let vlm = a.out.join(format!("scratch-{rank}"));
+    openvla::checkpoint::init_random_with_seed(&openvla::OpenVlaConfig::builtin("tiny")?, &vlm, 0)?;
+    let mut rprm = Rprm::from_vlm(
+        &vlm,
+        Device::Cpu,
+        t.head_mlp_dim,
+        t.lora_rank,
+        t.lora_alpha,
+        t.train_vision,
+        config.seed,
+    )?;
+    save_stores(&rprm.trained_stores(), &a.out.join(format!("rank-{rank}-before.safetensors")))?;
+    let settings = TrainSettings { steps: a.steps, batch_size: a.batch_size, lr: t.lr, seed: config.seed };
+    let losses = train(&mut rprm, &synthetic_frames(a.frames), &settings, &group)?;
+    save_stores(&rprm.trained_stores(), &a.out.join(format!("rank-{rank}-after.safetensors")))?;
+    let report = serde_json::json!({ "losses": losses });
+    crate::commands::bench::write_json(&a.out.join(format!("rank-{rank}-rprm.json")), &report)?;
+    println!(
+        "rank {rank} of {}: {} RPRM steps of {} from {} frames, last loss {:.6}",
+        world.world_size,
+        a.steps,
+        a.batch_size.min(a.frames),
+        a.frames,
+        losses.last().copied().unwrap_or(f64::NAN)
     );
     Ok(())
 }
