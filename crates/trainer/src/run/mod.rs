@@ -345,10 +345,21 @@ fn sft_stage(
         }
     );
     let sft_started = Instant::now();
+    // A line every tenth of the steps: a long SFT is minutes to hours with nothing else to show.
+    let every = config.sft.steps.div_ceil(10).max(1);
     let mut write = |step: usize, scalars: &[(&str, f64)]| -> Result<()> {
         if let Some(log) = log.as_deref_mut() {
             for (tag, value) in scalars {
                 log.add_scalar(tag, *value as f32, step as i64)?;
+            }
+            let done = step + 1;
+            if done % every == 0 && done < config.sft.steps {
+                let loss = scalars.iter().find(|(tag, _)| *tag == "sft/loss").map_or(f64::NAN, |s| s.1);
+                println!(
+                    "      step {done}/{} | loss {loss:.3} | {:.0} s",
+                    config.sft.steps,
+                    sft_started.elapsed().as_secs_f64()
+                );
             }
         }
         Ok(())
