@@ -54,30 +54,38 @@ fn max_diff(a: &[(String, Tensor)], b: &[(String, Tensor)]) -> f64 {
     a.iter().zip(b).map(|((_, x), (_, y))| (x - y).abs().max().double_value(&[])).fold(0.0, f64::max)
 }
 
+/// `vla-rl dist-check ARGS OUT` in one process and under 2 ranks: both output folders.
+fn one_and_two_ranks(args: &[&str], what: &str) -> (tempfile::TempDir, tempfile::TempDir) {
+    let single = tempfile::tempdir().unwrap();
+    let out = Command::new(EXE).args(args).arg(single.path()).output().unwrap();
+    assert!(out.status.success(), "{what}, single process:\n{}", text(&out));
+    let two = tempfile::tempdir().unwrap();
+    let out = torchrun(2).args(args).arg(two.path()).output().unwrap();
+    assert!(out.status.success(), "{what}, 2 ranks:\n{}", text(&out));
+    (single, two)
+}
+
+/// The weights `dist-check` wrote before and after its steps: the ranks started equal, the
+/// steps are real (the weights moved), identical on both ranks, and within 1e-5 of the single
+/// process's steps on the whole batches.
+fn same_steps_as_one_process(single: &Path, two: &Path, what: &str) {
+    let start = weights(&single.join("rank-0-before.safetensors"));
+    let union = weights(&single.join("rank-0-after.safetensors"));
+    let (r0, r1) =
+        (weights(&two.join("rank-0-after.safetensors")), weights(&two.join("rank-1-after.safetensors")));
+    assert_eq!(max_diff(&start, &weights(&two.join("rank-1-before.safetensors"))), 0.0, "{what}: same start");
+    let moved = max_diff(&start, &union);
+    assert!(moved > 1e-4, "{what}: the steps moved the weights by only {moved}");
+    assert_eq!(max_diff(&r0, &r1), 0.0, "{what}: the two ranks took different steps");
+    let diff = max_diff(&r0, &union);
+    assert!(diff < 1e-5, "{what}: 2 ranks vs one process: max |Δ| = {diff} (the steps moved {moved})");
+}
+
+/// One PPO step (the adapters' B and the critic move) on a batch split 10/6 over 2 ranks.
 #[test]
 fn one_step_on_two_ranks_equals_one_process_on_the_union() {
-    let single = tempfile::tempdir().unwrap();
-    let out =
-        Command::new(EXE).args(["dist-check", "ppo-step", "--out"]).arg(single.path()).output().unwrap();
-    assert!(out.status.success(), "single process:\n{}", text(&out));
-    let two = tempfile::tempdir().unwrap();
-    let out = torchrun(2).args(["dist-check", "ppo-step", "--out"]).arg(two.path()).output().unwrap();
-    assert!(out.status.success(), "2 ranks:\n{}", text(&out));
-
-    let union = weights(&single.path().join("rank-0-after.safetensors"));
-    let start = weights(&single.path().join("rank-0-before.safetensors"));
-    let (r0, r1) = (
-        weights(&two.path().join("rank-0-after.safetensors")),
-        weights(&two.path().join("rank-1-after.safetensors")),
-    );
-    assert_eq!(max_diff(&start, &weights(&two.path().join("rank-1-before.safetensors"))), 0.0, "same start");
-    // The step is real (the adapters' B and the critic move), identical on both ranks, and the
-    // single process's on the union.
-    let moved = max_diff(&start, &union);
-    assert!(moved > 1e-4, "the step moved the weights by only {moved}");
-    assert_eq!(max_diff(&r0, &r1), 0.0, "the two ranks took different steps");
-    let diff = max_diff(&r0, &union);
-    assert!(diff < 1e-5, "2 ranks vs one process on the union: max |Δ| = {diff} (the step moved {moved})");
+    let (single, two) = one_and_two_ranks(&["dist-check", "ppo-step", "--out"], "PPO");
+    same_steps_as_one_process(single.path(), two.path(), "PPO");
 }
 
 /// The logged scalars of `dist-check sft-step` (step by step, name by name) and its final loss.
@@ -113,25 +121,8 @@ fn sft_steps_on_two_ranks_equal_one_process() {
             &steps_arg,
             "--out",
         ];
-        let single = tempfile::tempdir().unwrap();
-        let out = Command::new(EXE).args(args).arg(single.path()).output().unwrap();
-        assert!(out.status.success(), "{actor}, single process:\n{}", text(&out));
-        let two = tempfile::tempdir().unwrap();
-        let out = torchrun(2).args(args).arg(two.path()).output().unwrap();
-        assert!(out.status.success(), "{actor}, 2 ranks:\n{}", text(&out));
-
-        let start = weights(&single.path().join("rank-0-before.safetensors"));
-        let union = weights(&single.path().join("rank-0-after.safetensors"));
-        let (r0, r1) = (
-            weights(&two.path().join("rank-0-after.safetensors")),
-            weights(&two.path().join("rank-1-after.safetensors")),
-        );
-        assert_eq!(max_diff(&start, &weights(&two.path().join("rank-1-before.safetensors"))), 0.0);
-        let moved = max_diff(&start, &union);
-        assert!(moved > 1e-4, "{actor}: SFT moved the weights by only {moved}");
-        assert_eq!(max_diff(&r0, &r1), 0.0, "{actor}: the two ranks took different steps");
-        let diff = max_diff(&r0, &union);
-        assert!(diff < 1e-5, "{actor}: 2 ranks vs one process: max |Δ| = {diff} (SFT moved {moved})");
+        let (single, two) = one_and_two_ranks(&args, actor);
+        same_steps_as_one_process(single.path(), two.path(), actor);
 
         let (want, want_final) = sft_log(&single.path().join("rank-0-sft.json"));
         assert_eq!(want.len(), steps * if actor == "openvla" { 2 } else { 3 }, "{want:?}");
@@ -158,25 +149,8 @@ fn sft_steps_on_two_ranks_equal_one_process() {
 #[test]
 fn rprm_steps_on_two_ranks_equal_one_process() {
     let args = ["dist-check", "rprm-step", "--frames", "7", "--out"];
-    let single = tempfile::tempdir().unwrap();
-    let out = Command::new(EXE).args(args).arg(single.path()).output().unwrap();
-    assert!(out.status.success(), "single process:\n{}", text(&out));
-    let two = tempfile::tempdir().unwrap();
-    let out = torchrun(2).args(args).arg(two.path()).output().unwrap();
-    assert!(out.status.success(), "2 ranks:\n{}", text(&out));
-
-    let start = weights(&single.path().join("rank-0-before.safetensors"));
-    let union = weights(&single.path().join("rank-0-after.safetensors"));
-    let (r0, r1) = (
-        weights(&two.path().join("rank-0-after.safetensors")),
-        weights(&two.path().join("rank-1-after.safetensors")),
-    );
-    assert_eq!(max_diff(&start, &weights(&two.path().join("rank-1-before.safetensors"))), 0.0);
-    let moved = max_diff(&start, &union);
-    assert!(moved > 1e-4, "training moved the weights by only {moved}");
-    assert_eq!(max_diff(&r0, &r1), 0.0, "the two ranks took different steps");
-    let diff = max_diff(&r0, &union);
-    assert!(diff < 1e-5, "2 ranks vs one process: max |Δ| = {diff} (training moved {moved})");
+    let (single, two) = one_and_two_ranks(&args, "RPRM");
+    same_steps_as_one_process(single.path(), two.path(), "RPRM");
     let losses = |dir: &Path, rank: usize| -> Vec<f64> {
         let v: serde_json::Value =
             serde_json::from_str(&read(&dir.join(format!("rank-{rank}-rprm.json")))).unwrap();

@@ -186,12 +186,7 @@ pub fn train(
             opts.iter_mut().for_each(AdamW::zero_grad);
             continue;
         }
-        let scale = shard.loss_scale();
-        if scale == 1.0 {
-            loss.backward()
-        } else {
-            (&loss * scale).backward()
-        }
+        shard.backward(&loss);
         group.mean_gradients(&rprm.trained_stores(), "the RPRM")?;
         for opt in opts.iter_mut() {
             opt.clip_grad_norm(1.0);

@@ -54,6 +54,17 @@ impl BatchShard {
         (self.len() * self.ranks) as f64 / self.global as f64
     }
 
+    /// Back-propagates this rank's mean loss scaled by [`Self::loss_scale`] (unscaled when that
+    /// is 1, so one process's gradients are bit for bit what they were without ranks).
+    pub fn backward(&self, loss: &Tensor) {
+        let scale = self.loss_scale();
+        if scale == 1.0 {
+            loss.backward()
+        } else {
+            (loss * scale).backward()
+        }
+    }
+
     /// The weight n_r/N of this rank's mean of a statistic in the global batch's mean.
     pub fn weight(&self) -> f64 {
         self.len() as f64 / self.global as f64

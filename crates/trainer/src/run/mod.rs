@@ -353,7 +353,7 @@ fn sft_stage(
                 log.add_scalar(tag, *value as f32, step as i64)?;
             }
             let done = step + 1;
-            if done % every == 0 && done < config.sft.steps {
+            if done.is_multiple_of(every) && done < config.sft.steps {
                 let loss = scalars.iter().find(|(tag, _)| *tag == "sft/loss").map_or(f64::NAN, |s| s.1);
                 println!(
                     "      step {done}/{} | loss {loss:.3} | {:.0} s",

@@ -86,12 +86,7 @@ pub fn train(
         );
         let loss = &mse + &bce;
         opt.zero_grad();
-        let scale = shard.loss_scale();
-        if scale == 1.0 {
-            loss.backward()
-        } else {
-            (&loss * scale).backward()
-        }
+        shard.backward(&loss);
         group.mean_gradients(&[&policy.checkpoint.vs], "SFT")?;
         opt.clip_grad_norm(1.0);
         opt.step();

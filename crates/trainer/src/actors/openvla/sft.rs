@@ -51,12 +51,7 @@ pub fn train(
         let acted = policy.score(&images, &instructions, &tokens.index_select(0, &idx_t), 1.0)?;
         let loss = -acted.out.log_probs.mean(Kind::Float);
         opt.zero_grad();
-        let scale = shard.loss_scale();
-        if scale == 1.0 {
-            loss.backward()
-        } else {
-            (&loss * scale).backward()
-        }
+        shard.backward(&loss);
         group.mean_gradients(&[&policy.checkpoint.vs], "SFT")?;
         opt.clip_grad_norm(1.0);
         opt.step();
