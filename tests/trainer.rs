@@ -3,12 +3,10 @@
 //! clear error each. A run killed in the middle of RL and resumed: tests/reliability.rs.
 
 use std::path::Path;
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
 
 mod common;
 
-use common::{has_entry, kill_when, read, spawn, text, tiny_args_with, vla_rl, EXE};
+use common::{has_entry, kill_when, read, spawn, text, tiny_args_with, vla_rl};
 
 /// The tiny run with 2 envs in 1 worker.
 fn tiny_args(runs: &Path, run_name: &str) -> Vec<String> {
