@@ -294,6 +294,21 @@ fn demos_stage(
     Ok(Some(demo_dir))
 }
 
+/// Whether a cached stage output `file` exists, agreed by every rank (an error when the ranks
+/// disagree: the run folder must be on a file system every rank sees).
+pub(crate) fn cached_on_every_rank(file: &Path, what: &str, group: &ProcessGroup) -> Result<bool> {
+    let cached = file.is_file();
+    let folder = file.parent().unwrap_or(file);
+    group.ensure_same(
+        u64::from(cached),
+        &format!(
+            "whether {} holds {what} (the run folder must be on a file system every rank sees)",
+            folder.display()
+        ),
+    )?;
+    Ok(cached)
+}
+
 /// Stage 2: the SFT policy (`<run>/sft`, cached), or the initial actor when `sft.steps = 0` or
 /// there are no demonstrations (`demo_dir` None: a LIBERO run from a checkpoint). With several
 /// ranks (`group`) every rank trains on its slice of each batch (`Actor::behaviour_cloning`)
@@ -314,15 +329,7 @@ fn sft_stage(
         }
         return initial_actor(config, run_dir, device, group);
     };
-    let cached = sft_dir.join("config.json").is_file();
-    group.ensure_same(
-        u64::from(cached),
-        &format!(
-            "whether {} holds an SFT policy (the run folder must be on a file system every rank sees)",
-            sft_dir.display()
-        ),
-    )?;
-    if cached {
+    if cached_on_every_rank(&sft_dir.join("config.json"), "an SFT policy", group)? {
         println!("[2/4] SFT {} policy: {} (cached)", config.model.actor, sft_dir.display());
         return actors::create(config, &sft_dir.to_string_lossy(), run_dir, device);
     }

@@ -229,15 +229,7 @@ pub fn build(
     group: &ProcessGroup,
 ) -> Result<PathBuf> {
     let out = model_dir(config);
-    let cached = out.join(reward_model::model::META_FILE).is_file();
-    group.ensure_same(
-        u64::from(cached),
-        &format!(
-            "whether {} holds an RPRM (the run folder must be on a file system every rank sees)",
-            out.display()
-        ),
-    )?;
-    if cached {
+    if super::cached_on_every_rank(&out.join(reward_model::model::META_FILE), "an RPRM", group)? {
         println!("      RPRM: {} (cached)", out.display());
         return Ok(out);
     }

@@ -156,13 +156,21 @@ fn save(policy: &dyn Actor, path: &Path) -> Result<()> {
     Ok(())
 }
 
-fn ppo_step(a: PpoStepArgs) -> Result<()> {
+/// This process's world (one process without launcher variables) and its group, with a
+/// collective timeout of 120 s.
+fn join() -> Result<(World, ProcessGroup)> {
     let world = World::from_env()?;
+    let options = Options { timeout: Duration::from_secs(120), ..Options::default() };
+    let group = ProcessGroup::new(&world, options)?;
+    Ok((world, group))
+}
+
+fn ppo_step(a: PpoStepArgs) -> Result<()> {
+    let (world, group) = join()?;
     let (rank, ranks) = (world.rank, world.world_size);
     ensure!(ranks <= 2, "dist-check ppo-step splits over 1 or 2 ranks");
     ensure!(ranks == 1 || a.first_rank_samples <= a.samples, "--first-rank-samples > --samples");
-    let options = Options { timeout: Duration::from_secs(120), ..Options::default() };
-    let group = Arc::new(ProcessGroup::new(&world, options)?);
+    let group = Arc::new(group);
     let s = a.samples;
     ensure!(a.steps >= 1, "--steps 0: take at least one step");
     let device = a.device.resolve()?;
@@ -289,10 +297,8 @@ fn synthetic_demos(samples: usize) -> DemoSet {
 }
 
 fn sft_step(a: SftStepArgs) -> Result<()> {
-    let world = World::from_env()?;
+    let (world, group) = join()?;
     let rank = world.rank;
-    let options = Options { timeout: Duration::from_secs(120), ..Options::default() };
-    let group = ProcessGroup::new(&world, options)?;
     ensure!(a.samples > 0 && a.steps > 0, "--samples and --steps must be at least 1");
     let actor = ActorKind::from(a.actor);
     let overrides = vec![format!("model.actor={:?}", actor.name())];
@@ -359,10 +365,8 @@ fn save_stores(stores: &[&tch::nn::VarStore], path: &Path) -> Result<()> {
 }
 
 fn rprm_step(a: RprmStepArgs) -> Result<()> {
-    let world = World::from_env()?;
+    let (world, group) = join()?;
     let rank = world.rank;
-    let options = Options { timeout: Duration::from_secs(120), ..Options::default() };
-    let group = ProcessGroup::new(&world, options)?;
     ensure!(a.frames > 0 && a.steps > 0, "--frames and --steps must be at least 1");
     let config = TrainConfig::load(None, &[])?;
     let t = &config.rprm.train;
