@@ -68,6 +68,13 @@ fn bad_input_gives_one_clear_error_each() {
     assert!(!out.status.success());
     assert!(text(&out).contains("clip_lo"), "{}", text(&out));
 
+    let mut vision_hypervla = tiny_args(runs.path(), "bad");
+    vision_hypervla
+        .extend(["--set", "vision.steps=2", "--set", "model.actor=\"hypervla\""].map(String::from));
+    let out = vla_rl(&vision_hypervla);
+    assert!(!out.status.success());
+    assert!(text(&out).contains("vision.steps") && text(&out).contains("hypervla"), "{}", text(&out));
+
     let not_a_checkpoint = tempfile::tempdir().unwrap();
     std::fs::write(not_a_checkpoint.path().join("notes.txt"), "hello").unwrap();
     let mut bad_init = tiny_args(runs.path(), "bad");
@@ -155,6 +162,32 @@ fn the_hypervla_actor_trains_end_to_end_and_resumes_exactly() {
         read(runs.path().join("split/eval_after.json")),
         read(runs.path().join("whole/eval_after.json"))
     );
+}
+
+/// `vision.steps` > 0: the vision stage trains before SFT and is cached in `<run>/vision`; an
+/// SFT redone from the cached stage gives the same weights as the one that followed it in
+/// the same process.
+#[test]
+fn the_vision_stage_runs_before_sft_and_its_cache_gives_the_same_sft() {
+    let runs = tempfile::tempdir().unwrap();
+    let args = common::with(
+        tiny_args(runs.path(), "vision"),
+        &["--set", "vision.steps=3", "--set", "vision.batch_size=4", "sft"],
+    );
+    let out = vla_rl(&args);
+    let msg = text(&out);
+    assert!(out.status.success(), "{msg}");
+    assert!(msg.contains("vision stage: 3 steps on the 21 scene targets"), "{msg}");
+    let run = runs.path().join("vision");
+    let weights = |dir: &str| std::fs::read(run.join(dir).join("model.safetensors")).unwrap();
+    let (vision, sft) = (weights("vision"), weights("sft"));
+    assert_ne!(vision, sft, "SFT trained after the vision stage");
+    std::fs::remove_dir_all(run.join("sft")).unwrap();
+    let out = vla_rl(&args);
+    let msg = text(&out);
+    assert!(out.status.success() && msg.contains("vision stage:") && msg.contains("(cached)"), "{msg}");
+    assert_eq!(weights("vision"), vision);
+    assert!(weights("sft") == sft, "SFT from the cached vision stage differs");
 }
 
 /// The run arguments may stand before the subcommand, after it, or both: every `--set` applies

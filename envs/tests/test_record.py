@@ -48,7 +48,15 @@ def test_record_format_roundtrip(tmp_path):
         assert np.abs(np.diff(t["proprio"][:, :3], axis=0)).max() > 0.005
         with safe_open(path, "np") as f:
             assert set(f.keys()) == {"images", "actions", "executed_actions", "proprio", "gripper_events",
-                                     "rewards"}
+                                     "rewards", "scene_state"}
+        # scene_state: the objects' and fixtures' positions of each observation, named columns
+        names = meta["scene_state_names"].split(",")
+        assert t["scene_state"].dtype == np.float32 and t["scene_state"].shape == (T, len(names))
+        ps = env.privileged_state()
+        for i, col in enumerate(names):
+            body, axis = col.rsplit(".", 1)
+            assert t["scene_state"][0, i] == np.float32(ps[f"{body}_pos"]["xyz".index(axis)]), col
+        assert len(set(names)) == len(names) and all(n.rsplit(".", 1)[1] in "xyz" for n in names)
         assert t["executed_actions"].shape == (T, 7)
 
 

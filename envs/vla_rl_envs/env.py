@@ -246,6 +246,20 @@ class TabletopEnv:
         out["gripper_closed"] = np.array(self._grip_closed)
         return out
 
+    def scene_state(self) -> tuple[list[str], np.ndarray]:
+        """The scene's object and fixture positions as one float32 vector and its column names
+        (`<object>.x|y|z` in the task's object order, then `<fixture>.x|y`): what a vision stage
+        learns to read from the image (envs/README.md, "Demonstrations")."""
+        names, values = [], []
+        for name in self._obj:
+            pos, _quat = self.object_pose(name)
+            names += [f"{name}.{c}" for c in "xyz"]
+            values += list(pos)
+        for f in self._fix:
+            names += [f"{f}.x", f"{f}.y"]
+            values += list(self.fixture_pos(f)[:2])
+        return names, np.asarray(values, dtype=np.float32)
+
     # --- success ---------------------------------------------------------------------------------
     def _touched_by_fingers(self) -> set[int]:
         d = self.data

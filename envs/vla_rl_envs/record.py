@@ -28,12 +28,13 @@ def _expand(tasks):
 def record_episode(env: TabletopEnv, expert, init_state=None, seed=None):
     obs = env.reset(init_state=init_state, seed=seed)
     expert.reset(env)
-    images, actions, executed, proprio, rewards = [], [], [], [], []
+    images, actions, executed, proprio, rewards, scene = [], [], [], [], [], []
     info = {"success": False}
     while True:
         a = expert.act(env)
         images.append(obs["image"])
         proprio.append(obs["proprio"])
+        scene.append(env.scene_state()[1])
         actions.append(expert.clean_action)
         executed.append(a)
         obs, r, term, trunc, info = env.step(a)
@@ -47,6 +48,7 @@ def record_episode(env: TabletopEnv, expert, init_state=None, seed=None):
         "proprio": np.stack(proprio).astype(np.float32),
         "gripper_events": np.asarray(env.gripper_events, dtype=np.int64),
         "rewards": np.asarray(rewards, dtype=np.float32),
+        "scene_state": np.stack(scene).astype(np.float32),
     }, bool(info["success"])
 
 
@@ -79,7 +81,7 @@ def record(tasks: list[str], episodes_per_task: int, out_dir: str, image_size: i
             meta = {"task": task.name, "suite": task.suite, "instruction": task.instruction,
                     "success": "true" if ok else "false", "init_state": "random" if k is None else str(k),
                     "seed": "" if s is None else str(s), "image_size": str(image_size),
-                    "noise_std": str(noise_std)}
+                    "noise_std": str(noise_std), "scene_state_names": ",".join(env.scene_state()[0])}
             rel = os.path.join(task.suite, task.short, f"{e:04d}.safetensors")
             save_file(tensors, os.path.join(out_dir, rel), metadata=meta)
             index.append({"path": rel, "task": task.name, "length": int(len(tensors["actions"])), "success": ok})

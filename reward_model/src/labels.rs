@@ -428,6 +428,7 @@ mod tests {
                 noise_std: None,
             },
             images: vec![0; steps * 3],
+            scene_state: None,
             image_shape: [steps, 1, 1, 3],
             actions,
             executed_actions: None,

@@ -105,6 +105,18 @@ pub struct DemoEpisode {
     pub gripper_events: Option<Vec<i64>>,
     /// Reward after action t.
     pub rewards: Option<Vec<f32>>,
+    /// The scene's object and fixture positions at each observation (the vision stage's
+    /// targets; recordings from before it lack them).
+    pub scene_state: Option<SceneState>,
+}
+
+/// `scene_state` [T, S] with its column names (metadata `scene_state_names`), e.g.
+/// `red_cube.x`, `plate.y`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SceneState {
+    pub names: Vec<String>,
+    /// [T][S].
+    pub rows: Vec<Vec<f32>>,
 }
 
 impl DemoEpisode {
@@ -197,9 +209,32 @@ impl DemoEpisode {
             }
             None => None,
         };
+        let scene_state = match tensor(&file, path, "scene_state", Dtype::F32)? {
+            Some(v) => {
+                let names: Vec<String> = header
+                    .metadata()
+                    .as_ref()
+                    .and_then(|m| m.get("scene_state_names"))
+                    .with_context(|| format!("{p}: `scene_state` without metadata `scene_state_names`"))?
+                    .split(',')
+                    .map(str::to_string)
+                    .collect();
+                let s = v.shape();
+                ensure!(
+                    s.len() == 2 && s[0] == steps && s[1] == names.len(),
+                    "{p}: `scene_state` has shape {s:?}, expected [{steps}, {}] (one row per image, one \
+                     column per name of `scene_state_names`)",
+                    names.len()
+                );
+                let flat = finite_f32(path, "scene_state", &v)?;
+                Some(SceneState { names, rows: flat.chunks_exact(s[1]).map(<[f32]>::to_vec).collect() })
+            }
+            None => None,
+        };
         Ok(Self {
             path: path.to_path_buf(),
             metadata,
+            scene_state,
             images: images.data().to_vec(),
             image_shape,
             actions,
@@ -384,6 +419,7 @@ pub mod fixture {
         pub proprio: Option<Vec<[f32; 8]>>,
         pub gripper_events: Option<Vec<i64>>,
         pub with_rewards: bool,
+        pub scene_state: Option<SceneState>,
     }
 
     impl Episode {
@@ -398,6 +434,7 @@ pub mod fixture {
                 proprio: Some(vec![[0.0; 8]; steps]),
                 gripper_events: Some(vec![]),
                 with_rewards: true,
+                scene_state: None,
             }
         }
     }
@@ -436,11 +473,16 @@ pub mod fixture {
                 let r = (0..steps).map(|t| if ep.success && t + 1 == steps { 1.0 } else { 0.0 });
                 tensors.push(("rewards".into(), Dtype::F32, vec![steps], le_bytes_f32(r)));
             }
+            if let Some(scene) = &ep.scene_state {
+                let flat = le_bytes_f32(scene.rows.iter().flatten().copied());
+                let width = scene.rows.first().map_or(0, Vec::len); // may differ from the names (tests)
+                tensors.push(("scene_state".into(), Dtype::F32, vec![scene.rows.len(), width], flat));
+            }
             let views: Vec<(String, TensorView<'_>)> = tensors
                 .iter()
                 .map(|(n, d, s, b)| Ok((n.clone(), TensorView::new(*d, s.clone(), b)?)))
                 .collect::<Result<_>>()?;
-            let meta: HashMap<String, String> = [
+            let mut meta: HashMap<String, String> = [
                 ("task", ep.task.clone()),
                 ("instruction", ep.instruction.clone()),
                 ("success", ep.success.to_string()),
@@ -453,6 +495,9 @@ pub mod fixture {
             .into_iter()
             .map(|(k, v)| (k.to_string(), v))
             .collect();
+            if let Some(scene) = &ep.scene_state {
+                meta.insert("scene_state_names".into(), scene.names.join(","));
+            }
             let bytes = safetensors::serialize(views, Some(meta))?;
             let file = dir.join(&rel);
             std::fs::create_dir_all(file.parent().expect("has a parent"))?;
@@ -573,6 +618,28 @@ mod tests {
         write(dir.path(), &[ep]).unwrap();
         let ep = DemoIndex::load(dir.path()).unwrap().episode(0).unwrap();
         assert_eq!((ep.proprio, ep.gripper_events, ep.rewards), (None, None, None));
+    }
+
+    #[test]
+    fn scene_state_reads_back_with_its_names_and_a_bad_width_is_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let names: Vec<String> = ["cube.x", "cube.y", "cube.z"].map(String::from).to_vec();
+        let mut good = scripted("suite/a", true);
+        let rows: Vec<Vec<f32>> = (0..5).map(|t| vec![0.1 * t as f32, -0.2, 0.02]).collect();
+        good.scene_state = Some(SceneState { names: names.clone(), rows: rows.clone() });
+        let mut bad = scripted("suite/b", true);
+        bad.scene_state = Some(SceneState { names: names[..2].to_vec(), rows });
+        write(dir.path(), &[good, bad]).unwrap();
+        let index = DemoIndex::load(dir.path()).unwrap();
+        let scene = index.episode(0).unwrap().scene_state.unwrap();
+        assert_eq!(scene.names, names);
+        assert_eq!((scene.rows.len(), scene.rows[3][0], scene.rows[4][1]), (5, 0.3, -0.2));
+        let err = err_of(index.episode(1));
+        assert!(
+            err.contains("suite/b/0001.safetensors") && err.contains("`scene_state` has shape [5, 3]"),
+            "{err}"
+        );
+        assert!(err.contains("expected [5, 2]"), "{err}");
     }
 
     #[test]

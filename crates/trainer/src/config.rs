@@ -22,6 +22,9 @@ pub struct TrainConfig {
     pub model: ModelConfig,
     pub env: EnvConfig,
     pub demos: DemosConfig,
+    /// Left out of a written config while off, so run folders from before it compare equal.
+    #[serde(default, skip_serializing_if = "VisionStageConfig::is_off")]
+    pub vision: VisionStageConfig,
     pub sft: SftConfig,
     pub ppo: PpoSection,
     pub curriculum: CurriculumConfig,
@@ -156,6 +159,32 @@ pub struct SftConfig {
     pub batch_size: usize,
     pub lr: f64,
     pub weight_decay: f64,
+}
+
+/// The vision stage before SFT (docs/TRAINER.md, "The vision stage"): the OpenVLA actor's
+/// towers and projector learn to read the scene's state (object and fixture positions, the
+/// gripper's pose and opening; the demos' `scene_state` and `proprio`) from the image, through
+/// a small regression head that is discarded afterwards. Cached in `<run>/vision`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VisionStageConfig {
+    /// Optimiser steps (0: no vision stage; SFT starts from `model.init`).
+    pub steps: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+}
+
+impl Default for VisionStageConfig {
+    fn default() -> Self {
+        Self { steps: 0, batch_size: 64, lr: 1e-3 }
+    }
+}
+
+impl VisionStageConfig {
+    /// The defaults (no vision stage).
+    pub fn is_off(&self) -> bool {
+        *self == Self::default()
+    }
 }
 
 /// PPO hyperparameters (names as in the paper; defaults for the tiny CPU model).
@@ -326,6 +355,14 @@ impl TrainConfig {
             ),
             (!finite_nonneg(self.demos.noise_std), format!("demos.noise_std = {}: expected ≥ 0", self.demos.noise_std)),
             (self.sft.steps > 0 && self.sft.batch_size == 0, "sft.batch_size must be ≥ 1".to_string()),
+            (self.vision.steps > 0 && self.vision.batch_size == 0, "vision.batch_size must be ≥ 1".to_string()),
+            (!finite_nonneg(self.vision.lr), format!("vision.lr = {}: expected a finite number ≥ 0", self.vision.lr)),
+            (
+                self.vision.steps > 0 && self.model.actor == ActorKind::Hypervla,
+                "vision.steps > 0: the vision stage trains the OpenVLA actor's towers, and model.actor = \
+                 \"hypervla\" has its own image encoder (set vision.steps = 0)"
+                    .to_string(),
+            ),
             (!finite_nonneg(self.sft.lr) || !finite_nonneg(self.sft.weight_decay), format!("sft.lr = {} and sft.weight_decay = {}: expected finite numbers ≥ 0", self.sft.lr, self.sft.weight_decay)),
             (p.iterations > 0 && p.rollout_steps == 0, "ppo.rollout_steps must be ≥ 1".to_string()),
             (p.minibatch_size == 0, "ppo.minibatch_size must be ≥ 1".to_string()),

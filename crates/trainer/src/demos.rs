@@ -23,6 +23,79 @@ pub struct DemoSet {
     /// [start, end) sample rows of each sample's episode (HyperVLA reads the first frame, and
     /// action chunks the following actions).
     pub episode_rows: Vec<(usize, usize)>,
+    /// The vision stage's targets, or why there are none (the first episode file without
+    /// `proprio` or `scene_state`).
+    pub scene: std::result::Result<SceneTargets, String>,
+}
+
+/// What the vision stage regresses from each image: the proprio's columns (`ee.x` ... `finger_right`)
+/// and the scene's (`red_cube.x`, `plate.y`, ...; the union over the folder's tasks).
+pub struct SceneTargets {
+    pub names: Vec<String>,
+    /// f32 [N, S]; NaN where the sample's task has no such object.
+    pub values: Tensor,
+}
+
+/// Column names of the built-in suite's and LIBERO's 8-wide proprio (envs/README.md).
+pub const PROPRIO_NAMES: [&str; 8] =
+    ["ee.x", "ee.y", "ee.z", "ee.roll", "ee.pitch", "ee.yaw", "finger_left", "finger_right"];
+
+/// Gathers each episode's named columns into one [N, S] table over the union of the names.
+#[derive(Default)]
+struct SceneColumns {
+    names: Vec<String>,
+    /// Per sample: (column index, value).
+    rows: Vec<Vec<(usize, f32)>>,
+    missing: Option<String>,
+}
+
+impl SceneColumns {
+    fn add(&mut self, episode: &DemoEpisode) {
+        if self.missing.is_some() {
+            return;
+        }
+        let (Some(proprio), Some(scene)) = (&episode.proprio, &episode.scene_state) else {
+            self.missing = Some(format!(
+                "{} has no `{}` (recorded before the vision stage's targets: record the demos again)",
+                episode.path.display(),
+                if episode.proprio.is_none() { "proprio" } else { "scene_state" }
+            ));
+            return;
+        };
+        let width = proprio.first().map_or(0, Vec::len);
+        let proprio_names: Vec<String> = if width == PROPRIO_NAMES.len() {
+            PROPRIO_NAMES.iter().map(|n| n.to_string()).collect()
+        } else {
+            (0..width).map(|k| format!("proprio.{k}")).collect()
+        };
+        let columns: Vec<usize> =
+            proprio_names.iter().chain(&scene.names).map(|name| self.column(name)).collect();
+        for (p, s) in proprio.iter().zip(&scene.rows) {
+            self.rows.push(columns.iter().copied().zip(p.iter().chain(s).copied()).collect());
+        }
+    }
+
+    fn column(&mut self, name: &str) -> usize {
+        self.names.iter().position(|n| n == name).unwrap_or_else(|| {
+            self.names.push(name.to_string());
+            self.names.len() - 1
+        })
+    }
+
+    fn finish(self) -> std::result::Result<SceneTargets, String> {
+        if let Some(missing) = self.missing {
+            return Err(missing);
+        }
+        let s = self.names.len();
+        let mut values = vec![f32::NAN; self.rows.len() * s];
+        for (i, row) in self.rows.iter().enumerate() {
+            for &(c, v) in row {
+                values[i * s + c] = v;
+            }
+        }
+        let n = self.rows.len() as i64;
+        Ok(SceneTargets { names: self.names, values: Tensor::from_slice(&values).view([n, s as i64]) })
+    }
 }
 
 impl DemoSet {
@@ -33,6 +106,7 @@ impl DemoSet {
         let mut episode_rows = Vec::new();
         let mut instructions: Vec<String> = Vec::new();
         let mut first_shape: Option<(String, [usize; 4])> = None;
+        let mut scene = SceneColumns::default();
         for entry in index.episodes.iter().filter(|e| e.success) {
             let episode = DemoEpisode::load(dir, entry)?;
             let [steps, h, w, c] = episode.image_shape;
@@ -45,6 +119,7 @@ impl DemoSet {
                     episode.path.display()
                 ),
             }
+            scene.add(&episode);
             let instruction = episode.metadata.instruction;
             let id = match instructions.iter().position(|i| *i == instruction) {
                 Some(id) => id,
@@ -76,6 +151,7 @@ impl DemoSet {
             instructions,
             episodes,
             episode_rows,
+            scene: scene.finish(),
         })
     }
 
@@ -201,6 +277,39 @@ mod tests {
         write(dir.path(), &[Episode::still("s/a", 2, false)]).unwrap();
         let err = format!("{:#}", DemoSet::load(dir.path()).err().unwrap());
         assert!(err.contains("no successful episodes"), "{err}");
+    }
+
+    /// The vision stage's targets: proprio columns, then the scene columns by name over the
+    /// tasks (an object only one task has is NaN in the other's rows); one file without
+    /// `scene_state` leaves none, naming it.
+    #[test]
+    fn scene_targets_join_columns_by_name_or_name_the_file_without() {
+        use rollout::demos::SceneState;
+        let scene = |names: &[&str], steps: usize, v: f32| SceneState {
+            names: names.iter().map(|n| n.to_string()).collect(),
+            rows: vec![vec![v; names.len()]; steps],
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let mut a = Episode::still("s/a", 2, true);
+        a.scene_state = Some(scene(&["cube.x", "plate.x"], 2, 0.5));
+        let mut b = Episode::still("s/b", 3, true);
+        b.scene_state = Some(scene(&["can.x", "cube.x"], 3, -0.25));
+        let failed = Episode::still("s/c", 1, false); // failures are not samples: not needed
+        write(dir.path(), &[a, b.clone(), failed]).unwrap();
+        let set = DemoSet::load(dir.path()).unwrap();
+        let targets = set.scene.as_ref().unwrap();
+        assert_eq!(&targets.names[..8], PROPRIO_NAMES);
+        assert_eq!(&targets.names[8..], ["cube.x", "plate.x", "can.x"]);
+        assert_eq!(targets.values.size(), [5, 11]);
+        let row = |i: i64| Vec::<f32>::try_from(targets.values.get(i).narrow(0, 8, 3)).unwrap();
+        assert_eq!(row(0)[..2], [0.5, 0.5]);
+        assert!(row(0)[2].is_nan() && row(2)[1].is_nan(), "{:?} {:?}", row(0), row(2));
+        assert_eq!((row(2)[0], row(2)[2]), (-0.25, -0.25));
+
+        let dir = tempfile::tempdir().unwrap();
+        write(dir.path(), &[b, Episode::still("s/old", 2, true)]).unwrap();
+        let why = DemoSet::load(dir.path()).unwrap().scene.err().unwrap();
+        assert!(why.contains("s/old/0001.safetensors has no `scene_state`"), "{why}");
     }
 
     #[test]

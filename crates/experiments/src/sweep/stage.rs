@@ -62,7 +62,9 @@ fn outputs(config: &TrainConfig, kind: StageKind) -> Vec<(&'static str, &'static
         StageKind::Sft => {
             let demos = config.demos.dir.is_empty().then_some(("demos", "index.json"));
             let sft = (config.sft.steps > 0).then_some(("sft", "config.json"));
-            demos.into_iter().chain(sft).collect()
+            let vision =
+                (config.sft.steps > 0 && config.vision.steps > 0).then_some(("vision", "config.json"));
+            demos.into_iter().chain(vision).chain(sft).collect()
         }
         StageKind::Rprm => vec![("rprm/model", reward_model::model::META_FILE)],
     }
@@ -81,8 +83,9 @@ pub(super) fn has_stage(dir: &Path, config: &TrainConfig, kind: StageKind) -> bo
 /// What a stage's output depends on, as TOML text; runs of equal keys could share it. `None`:
 /// nothing to share.
 ///
-/// SFT (`demos/`, `sft/`): `seed`, `tasks` and the `[model]`, `[env]`, `[demos]`, `[sft]`
-/// sections (everything `vla-rl sft` reads; `[env]` is more than it needs, kept to be safe).
+/// SFT (`demos/`, `vision/`, `sft/`): `seed`, `tasks` and the `[model]`, `[env]`, `[demos]`,
+/// `[vision]` (only when on, so keys from before it keep their hash) and `[sft]` sections
+/// (everything `vla-rl sft` reads; `[env]` is more than it needs, kept to be safe).
 /// Nothing to share when `demos.dir` is given and `sft.steps` = 0.
 ///
 /// RPRM (`rprm/model/`): the SFT key plus `[rprm]` and `ppo.temperature` (its negative episodes
@@ -105,6 +108,9 @@ pub fn stage_key(c: &TrainConfig, kind: StageKind) -> Result<Option<String>> {
     t.insert("model".into(), toml::Value::try_from(&c.model)?);
     t.insert("env".into(), toml::Value::try_from(&c.env)?);
     t.insert("demos".into(), toml::Value::try_from(&c.demos)?);
+    if !c.vision.is_off() {
+        t.insert("vision".into(), toml::Value::try_from(&c.vision)?);
+    }
     t.insert("sft".into(), toml::Value::try_from(&c.sft)?);
     if kind == StageKind::Rprm {
         t.insert("rprm".into(), toml::Value::try_from(&c.rprm)?);
@@ -249,11 +255,15 @@ set = ["reward.kind=rprm", "ppo.temperature=1.5"]
 [[arms]]
 name = "short-sft"
 set = ["sft.steps=10"]
+[[arms]]
+name = "vision-sft"
+set = ["vision.steps=10"]
 "#,
         );
         let kinds: Vec<(StageKind, u64, usize)> =
             plan.stages.iter().map(|s| (s.kind, s.seed, s.users.len())).collect();
-        // Per seed: one SFT of the five arms with the default SFT (short-sft has its own, alone),
+        // Per seed: one SFT of the five arms with the default SFT (short-sft and vision-sft have
+        // their own, alone),
         // one RPRM of dense-a and dense-b (dense-hot samples its negatives hotter).
         assert_eq!(
             kinds,
@@ -267,6 +277,8 @@ set = ["sft.steps=10"]
         let name = |r: &Run| plan.arms[r.arm].name.as_str();
         let short = plan.runs.iter().find(|r| name(r) == "short-sft").unwrap();
         assert_eq!((short.sft, short.rprm), (None, None));
+        let vision = plan.runs.iter().find(|r| name(r) == "vision-sft").unwrap();
+        assert_eq!(vision.sft, None, "a vision stage is part of the SFT stage's key");
         let hot = plan.runs.iter().find(|r| name(r) == "dense-hot" && r.seed == 1).unwrap();
         assert_eq!((hot.sft, hot.rprm), (Some(1), None));
         let dense = plan.runs.iter().find(|r| name(r) == "dense-b" && r.seed == 1).unwrap();

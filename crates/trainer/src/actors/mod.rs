@@ -181,6 +181,18 @@ pub trait Actor {
         group: &dist::ProcessGroup,
     ) -> Result<f64>;
 
+    /// The vision stage (`vision`): the towers learn the demos' scene targets before SFT.
+    fn pretrain_vision(
+        &mut self,
+        _demos: &DemoSet,
+        _config: &crate::config::VisionStageConfig,
+        _seed: u64,
+        _log: SftLog<'_>,
+        _group: &dist::ProcessGroup,
+    ) -> Result<f64> {
+        anyhow::bail!("the {} actor has no vision stage (set vision.steps = 0)", self.kind())
+    }
+
     /// An RL rollout starts (`true`) or ends: an actor may act with a rollout-only sampler
     /// (`ppo.rollout_dtype`); evaluation acts outside rollouts.
     fn set_in_rollout(&mut self, _on: bool) {}

@@ -333,8 +333,12 @@ fn sft_stage(
         println!("[2/4] SFT {} policy: {} (cached)", config.model.actor, sft_dir.display());
         return actors::create(config, &sft_dir.to_string_lossy(), run_dir, device);
     }
-    let mut policy = initial_actor(config, run_dir, device, group)?;
     let demos = DemoSet::load(demo_dir)?;
+    let mut policy = if config.vision.steps > 0 {
+        vision_stage(config, run_dir, &demos, device, log.as_deref_mut(), group)?
+    } else {
+        initial_actor(config, run_dir, device, group)?
+    };
     let ranks = group.world_size();
     println!(
         "[2/4] SFT of the {} actor on {} steps of {} demonstrations{}",
@@ -352,26 +356,10 @@ fn sft_stage(
         }
     );
     let sft_started = Instant::now();
-    // A line every tenth of the steps: a long SFT is minutes to hours with nothing else to show.
-    let every = config.sft.steps.div_ceil(10).max(1);
-    let mut write = |step: usize, scalars: &[(&str, f64)]| -> Result<()> {
-        if let Some(log) = log.as_deref_mut() {
-            for (tag, value) in scalars {
-                log.add_scalar(tag, *value as f32, step as i64)?;
-            }
-            let done = step + 1;
-            if done.is_multiple_of(every) && done < config.sft.steps {
-                let loss = scalars.iter().find(|(tag, _)| *tag == "sft/loss").map_or(f64::NAN, |s| s.1);
-                println!(
-                    "      step {done}/{} | loss {loss:.3} | {:.0} s",
-                    config.sft.steps,
-                    sft_started.elapsed().as_secs_f64()
-                );
-            }
-        }
-        Ok(())
+    let loss = {
+        let mut write = progress_log(log.as_deref_mut(), config.sft.steps, "sft/loss", sft_started);
+        policy.behaviour_cloning(&demos, &config.sft, config.seed, &mut write, group)?
     };
-    let loss = policy.behaviour_cloning(&demos, &config.sft, config.seed, &mut write, group)?;
     if let Some(log) = log {
         log.flush()?;
     }
@@ -386,6 +374,75 @@ fn sft_stage(
     }
     group.wait_for_stage("rank 0's writing of the SFT policy")?;
     Ok(policy)
+}
+
+/// The vision stage (`vision.steps > 0`): the initial actor's towers trained on the demos'
+/// scene targets (`Actor::pretrain_vision`), cached in `<run>/vision`; SFT starts from it.
+fn vision_stage(
+    config: &TrainConfig,
+    run_dir: &Path,
+    demos: &DemoSet,
+    device: Device,
+    log: Option<&mut EventWriter>,
+    group: &ProcessGroup,
+) -> Result<Box<dyn Actor>> {
+    let vision_dir = run_dir.join("vision");
+    if cached_on_every_rank(&vision_dir.join("config.json"), "a vision stage", group)? {
+        println!("[2/4] vision stage: {} (cached)", vision_dir.display());
+        return actors::create(config, &vision_dir.to_string_lossy(), run_dir, device);
+    }
+    let mut policy = initial_actor(config, run_dir, device, group)?;
+    let Ok(targets) = &demos.scene else {
+        let why = demos.scene.as_ref().err().cloned().unwrap_or_default();
+        bail!("vision stage (vision.steps = {}): {why}", config.vision.steps);
+    };
+    println!(
+        "[2/4] vision stage: {} steps on the {} scene targets of {} frames",
+        config.vision.steps,
+        targets.names.len(),
+        demos.len()
+    );
+    let started = Instant::now();
+    let mut write = progress_log(log, config.vision.steps, "vision/loss", started);
+    let loss = policy.pretrain_vision(demos, &config.vision, config.seed, &mut write, group)?;
+    println!("      final loss {loss:.3} ({:.0} s)", started.elapsed().as_secs_f64());
+    if group.world().is_main() {
+        atomic::folder(&vision_dir, |tmp| policy.save(tmp))?;
+    }
+    group.wait_for_stage("rank 0's writing of the vision stage")?;
+    Ok(policy)
+}
+
+/// A training stage's logger: every scalar to TensorBoard (rank 0, `log`), and a line every
+/// tenth of the steps with `loss_tag`'s value (a long stage is minutes to hours otherwise silent).
+fn progress_log<'a>(
+    mut log: Option<&'a mut EventWriter>,
+    steps: usize,
+    loss_tag: &'a str,
+    started: Instant,
+) -> impl FnMut(usize, &[(&str, f64)]) -> Result<()> + 'a {
+    let every = steps.div_ceil(10).max(1);
+    move |step: usize, scalars: &[(&str, f64)]| -> Result<()> {
+        if let Some(log) = log.as_deref_mut() {
+            for (tag, value) in scalars {
+                log.add_scalar(tag, *value as f32, step as i64)?;
+            }
+            let done = step + 1;
+            if done.is_multiple_of(every) && done < steps {
+                let loss = scalars.iter().find(|(tag, _)| *tag == loss_tag).map_or(f64::NAN, |s| s.1);
+                let rest: String = scalars
+                    .iter()
+                    .filter(|(tag, _)| *tag != loss_tag)
+                    .map(|(tag, v)| format!(" | {} {v:.3}", tag.rsplit('/').next().unwrap_or(tag)))
+                    .collect();
+                println!(
+                    "      step {done}/{steps} | loss {loss:.3}{rest} | {:.0} s",
+                    started.elapsed().as_secs_f64()
+                );
+            }
+        }
+        Ok(())
+    }
 }
 
 /// The run's initial actor (`model.init`); with several ranks rank 0 creates it first, since a

@@ -293,6 +293,10 @@ fn synthetic_demos(samples: usize) -> DemoSet {
         instructions: vec!["pick up the blue can".into(), "put the red block in the bowl".into()],
         episodes: samples.div_ceil(8),
         episode_rows,
+        scene: Ok(trainer::demos::SceneTargets {
+            names: vec!["cube.x".into(), "cube.y".into(), "ee.z".into()],
+            values: Tensor::randn([n, 3], (Kind::Float, Device::Cpu)) * 0.1,
+        }),
     }
 }
 

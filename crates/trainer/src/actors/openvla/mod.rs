@@ -2,6 +2,7 @@
 //! tokens, their log-probabilities, values and environment actions out.
 
 pub mod sft;
+pub mod vision;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -509,6 +510,17 @@ impl actors::Actor for Policy {
         group: &dist::ProcessGroup,
     ) -> Result<f64> {
         sft::train(self, demos, config, seed, log, group)
+    }
+
+    fn pretrain_vision(
+        &mut self,
+        demos: &crate::demos::DemoSet,
+        config: &crate::config::VisionStageConfig,
+        seed: u64,
+        log: actors::SftLog<'_>,
+        group: &dist::ProcessGroup,
+    ) -> Result<f64> {
+        vision::train(self, demos, config, seed, log, group)
     }
 
     fn as_openvla(&self) -> Option<&Policy> {
