@@ -30,6 +30,12 @@ const HEAD_DIM: i64 = 256;
 /// a constant column (the roll of a top-down gripper) is not blown up into noise.
 const MIN_STD: f64 = 0.01;
 
+/// Every this-many-th episode (the last of each block) is held out of the stage's batches, to
+/// measure how well positions are read on layouts the stage never saw (SFT uses them all).
+const HELD_OUT_EVERY: usize = 10;
+/// At most this many held-out frames are scored (evenly spaced).
+const HELD_OUT_FRAMES: usize = 512;
+
 /// Trains the policy's vision towers and projector on `demos`' scene targets; returns the
 /// final loss (standardised mean squared error, mean over the last 20 steps).
 pub fn train(
@@ -72,12 +78,24 @@ pub fn train(
     // The LLM gets no gradient here, so AdamW over the whole store moves the vision weights only.
     let mut opt = AdamW::new(&policy.checkpoint.vs, config.lr, 0.0);
     let mut head_opt = AdamW::new(&head_vs, config.lr, 0.0);
+    let (train_rows, held_out) = split_rows(demos);
+    let error_cm = |policy: &Policy, rows: &Tensor| -> Result<f64> {
+        let predicted = tch::no_grad(|| -> Result<Tensor> {
+            let embeddings = policy.patch_embeddings(&demos.images.index_select(0, rows))?;
+            Ok(head.forward(&embeddings.flatten(1, 2)))
+        })?;
+        let rows = rows.to_device(device);
+        let p = position.index_select(0, &rows);
+        let metres = (predicted - standardised.index_select(0, &rows)).square() * std.square() * &p;
+        Ok((metres.sum(Kind::Float) / p.sum(Kind::Float).clamp_min(1.0)).double_value(&[]).sqrt() * 100.0)
+    };
+    let every = config.steps.div_ceil(10).max(1);
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7669_7369_6f6e);
     let mut tracker = LossTracker::new(config.steps);
     for step in 0..config.steps {
-        let batch: Vec<i64> = sample(&mut rng, demos.len(), config.batch_size.min(demos.len()))
+        let batch: Vec<i64> = sample(&mut rng, train_rows.len(), config.batch_size.min(train_rows.len()))
             .iter()
-            .map(|i| i as i64)
+            .map(|i| train_rows[i])
             .collect();
         let shard = BatchShard::new(batch.len(), group.rank(), ranks);
         let idx = Tensor::from_slice(shard.take(&batch));
@@ -107,10 +125,37 @@ pub fn train(
         let mut scalars = [loss.double_value(&[]), cm2.double_value(&[])];
         group.global_means(&mut scalars, &shard)?;
         let [loss, cm2] = scalars;
-        log(step, &[("vision/loss", loss), ("vision/position_rmse_cm", cm2.sqrt())])?;
+        let mut logged = vec![("vision/loss", loss), ("vision/position_rmse_cm", cm2.sqrt())];
+        if let Some(rows) = held_out.as_ref().filter(|_| (step + 1) % every == 0 || step + 1 == config.steps)
+        {
+            logged.push(("vision/heldout_position_rmse_cm", error_cm(policy, rows)?));
+        }
+        log(step, &logged)?;
         tracker.step(loss);
     }
     Ok(tracker.finish())
+}
+
+/// The stage's training rows and its held-out frames (`None` below `HELD_OUT_EVERY` episodes):
+/// episode k is held out when k % HELD_OUT_EVERY is the last of its block.
+fn split_rows(demos: &DemoSet) -> (Vec<i64>, Option<Tensor>) {
+    let mut episode = 0;
+    let mut last_start = None;
+    let (mut train, mut held) = (Vec::new(), Vec::new());
+    for (row, &(start, _)) in demos.episode_rows.iter().enumerate() {
+        if last_start.is_some_and(|s| s != start) {
+            episode += 1;
+        }
+        last_start = Some(start);
+        let hold = demos.episodes >= HELD_OUT_EVERY && episode % HELD_OUT_EVERY == HELD_OUT_EVERY - 1;
+        if hold { &mut held } else { &mut train }.push(row as i64);
+    }
+    if held.is_empty() {
+        return (train, None);
+    }
+    let stride = held.len().div_ceil(HELD_OUT_FRAMES);
+    let held: Vec<i64> = held.into_iter().step_by(stride).collect();
+    (train, Some(Tensor::from_slice(&held)))
 }
 
 /// Columns in metres: `<body>.x|y|z`, the end effector's included (not its angles or fingers).
@@ -181,6 +226,19 @@ mod tests {
         let moved =
             before.iter().filter(|(n, t)| OpenVla::is_vision_variable(n) && !after[n].equal(t)).count();
         assert!(moved > 10, "only {moved} vision tensors moved");
+    }
+
+    #[test]
+    fn every_tenth_episode_is_held_out() {
+        let mut demos = square_demos(40);
+        demos.episode_rows = (0..40).map(|r| (r / 2 * 2, r / 2 * 2 + 2)).collect();
+        demos.episodes = 20;
+        let (train, held) = split_rows(&demos);
+        assert_eq!(Vec::<i64>::try_from(held.unwrap()).unwrap(), [18, 19, 38, 39]);
+        assert_eq!(train.len(), 36);
+        demos.episodes = 9;
+        demos.episode_rows.truncate(18);
+        assert!(split_rows(&demos).1.is_none(), "fewer than 10 episodes: none held out");
     }
 
     #[test]
