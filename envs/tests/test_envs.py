@@ -197,6 +197,40 @@ def test_experts_succeed_on_a_sample():
     assert np.mean(results) >= 0.95, f"{np.mean(results):.3f}"
 
 
+def test_expert_waits_on_the_fingers_not_on_a_counter():
+    # A one-frame policy cannot count steps: the expert must not label two frames that look the
+    # same (gripper shut around the object, arm still) once "hold still" and once "lift". So
+    # the first observation after the close command whose fingers are shut is already a lift,
+    # and the first after the open command whose fingers are open already retreats.
+    from vla_rl_envs.scene import FINGER_OPEN
+    for name in ("tabletop_goal/lift_blue_can", "tabletop_goal/put_red_cube_on_plate"):
+        env = V.make(name, image_size=32)
+        ex = V.make_expert(name)
+        for k in range(3):
+            env.reset(init_state=k)
+            ex.reset(env)
+            frames = []
+            while True:
+                a = ex.act(env)
+                frames.append((env.proprio()[6:8].copy(), a.copy()))
+                _o, _r, term, trunc, _info = env.step(a)
+                if term or trunc:
+                    break
+            assert term, f"{name} init state {k} failed"
+            closing = [t for t in range(1, len(frames)) if frames[t][1][6] > 0 and frames[t - 1][1][6] <= 0]
+            assert closing, name
+            t = closing[0] + 1
+            while frames[t][0].max() >= 0.8 * FINGER_OPEN:   # fingers still open: hold still
+                assert np.all(frames[t][1][:3] == 0), (name, k, t, frames[t])
+                t += 1
+            assert frames[t][1][2] > 0, f"{name} {k}: fingers shut at step {t}, yet no lift: {frames[t]}"
+            opening = [t for t in range(1, len(frames)) if frames[t][1][6] < 0 and frames[t - 1][1][6] > 0]
+            for t in opening:
+                if t + 1 < len(frames) and frames[t + 1][0].min() > 0.8 * FINGER_OPEN:
+                    assert frames[t + 1][1][2] > 0, f"{name} {k}: fingers open at {t + 1}, no retreat"
+        env.close()
+
+
 def test_noisy_expert_mostly_succeeds():
     name = "tabletop_object/pick_red_cube_to_basket"
     env = V.make(name, image_size=64)

@@ -13,8 +13,12 @@ from .tasks import get_task
 HOVER = 0.045          # approach height above the grasp point
 CARRY_BOTTOM = 0.075   # object bottom height while carrying (clears basket walls and objects)
 PLACE_GAP = 0.008      # object bottom above the support surface when released
-GRASP_STEPS = 3
-RELEASE_STEPS = 2
+# Grasp and release wait on what the camera shows, the fingers' opening, not on a step counter: a
+# policy that sees one frame cannot count steps, and a timed wait gives two identical frames two
+# labels (hold still, lift), which made SFT policies freeze with the object in their fingers.
+FINGERS_SHUT = 0.8     # grasp done once both fingers are below this fraction of fully open
+FINGERS_OPEN = 0.8     # release done once both are above it
+MAX_WAIT_STEPS = 6     # fallback when the fingers are blocked
 BASKET_SLOTS = (-0.042, 0.042)   # x offsets inside the basket for the 1st / 2nd object
 
 
@@ -101,6 +105,12 @@ class ScriptedExpert:
             return c[0], c[1] + 0.155, 0.0
         raise ValueError(self.rel)
 
+    @staticmethod
+    def _fingers(env: TabletopEnv, opening: bool = False) -> float:
+        """The wider (closing) or narrower (opening) of the two finger openings, metres."""
+        f = env.proprio()[6:8]
+        return float(f.min() if opening else f.max())
+
     def act(self, env: TabletopEnv) -> np.ndarray:
         ee = env._mocap_pos.copy()
         yaw = env._rpy[2]
@@ -138,7 +148,7 @@ class ScriptedExpert:
             if self.phase == "grasp":
                 target, grip = ee, 1.0
                 self.count += 1
-                if self.count > GRASP_STEPS:
+                if self._fingers(env) < FINGERS_SHUT * S.FINGER_OPEN or self.count > MAX_WAIT_STEPS:
                     self.phase = "lift"
                     self.offset = pos[:2] - ee[:2]
                     self.dz = pos[2] - self.obj.half_height - ee[2]   # object bottom relative to grip
@@ -171,7 +181,7 @@ class ScriptedExpert:
             if self.phase == "release":
                 target, grip = ee, -1.0
                 self.count += 1
-                if self.count > RELEASE_STEPS:
+                if self._fingers(env, opening=True) > FINGERS_OPEN * S.FINGER_OPEN or self.count > MAX_WAIT_STEPS:
                     self.phase = "retreat"
                     top = pos[2] + self.obj.half_height
                     self.retreat_z = max(ee[2] + 0.03, top + S.GRIP_TIP + 0.03)
