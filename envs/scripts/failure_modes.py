@@ -1,0 +1,89 @@
+"""How a policy's failed episodes of the built-in suite fail: replays each episode saved by
+`vla-rl eval --save-episodes DIR` (its executed actions, from its init state) and sorts it.
+
+    MUJOCO_GL=egl .venv/bin/python envs/scripts/failure_modes.py DIR [--json out.json]
+
+Classes, per episode, from the first time the gripper closes:
+  success        the episode succeeded
+  never closed   the gripper never closed
+  froze holding  after closing, >= 80% of the remaining steps command no motion with the gripper
+                 shut, and the grip point is within 3 cm of the task's (first) object
+  froze empty    the same, the grip point away from the object (closed on nothing)
+  other          anything else (moved on after closing, dropped, misplaced, ran out of time)
+"""
+import argparse
+import json
+import os
+import sys
+from collections import Counter
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import numpy as np  # noqa: E402
+from safetensors import safe_open  # noqa: E402
+from safetensors.numpy import load_file  # noqa: E402
+
+CLASSES = ["success", "never closed", "froze holding", "froze empty", "other"]
+
+
+def classify(env, tensors, meta, success):
+    if success:
+        return "success"
+    actions, events = tensors["actions"], tensors["gripper_events"]
+    if len(events) == 0:
+        return "never closed"
+    if meta.get("init_state", "random") == "random":
+        env.reset(init_state=None, seed=int(meta["seed"]))
+    else:
+        env.reset(init_state=int(meta["init_state"]))
+    first = int(events[0])
+    for a in actions[:first + 1]:
+        env.step(a)
+    name = env.task.goals[0][1]
+    obj = env.object_pose(name)[0]
+    ee = env.proprio()[:3]
+    rest = actions[first + 1:]
+    still = (np.abs(rest[:, :3]).max(axis=1) < 0.05) & (rest[:, 6] > 0)
+    if len(rest) == 0 or still.mean() < 0.8:
+        return "other"
+    near = np.hypot(*(ee[:2] - obj[:2])) < 0.03 and abs(ee[2] - obj[2]) < 0.03
+    return "froze holding" if near else "froze empty"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("dir", help="a folder written by vla-rl eval --save-episodes")
+    ap.add_argument("--json", help="also write the counts per task here")
+    a = ap.parse_args(argv)
+    from vla_rl_envs.env import TabletopEnv
+
+    path = os.path.join(a.dir, "index.json")
+    if not os.path.isfile(path):
+        sys.exit(f"{path}: no index.json (expected a folder from vla-rl eval --save-episodes)")
+    with open(path) as f:
+        episodes = json.load(f)["episodes"]
+    envs, per_task = {}, {}
+    for e in episodes:
+        file = os.path.join(a.dir, e["path"])
+        with safe_open(file, "np") as f:
+            meta = f.metadata()
+        task = meta["task"]
+        if task not in envs:
+            envs[task] = TabletopEnv(task, image_size=int(meta.get("image_size", 64)))
+        per_task.setdefault(task, Counter())[classify(envs[task], load_file(file), meta, e["success"])] += 1
+    total = sum(per_task.values(), Counter())
+    n = sum(total.values())
+    print("| task | " + " | ".join(CLASSES) + " |")
+    print("|---" * (len(CLASSES) + 1) + "|")
+    for task, c in sorted(per_task.items()) + [("**all**", total)]:
+        m = sum(c.values())
+        print(f"| {task} | " + " | ".join(f"{c[k]}/{m}" for k in CLASSES) + " |")
+    print(f"{n} episodes")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({t: dict(c) for t, c in per_task.items()}, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
