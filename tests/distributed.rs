@@ -319,7 +319,10 @@ fn an_sft_batch_that_does_not_divide_over_the_ranks_is_refused() {
 /// The single-process main job is what it was before distribution: the golden metrics were
 /// written by the binary of the commit before `dist` (reshape, ef024e9) with these settings on
 /// the machine the tests were developed on (x86-64 AVX2, libtorch 2.11 CPU kernels): counts
-/// exactly, floats to a part in 10^4 (other CPUs' kernels round differently).
+/// exactly, floats to a part in 10^4 (other CPUs' kernels round differently). Rewritten once
+/// since, by the binary of the commit that made the scripted expert's waits end on the fingers
+/// (its demos, hence the SFT policy and the KL, differ; counts unchanged), on an AMD EPYC
+/// (AVX2).
 #[test]
 fn without_launcher_variables_the_metrics_are_line_for_line_unchanged() {
     let runs = tempfile::tempdir().unwrap();
