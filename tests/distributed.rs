@@ -106,26 +106,33 @@ fn sft_log(path: &Path) -> (Vec<(String, f64)>, f64) {
 /// HyperVLA in one step on equal slices (a batch of 8 from 24 samples). HyperVLA's attention
 /// key biases have a zero gradient in exact arithmetic, and AdamW turns the rounding noise
 /// there into moves of a fraction of the learning rate: 1.4e-5 after 3 steps here.
+/// The vision stage (OpenVLA, `--stage vision`) is checked the same way, on the 7-sample set.
 #[test]
 fn sft_steps_on_two_ranks_equal_one_process() {
-    for (actor, samples, steps) in [("openvla", "7", 3), ("hypervla", "24", 1)] {
+    for (actor, stage, samples, steps) in
+        [("openvla", "sft", "7", 3), ("hypervla", "sft", "24", 1), ("openvla", "vision", "7", 3)]
+    {
         let steps_arg = steps.to_string();
         let args = [
             "dist-check",
             "sft-step",
             "--actor",
             actor,
+            "--stage",
+            stage,
             "--samples",
             samples,
             "--steps",
             &steps_arg,
             "--out",
         ];
+        let what = format!("{actor} {stage}");
+        let actor = what.as_str();
         let (single, two) = one_and_two_ranks(&args, actor);
         same_steps_as_one_process(single.path(), two.path(), actor);
 
         let (want, want_final) = sft_log(&single.path().join("rank-0-sft.json"));
-        assert_eq!(want.len(), steps * if actor == "openvla" { 2 } else { 3 }, "{want:?}");
+        assert_eq!(want.len(), steps * if actor.starts_with("hypervla") { 3 } else { 2 }, "{want:?}");
         for rank in 0..2 {
             let (got, got_final) = sft_log(&two.path().join(format!("rank-{rank}-sft.json")));
             assert_eq!(

@@ -69,6 +69,13 @@ pub enum CheckActor {
     Hypervla,
 }
 
+/// What `dist-check sft-step` trains: behaviour cloning, or the OpenVLA actor's vision stage.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum CheckStage {
+    Sft,
+    Vision,
+}
+
 impl From<CheckActor> for ActorKind {
     fn from(a: CheckActor) -> Self {
         match a {
@@ -95,6 +102,9 @@ pub struct SftStepArgs {
     /// `sft.batch_size` (the global batch; a demo set smaller than it makes the batch the whole set).
     #[arg(long, default_value_t = 8)]
     pub batch_size: usize,
+    /// `vision`: the steps are the vision stage's (`vision.steps`, `vision.batch_size`).
+    #[arg(long, value_enum, default_value = "sft")]
+    pub stage: CheckStage,
 }
 
 #[derive(Args)]
@@ -320,14 +330,25 @@ fn sft_step(a: SftStepArgs) -> Result<()> {
         logged.push(serde_json::json!({ "step": step, "scalars": values }));
         Ok(())
     };
-    let loss = policy.behaviour_cloning(&demos, &sft, config.seed, &mut log, &group)?;
+    let loss = match a.stage {
+        CheckStage::Sft => policy.behaviour_cloning(&demos, &sft, config.seed, &mut log, &group)?,
+        CheckStage::Vision => {
+            let vision = trainer::config::VisionStageConfig {
+                steps: a.steps,
+                batch_size: a.batch_size,
+                ..Default::default()
+            };
+            policy.pretrain_vision(&demos, &vision, config.seed, &mut log, &group)?
+        }
+    };
     save(&*policy, &a.out.join(format!("rank-{rank}-after.safetensors")))?;
     let report = serde_json::json!({ "final_loss": loss, "steps": logged });
     crate::commands::bench::write_json(&a.out.join(format!("rank-{rank}-sft.json")), &report)?;
     println!(
-        "rank {rank} of {}: {} SFT steps of {} from {} samples, final loss {loss:.6}, actor {:016x}",
+        "rank {rank} of {}: {} {:?} steps of {} from {} samples, final loss {loss:.6}, actor {:016x}",
         world.world_size,
         a.steps,
+        a.stage,
         a.batch_size.min(a.samples),
         a.samples,
         dist::checksum(policy.actor_vs())
