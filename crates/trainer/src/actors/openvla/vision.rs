@@ -48,8 +48,9 @@ pub fn train(
 ) -> Result<f64> {
     let targets = demos.scene.as_ref().map_err(|why| anyhow::anyhow!("vision stage: {why}"))?;
     let ranks = group.world_size();
+    let (train_rows, held_out) = split_rows(demos);
     if group.is_distributed() {
-        check_batch_size("vision.batch_size", config.batch_size, demos.len(), ranks)?;
+        check_batch_size("vision.batch_size", config.batch_size, train_rows.len(), ranks)?;
     }
     let device = policy.device();
     let present = targets.values.isfinite();
@@ -78,7 +79,6 @@ pub fn train(
     // The LLM gets no gradient here, so AdamW over the whole store moves the vision weights only.
     let mut opt = AdamW::new(&policy.checkpoint.vs, config.lr, 0.0);
     let mut head_opt = AdamW::new(&head_vs, config.lr, 0.0);
-    let (train_rows, held_out) = split_rows(demos);
     let error_cm = |policy: &Policy, rows: &Tensor| -> Result<f64> {
         let predicted = tch::no_grad(|| -> Result<Tensor> {
             let embeddings = policy.patch_embeddings(&demos.images.index_select(0, rows))?;
