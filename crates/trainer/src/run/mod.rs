@@ -392,10 +392,10 @@ fn vision_stage(
         return actors::create(config, &vision_dir.to_string_lossy(), run_dir, device);
     }
     let mut policy = initial_actor(config, run_dir, device, group)?;
-    let Ok(targets) = &demos.scene else {
-        let why = demos.scene.as_ref().err().cloned().unwrap_or_default();
-        bail!("vision stage (vision.steps = {}): {why}", config.vision.steps);
-    };
+    let targets = demos
+        .scene
+        .as_ref()
+        .map_err(|why| anyhow::anyhow!("vision stage (vision.steps = {}): {why}", config.vision.steps))?;
     println!(
         "[2/4] vision stage: {} steps on the {} scene targets of {} frames",
         config.vision.steps,
