@@ -159,6 +159,37 @@ pub struct SftConfig {
     pub batch_size: usize,
     pub lr: f64,
     pub weight_decay: f64,
+    /// How the learning rate moves over the steps (`LrSchedule`).
+    #[serde(default)]
+    pub lr_schedule: LrSchedule,
+    /// Each training image shifted by a random offset of up to this many pixels in x and y,
+    /// edges replicated (DrQ's augmentation); 0: the images as recorded.
+    #[serde(default)]
+    pub random_shift_px: u32,
+}
+
+impl SftConfig {
+    /// The learning rate of optimiser step `step` (0-based) of `steps`.
+    pub fn lr_at(&self, step: usize) -> f64 {
+        match self.lr_schedule {
+            LrSchedule::Constant => self.lr,
+            LrSchedule::Cosine => {
+                let t = step as f64 / self.steps.max(1) as f64;
+                0.5 * self.lr * (1.0 + (std::f64::consts::PI * t).cos())
+            }
+        }
+    }
+}
+
+/// `sft.lr_schedule`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LrSchedule {
+    /// `lr` at every step.
+    #[default]
+    Constant,
+    /// From `lr` at the first step down to 0 at the last, along half a cosine.
+    Cosine,
 }
 
 /// The vision stage before SFT (docs/TRAINER.md, "The vision stage"): the OpenVLA actor's
@@ -355,6 +386,13 @@ impl TrainConfig {
             ),
             (!finite_nonneg(self.demos.noise_std), format!("demos.noise_std = {}: expected ≥ 0", self.demos.noise_std)),
             (self.sft.steps > 0 && self.sft.batch_size == 0, "sft.batch_size must be ≥ 1".to_string()),
+            (
+                2 * self.sft.random_shift_px >= e.image_size,
+                format!(
+                    "sft.random_shift_px = {}: expected less than half of env.image_size ({})",
+                    self.sft.random_shift_px, e.image_size
+                ),
+            ),
             (self.vision.steps > 0 && self.vision.batch_size == 0, "vision.batch_size must be ≥ 1".to_string()),
             (!finite_nonneg(self.vision.lr), format!("vision.lr = {}: expected a finite number ≥ 0", self.vision.lr)),
             (
@@ -757,6 +795,7 @@ mod tests {
             ("ppo.checkpoint_every=0", "ppo.checkpoint_every"),
             ("curriculum.decay=0.0", "curriculum.decay"),
             ("reward.coef=-1.0", "reward.coef"),
+            ("sft.random_shift_px=32", "sft.random_shift_px"),
         ] {
             let err = refused(set);
             assert!(err.contains(field), "{set}: {err}");
@@ -802,6 +841,7 @@ mod tests {
             ("reward.schedule=\"cosine\"", "linear_decay"),
             ("curriculum.rule=\"hard_first\"", "target50"),
             ("env.libero_protocol=\"tensorflow\"", "openvla_center_crop"),
+            ("sft.lr_schedule=\"linear\"", "cosine"),
         ] {
             let err = refused(set);
             assert!(err.contains(allowed), "{set}: {err}");
@@ -809,6 +849,20 @@ mod tests {
         let c = TrainConfig::load(None, &["model.device=\"cuda:1\"".into()]).unwrap();
         assert_eq!(c.model.device, DeviceChoice::Cuda(1));
         assert!(toml::to_string(&c.model).unwrap().contains("device = \"cuda:1\""));
+    }
+
+    /// Cosine: `lr` at the first step, half of it halfway, near 0 at the last; constant: `lr`.
+    #[test]
+    fn the_sft_learning_rate_follows_its_schedule() {
+        let c = TrainConfig::load(None, &["sft.lr_schedule=\"cosine\"".into(), "sft.steps=100".into()]).unwrap();
+        let lr = c.sft.lr;
+        assert_eq!(c.sft.lr_at(0), lr);
+        assert!((c.sft.lr_at(50) - lr / 2.0).abs() < 1e-12 * lr);
+        assert!(c.sft.lr_at(99) < 0.001 * lr && c.sft.lr_at(99) > 0.0);
+        assert!((1..100).all(|k| c.sft.lr_at(k) < c.sft.lr_at(k - 1)));
+        let constant = TrainConfig::load(None, &[]).unwrap();
+        assert_eq!(constant.sft.lr_schedule, LrSchedule::Constant);
+        assert!((0..2000).step_by(250).all(|k| constant.sft.lr_at(k) == constant.sft.lr));
     }
 
     /// `model.device = "cuda"` on a machine without that GPU is refused, not run on the CPU.

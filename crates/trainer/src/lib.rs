@@ -13,6 +13,7 @@
 //! Experiments over many runs (sweeps, learning curves) live in the `experiments` crate, the
 //! command line in `vla-rl`.
 pub mod actors;
+pub mod augment;
 pub mod config;
 pub mod demos;
 /// AdamW lives with the model crate, so the reward model trains with the same optimiser.

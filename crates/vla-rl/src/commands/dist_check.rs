@@ -96,7 +96,7 @@ pub struct SftStepArgs {
     /// Samples (demo steps) in the synthetic demo set, in episodes of 8 steps (the last shorter).
     #[arg(long, default_value_t = 24)]
     pub samples: usize,
-    /// `sft.steps`.
+    /// `sft.steps` (SFT runs with `sft.random_shift_px = 2` and the cosine schedule).
     #[arg(long, default_value_t = 3)]
     pub steps: usize,
     /// `sft.batch_size` (the global batch; a demo set smaller than it makes the batch the whole set).
@@ -322,7 +322,14 @@ fn sft_step(a: SftStepArgs) -> Result<()> {
     let mut policy = actors::create(&config, config.initial_actor(), &scratch, Device::Cpu)?;
     let demos = synthetic_demos(a.samples);
     save(&*policy, &a.out.join(format!("rank-{rank}-before.safetensors")))?;
-    let sft = SftConfig { steps: a.steps, batch_size: a.batch_size, ..config.sft.clone() };
+    // Shifted images and a cosine learning rate: ranks must draw every offset in step.
+    let sft = SftConfig {
+        steps: a.steps,
+        batch_size: a.batch_size,
+        random_shift_px: 2,
+        lr_schedule: trainer::config::LrSchedule::Cosine,
+        ..config.sft.clone()
+    };
     let mut logged: Vec<serde_json::Value> = Vec::new();
     let mut log = |step: usize, scalars: &[(&str, f64)]| -> Result<()> {
         let values: serde_json::Map<String, serde_json::Value> =

@@ -12,6 +12,7 @@ use rand_chacha::ChaCha8Rng;
 use tch::{Kind, Tensor};
 
 use super::HyperPolicy;
+use crate::augment::{draw_shifts, shift};
 use crate::actors::SftLog;
 use crate::config::SftConfig;
 use crate::demos::DemoSet;
@@ -60,7 +61,12 @@ pub fn train(
         let firsts: Vec<i64> = idx.iter().map(|&i| demos.episode_rows[i].0 as i64).collect();
         let rows: Vec<i64> = idx.iter().map(|&i| i as i64).collect();
         // One ViT pass over the frames and their episodes' first frames.
+        // Each frame and its episode's first frame with their own offsets.
+        let offsets = draw_shifts(2 * batch.len(), config.random_shift_px, &mut rng);
+        let (frame_offsets, first_offsets) = offsets.split_at(batch.len());
+        let offsets = [shard.take(frame_offsets), shard.take(first_offsets)].concat();
         let images = demos.images.index_select(0, &Tensor::from_slice(&[rows.clone(), firsts].concat()));
+        let images = shift(&images, &offsets);
         let (class, patches) = policy.frames(&images)?;
         let instructions: Vec<&str> =
             idx.iter().map(|&i| demos.instructions[demos.instruction_ids[i]].as_str()).collect();
@@ -89,6 +95,7 @@ pub fn train(
         shard.backward(&loss);
         group.mean_gradients(&[&policy.checkpoint.vs], "SFT")?;
         opt.clip_grad_norm(1.0);
+        opt.lr = config.lr_at(step);
         opt.step();
         let mut scalars = [loss.double_value(&[]), mse.double_value(&[]), bce.double_value(&[])];
         group.global_means(&mut scalars, &shard)?;

@@ -13,6 +13,7 @@ use tch::{Kind, Tensor};
 
 use super::Policy;
 use crate::actors::SftLog;
+use crate::augment::{draw_shifts, shift};
 use crate::config::SftConfig;
 use crate::demos::DemoSet;
 use crate::optim::AdamW;
@@ -45,7 +46,8 @@ pub fn train(
         let shard = BatchShard::new(batch.len(), group.rank(), ranks);
         let idx = shard.take(&batch);
         let idx_t = Tensor::from_slice(idx);
-        let images = demos.images.index_select(0, &idx_t);
+        let offsets = draw_shifts(batch.len(), config.random_shift_px, &mut rng);
+        let images = shift(&demos.images.index_select(0, &idx_t), shard.take(&offsets));
         let instructions: Vec<&str> =
             idx.iter().map(|&i| demos.instructions[demos.instruction_ids[i as usize]].as_str()).collect();
         let acted = policy.score(&images, &instructions, &tokens.index_select(0, &idx_t), 1.0)?;
@@ -54,6 +56,7 @@ pub fn train(
         shard.backward(&loss);
         group.mean_gradients(&[&policy.checkpoint.vs], "SFT")?;
         opt.clip_grad_norm(1.0);
+        opt.lr = config.lr_at(step);
         opt.step();
         // Fraction of the batch's tokens the greedy policy would get right: probability > 1/2
         // guarantees the argmax, so this is a lower bound that needs no extra forward pass.
