@@ -76,6 +76,39 @@ def test_noisy_demos_keep_the_experts_clean_labels(tmp_path):
         assert obs["image"].tobytes() == t["images"][k + 1].tobytes(), f"step {k}"
 
 
+def test_gripper_noise_closes_while_reaching_and_the_labels_stay_open(tmp_path):
+    # Spurious closes are executed (the fingers shut on nothing) while the labels say open, so the
+    # demos hold the recovery; they happen only before the expert's own grasp, and the episodes
+    # still succeed.
+    from vla_rl_envs.scene import FINGER_OPEN
+    name = "tabletop_goal/lift_blue_can"
+    out = str(tmp_path / "grip")
+    idx = record([name], 6, out, image_size=32, seed=1, noise_std=0.05, gripper_noise=0.2,
+                 init_states="random", progress=False)
+    assert sum(e["success"] for e in idx) >= 5, idx
+    spurious = 0
+    for e in idx:
+        t, meta = load_episode(os.path.join(out, e["path"]))
+        assert meta["gripper_noise"] == "0.2"
+        label, executed = t["actions"][:, 6], t["executed_actions"][:, 6]
+        grasp = int(np.argmax(label > 0))          # the expert's first close
+        assert label[grasp] > 0 and np.all(label[:grasp] < 0)
+        flips = np.flatnonzero(executed != label)
+        assert np.all(flips < grasp), (e["path"], flips, grasp)
+        assert np.all(executed[flips] > 0)          # only closes, never a spurious open
+        spurious += len(flips)
+        # The recorded events are the executed gripper's (the RPRM labeller checks them).
+        closed = executed > 0
+        assert list(t["gripper_events"]) == list(np.flatnonzero(closed != np.r_[False, closed[:-1]]))
+        if len(flips) >= 3:   # a long enough close shows shut fingers away from the object
+            assert t["proprio"][flips[0] + 1: grasp, 6:8].min() < 0.9 * FINGER_OPEN
+    assert spurious > 0, "no spurious close in 6 episodes at 0.2 per step"
+    # Off by default: the executed gripper is the label's.
+    idx = record([name], 1, str(tmp_path / "plain"), image_size=32, seed=1, progress=False)
+    t, _ = load_episode(os.path.join(str(tmp_path / "plain"), idx[0]["path"]))
+    assert np.array_equal(t["executed_actions"][:, 6], t["actions"][:, 6])
+
+
 def test_record_cli(tmp_path):
     out = str(tmp_path / "cli")
     r = subprocess.run([sys.executable, "-m", "vla_rl_envs.record", "--tasks", "tabletop_goal/lift_green_block",

@@ -20,6 +20,12 @@ FINGERS_SHUT = 0.8     # grasp done once both fingers are below this fraction of
 FINGERS_OPEN = 0.8     # release done once both are above it
 MAX_WAIT_STEPS = 6     # fallback when the fingers are blocked
 BASKET_SLOTS = (-0.042, 0.042)   # x offsets inside the basket for the 1st / 2nd object
+# Gripper noise (DART for the gripper): while reaching, a spurious close of a few steps. The labels
+# stay the expert's (open), so the demos show what to do with the fingers shut on nothing away from
+# the object: open them and go on. Without it, a policy that closes early has never seen that
+# state and freezes there ("froze empty" in envs/scripts/failure_modes.py).
+SPURIOUS_CLOSE_STEPS = (2, 5)    # its length, uniform on [2, 5] steps
+SPURIOUS_CLOSE_MIN_DIST = 0.06   # only while the grip point is this far (horizontally) from the object
 
 
 def _wrap(a):
@@ -27,9 +33,12 @@ def _wrap(a):
 
 
 class ScriptedExpert:
-    def __init__(self, task: str, noise_std: float = 0.0, seed: int = 0, jitter_std: float = 0.0):
+    def __init__(self, task: str, noise_std: float = 0.0, seed: int = 0, jitter_std: float = 0.0,
+                 gripper_noise: float = 0.0):
         self.task = get_task(task)
         self.noise_std = float(noise_std)
+        self.gripper_noise = float(gripper_noise)   # per reaching step: chance a spurious close starts
+        self.spurious_close = 0                      # steps left of the current one
         self.jitter_std = float(jitter_std)
         self.rng = np.random.default_rng(seed)
         self.goal_idx = 0
@@ -42,6 +51,7 @@ class ScriptedExpert:
         self.phase = "approach"
         self.count = 0
         self.done = False
+        self.spurious_close = 0
         self._basket_used = 0
         self._start_goal(env)
 
@@ -137,8 +147,10 @@ class ScriptedExpert:
                         p2 = env.object_pose(other)[0]
                         if np.hypot(*(p2[:2] - ee[:2])) < S.FINGER_OPEN + 0.012 + o2.footprint + 0.015:
                             target[2] = max(target[2], p2[2] + o2.half_height + S.GRIP_TIP + 0.015)
+                # (descend only with open fingers: after a spurious close they are still opening)
                 if dist < 0.004 and abs(target[2] - ee[2]) < 0.01 \
-                        and abs(_wrap(yaw_t - yaw)) < 0.03:
+                        and abs(_wrap(yaw_t - yaw)) < 0.03 \
+                        and self._fingers(env, opening=True) > FINGERS_OPEN * S.FINGER_OPEN:
                     self.phase = "descend"
             if self.phase == "descend":
                 gz = self._grasp_z(env, pos)
@@ -205,8 +217,22 @@ class ScriptedExpert:
             a[:6] += self.rng.normal(0, self.noise_std, 6)
         a[:6] = np.clip(a[:6], -1, 1)
         a[6] = grip
+        if self.gripper_noise > 0:
+            # Only well away from the object: the fingers must be open again when they reach it
+            # (shut fingers pressed onto the object's top cannot open).
+            far = not self.done and self.phase == "approach" \
+                and np.hypot(*(env.object_pose(self.name)[0][:2] - ee[:2])) > SPURIOUS_CLOSE_MIN_DIST
+            if not far:
+                self.spurious_close = 0
+            elif self.spurious_close == 0 and self.rng.random() < self.gripper_noise:
+                self.spurious_close = int(self.rng.integers(SPURIOUS_CLOSE_STEPS[0], SPURIOUS_CLOSE_STEPS[1] + 1))
+            if self.spurious_close > 0:
+                a[6] = 1.0
+                self.spurious_close -= 1
         return a.astype(np.float32)
 
 
-def make_expert(name: str, noise_std: float = 0.0, seed: int = 0, jitter_std: float = 0.0) -> ScriptedExpert:
-    return ScriptedExpert(name, noise_std=noise_std, seed=seed, jitter_std=jitter_std)
+def make_expert(name: str, noise_std: float = 0.0, seed: int = 0, jitter_std: float = 0.0,
+                gripper_noise: float = 0.0) -> ScriptedExpert:
+    return ScriptedExpert(name, noise_std=noise_std, seed=seed, jitter_std=jitter_std,
+                          gripper_noise=gripper_noise)

@@ -6,6 +6,8 @@
 //!
 //! 1. **Gripper state and events.** The commanded gripper after action t is closed when
 //!    `actions[t][6] > 0`, open when `< 0`, unchanged when `== 0`, open before the first action
+//!    (`executed_actions` when the episode has them: with the recorder's gripper noise the
+//!    labels stay open through a spurious close that the gripper did execute)
 //!    (the built-in env's rule, envs/README.md "Actions"; LIBERO uses the same sign). Events are
 //!    the steps where that state flips (open→close, close→open); they must equal the episode's
 //!    recorded `gripper_events`, else the episode is rejected (the actions are not the ones the
@@ -196,15 +198,19 @@ pub fn label_episode(ep: &DemoEpisode, cfg: &LabelConfig) -> Result<EpisodeLabel
             bail!("{name}: `proprio` holds {} at step {t}, entry {i}", row[i]);
         }
     }
-    if let Some(t) = ep.actions.iter().position(|a| !a[6].is_finite()) {
-        bail!("{name}: `actions` holds {} at step {t}, entry 6 (the gripper)", ep.actions[t][6]);
+    let (commanded, which) = match &ep.executed_actions {
+        Some(executed) => (executed, "executed_actions"),
+        None => (&ep.actions, "actions"),
+    };
+    if let Some(t) = commanded.iter().position(|a| !a[6].is_finite()) {
+        bail!("{name}: `{which}` holds {} at step {t}, entry 6 (the gripper)", commanded[t][6]);
     }
 
-    let (gripper_closed, events) = gripper_states(ep.actions.iter().map(|a| a[6]));
+    let (gripper_closed, events) = gripper_states(commanded.iter().map(|a| a[6]));
     let recorded: Vec<usize> = recorded_events.iter().map(|&e| e as usize).collect();
     ensure!(
         events == recorded,
-        "{name}: the commanded gripper (sign of actions[:, 6]) flips at steps {events:?}, but the \
+        "{name}: the commanded gripper (sign of {which}[:, 6]) flips at steps {events:?}, but the \
          recorded `gripper_events` are {recorded:?}"
     );
 
@@ -453,6 +459,23 @@ mod tests {
         assert!((l.progress[12] - 2.0 / 3.0).abs() < 1e-6, "{:?}", l.progress);
         assert!((l.progress[3] - 0.5 / 3.0).abs() < 1e-6, "linear from 0 at t = 0: {:?}", l.progress);
         assert_eq!((l.progress[0], l.progress[23]), (0.0, 1.0));
+    }
+
+    /// With the recorder's gripper noise the gripper executed a close (steps 2-3) that the
+    /// labels (`actions`) do not show; the recorded events are the executed ones, and so are the
+    /// labeller's.
+    #[test]
+    fn the_executed_gripper_gives_the_events_when_the_episode_has_it() {
+        let mut ep = pick(true);
+        let mut executed = ep.actions.clone();
+        executed[2][6] = 1.0;
+        executed[3][6] = 1.0;
+        ep.gripper_events = Some(vec![2, 4, 12]);
+        assert!(err(&ep, &LabelConfig::default()).contains("sign of actions[:, 6]"));
+        ep.executed_actions = Some(executed);
+        let l = label_episode(&ep, &LabelConfig::default()).unwrap();
+        assert_eq!(l.events, [2, 4, 12]);
+        assert_eq!(&l.gripper_closed[1..5], [false, true, true, false]);
     }
 
     #[test]

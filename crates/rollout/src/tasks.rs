@@ -91,31 +91,38 @@ fn libero_unavailable() -> Result<String> {
     })
 }
 
+/// How `record_demos` records: the recorder's arguments (`vla_rl_envs.record.record`).
+#[derive(Clone, Debug)]
+pub struct Recording<'a> {
+    pub episodes_per_task: usize,
+    pub image_size: u32,
+    pub seed: u64,
+    /// Std of the Gaussian noise on the executed motion (the labels stay the expert's).
+    pub noise_std: f64,
+    /// Per reaching step, the chance of a spurious close of 2-5 steps (the labels stay open).
+    pub gripper_noise: f64,
+    /// "fixed" (episode e from fixed init state e % 50) or "random" (from the random init state
+    /// of seed `seed * 1000000 + e`).
+    pub init_states: &'a str,
+}
+
 /// Records scripted-expert demonstrations of `tasks` into `out` (format `vla_rl_envs.demos.v1`,
-/// envs/README.md), with a progress bar. `init_states`: "fixed" (episode e from fixed init state
-/// e % 50) or "random" (from the random init state of seed `seed * 1000000 + e`).
-pub fn record_demos(
-    tasks: &[String],
-    episodes_per_task: usize,
-    out: &std::path::Path,
-    image_size: u32,
-    seed: u64,
-    noise_std: f64,
-    init_states: &str,
-) -> Result<()> {
+/// envs/README.md), with a progress bar.
+pub fn record_demos(tasks: &[String], how: &Recording<'_>, out: &std::path::Path) -> Result<()> {
     python::init()?;
     Python::attach(|py| -> Result<()> {
         let record = py.import("vla_rl_envs.record").map_err(|e| anyhow!("{e}"))?;
         let kwargs = pyo3::types::PyDict::new(py);
-        kwargs.set_item("image_size", image_size)?;
-        kwargs.set_item("seed", seed)?;
-        kwargs.set_item("noise_std", noise_std)?;
-        kwargs.set_item("init_states", init_states)?;
+        kwargs.set_item("image_size", how.image_size)?;
+        kwargs.set_item("seed", how.seed)?;
+        kwargs.set_item("noise_std", how.noise_std)?;
+        kwargs.set_item("gripper_noise", how.gripper_noise)?;
+        kwargs.set_item("init_states", how.init_states)?;
         kwargs.set_item("progress", true)?;
         record
             .call_method(
                 "record",
-                (tasks.to_vec(), episodes_per_task, out.to_string_lossy().as_ref()),
+                (tasks.to_vec(), how.episodes_per_task, out.to_string_lossy().as_ref()),
                 Some(&kwargs),
             )
             .map_err(|e| anyhow!("recording demonstrations into {}: {e}", out.display()))?;

@@ -143,6 +143,11 @@ pub struct DemosConfig {
     /// Gaussian noise std on the executed motion actions (diverse states; the labels stay the
     /// expert's noise-free actions).
     pub noise_std: f64,
+    /// Per step of reaching for an object, the chance that the executed gripper closes for 2-5
+    /// steps while the labels stay open: the demos then show how to recover from a close on
+    /// nothing (envs/README.md, "Scripted experts"). 0: none.
+    #[serde(default)]
+    pub gripper_noise: f64,
     /// "random": every demo from its own random init state (seed * 1e6 + e), for layouts the
     /// fixed states do not cover; "fixed": episode e from fixed init state e % 50.
     pub init_states: InitStates,
@@ -385,6 +390,10 @@ impl TrainConfig {
                 format!("demos.train_init_states = {}: expected 1..=50", self.demos.train_init_states),
             ),
             (!finite_nonneg(self.demos.noise_std), format!("demos.noise_std = {}: expected ≥ 0", self.demos.noise_std)),
+            (
+                !(0.0..=1.0).contains(&self.demos.gripper_noise),
+                format!("demos.gripper_noise = {}: expected a probability in [0, 1]", self.demos.gripper_noise),
+            ),
             (self.sft.steps > 0 && self.sft.batch_size == 0, "sft.batch_size must be ≥ 1".to_string()),
             (
                 2 * self.sft.random_shift_px >= e.image_size,
@@ -796,6 +805,8 @@ mod tests {
             ("curriculum.decay=0.0", "curriculum.decay"),
             ("reward.coef=-1.0", "reward.coef"),
             ("sft.random_shift_px=32", "sft.random_shift_px"),
+            ("demos.gripper_noise=1.5", "demos.gripper_noise"),
+            ("demos.gripper_noise=nan", "demos.gripper_noise"),
         ] {
             let err = refused(set);
             assert!(err.contains(field), "{set}: {err}");

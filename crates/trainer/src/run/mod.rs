@@ -281,15 +281,15 @@ fn demos_stage(
         demo_dir.display()
     );
     atomic::folder(&demo_dir, |tmp| {
-        tasks::record_demos(
-            task_names,
-            config.demos.episodes_per_task,
-            tmp,
-            config.env.image_size,
-            config.seed,
-            config.demos.noise_std,
-            config.demos.init_states.name(),
-        )
+        let how = tasks::Recording {
+            episodes_per_task: config.demos.episodes_per_task,
+            image_size: config.env.image_size,
+            seed: config.seed,
+            noise_std: config.demos.noise_std,
+            gripper_noise: config.demos.gripper_noise,
+            init_states: config.demos.init_states.name(),
+        };
+        tasks::record_demos(task_names, &how, tmp)
     })?;
     Ok(Some(demo_dir))
 }

@@ -56,6 +56,9 @@ pub struct RecordArgs {
     /// Std of Gaussian noise added to the executed actions (labels stay the expert's clean ones).
     #[arg(long, default_value_t = 0.0)]
     pub noise_std: f64,
+    /// Per reaching step, the chance of a spurious close of 2-5 steps (the labels stay open).
+    #[arg(long, default_value_t = 0.0)]
+    pub gripper_noise: f64,
     /// Init states: `fixed` (episode e from fixed state e % 50) or `random` (seed * 1e6 + e).
     #[arg(long, default_value = "fixed", value_parser = ["fixed", "random"])]
     pub init_states: String,
@@ -210,15 +213,15 @@ fn resident_mb(pid: u32) -> f64 {
 
 fn record(args: RecordArgs) -> Result<()> {
     let names = tasks::resolve(&args.tasks)?;
-    tasks::record_demos(
-        &names,
-        args.episodes,
-        &args.out,
-        args.image_size,
-        args.seed,
-        args.noise_std,
-        &args.init_states,
-    )?;
+    let how = tasks::Recording {
+        episodes_per_task: args.episodes,
+        image_size: args.image_size,
+        seed: args.seed,
+        noise_std: args.noise_std,
+        gripper_noise: args.gripper_noise,
+        init_states: &args.init_states,
+    };
+    tasks::record_demos(&names, &how, &args.out)?;
     println!("demonstrations written to {} (index.json lists them)", args.out.display());
     Ok(())
 }
