@@ -52,17 +52,12 @@ pub struct Rprm {
 }
 
 impl Rprm {
-    /// A fresh RPRM on the VLM checkpoint `dir`: a new progress head, and LoRA adapters on the
-    /// LLM's linears when `lora_rank` > 0 (the base then frozen); vision frozen unless asked.
-    pub fn from_vlm(
-        dir: &Path,
-        device: Device,
-        head_mlp_dim: i64,
-        lora_rank: i64,
-        lora_alpha: f64,
-        train_vision: bool,
-        seed: u64,
-    ) -> Result<Self> {
+    /// A fresh RPRM on the VLM checkpoint `dir`, shaped by `train` (`[rprm.train]`): a new
+    /// progress head of `head_mlp_dim`, and LoRA adapters of `lora_rank` and `lora_alpha` on the
+    /// LLM's linears when the rank is > 0 (the base then frozen); vision frozen unless
+    /// `train_vision`. Only those four fields are read here.
+    pub fn from_vlm(dir: &Path, device: Device, train: &crate::train::RprmTrainConfig, seed: u64) -> Result<Self> {
+        let crate::train::RprmTrainConfig { head_mlp_dim, lora_rank, lora_alpha, train_vision, .. } = *train;
         let checkpoint = openvla::load(dir, LoadOptions { device, kind: Kind::Float })
             .with_context(|| format!("loading the RPRM's VLM from {}", dir.display()))?;
         let mut rprm = Self::with_head(checkpoint, head_mlp_dim, seed)?;

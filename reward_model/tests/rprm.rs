@@ -1,6 +1,6 @@
 //! The RPRM learns progress that the image shows, saves and loads to the same scores.
 
-use reward_model::train::{train, validate, LabelledEpisode, TrainSettings};
+use reward_model::train::{train, validate, LabelledEpisode, RprmTrainConfig, TrainSettings};
 use reward_model::Rprm;
 use tch::{Device, Kind, Tensor};
 
@@ -32,7 +32,8 @@ fn rprm_learns_progress_and_round_trips_through_its_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
     let vlm = dir.path().join("vlm");
     openvla::init_random_builtin("tiny", &vlm).unwrap();
-    let mut rprm = Rprm::from_vlm(&vlm, Device::Cpu, 64, 8, 16.0, false, 0).unwrap();
+    let shape = RprmTrainConfig { head_mlp_dim: 64, lora_rank: 8, lora_alpha: 16.0, ..Default::default() };
+    let mut rprm = Rprm::from_vlm(&vlm, Device::Cpu, &shape, 0).unwrap();
     let mut data = episodes(24, 1, true);
     data.extend(episodes(8, 2, false));
     let held_out = {

@@ -137,15 +137,7 @@ pub fn train_rprm(
         val_set.len(),
         count(&val_set, false)
     );
-    let mut rprm = Rprm::from_vlm(
-        init_dir,
-        device,
-        t.head_mlp_dim,
-        t.lora_rank,
-        t.lora_alpha,
-        t.train_vision,
-        config.seed,
-    )?;
+    let mut rprm = Rprm::from_vlm(init_dir, device, t, config.seed)?;
     let settings = TrainSettings { steps: t.steps, batch_size: t.batch_size, lr: t.lr, seed: config.seed };
     let losses = train(&mut rprm, &train_set, &settings, group)?;
     let Some(out) = out else { return Ok(None) };

@@ -404,15 +404,7 @@ fn rprm_step(a: RprmStepArgs) -> Result<()> {
     let t = &config.rprm.train;
     let vlm = a.out.join(format!("scratch-{rank}"));
     openvla::checkpoint::init_random_with_seed(&openvla::OpenVlaConfig::builtin("tiny")?, &vlm, 0)?;
-    let mut rprm = Rprm::from_vlm(
-        &vlm,
-        Device::Cpu,
-        t.head_mlp_dim,
-        t.lora_rank,
-        t.lora_alpha,
-        t.train_vision,
-        config.seed,
-    )?;
+    let mut rprm = Rprm::from_vlm(&vlm, Device::Cpu, t, config.seed)?;
     save_stores(&rprm.trained_stores(), &a.out.join(format!("rank-{rank}-before.safetensors")))?;
     let settings = TrainSettings { steps: a.steps, batch_size: a.batch_size, lr: t.lr, seed: config.seed };
     let losses = train(&mut rprm, &synthetic_frames(a.frames), &settings, &group)?;
