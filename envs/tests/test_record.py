@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from safetensors import safe_open
 
 import vla_rl_envs as V
@@ -74,6 +75,22 @@ def test_noisy_demos_keep_the_experts_clean_labels(tmp_path):
     for k, a in enumerate(t["executed_actions"][:-1]):
         obs, *_ = env.step(a)
         assert obs["image"].tobytes() == t["images"][k + 1].tobytes(), f"step {k}"
+
+
+def test_translation_noise_leaves_the_rotation_labels_exact(tmp_path):
+    # noise_dims="translation": the three rotation dims are executed as labelled, and with no
+    # rotation noise to correct, roll and pitch labels are exactly 0.
+    out = str(tmp_path / "transl")
+    idx = record(["tabletop_goal/lift_blue_can"], 2, out, image_size=32, seed=3, noise_std=0.2,
+                 noise_dims="translation", init_states="random", progress=False)
+    for e in idx:
+        t, meta = load_episode(os.path.join(out, e["path"]))
+        assert meta["noise_dims"] == "translation"
+        noise = t["executed_actions"][:, :6] - t["actions"][:, :6]
+        assert np.abs(noise[:, :3]).max() > 0.1 and np.all(noise[:, 3:] == 0)
+        assert np.all(t["actions"][:, 3:5] == 0)
+    with pytest.raises(ValueError, match="translation"):
+        V.make_expert("tabletop_goal/lift_blue_can", noise_dims="rotation")
 
 
 def test_gripper_noise_closes_while_reaching_and_the_labels_stay_open(tmp_path):

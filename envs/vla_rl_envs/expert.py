@@ -26,6 +26,10 @@ BASKET_SLOTS = (-0.042, 0.042)   # x offsets inside the basket for the 1st / 2nd
 # state and freezes there ("froze empty" in envs/scripts/failure_modes.py).
 SPURIOUS_CLOSE_STEPS = (2, 5)    # its length, uniform on [2, 5] steps
 SPURIOUS_CLOSE_MIN_DIST = 0.06   # only while the grip point is this far (horizontally) from the object
+# Which motion dims `noise_std` perturbs. At noise 0.05 a rotation error is 0.3 degrees, invisible
+# at 64 px, yet the label corrects it: "motion" makes the three rotation labels noise the
+# policy cannot predict; "translation" leaves the rotation exact (labels 0 but for yaw alignment).
+NOISE_DIMS = {"motion": np.ones(6), "translation": np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])}
 
 
 def _wrap(a):
@@ -34,9 +38,12 @@ def _wrap(a):
 
 class ScriptedExpert:
     def __init__(self, task: str, noise_std: float = 0.0, seed: int = 0, jitter_std: float = 0.0,
-                 gripper_noise: float = 0.0):
+                 gripper_noise: float = 0.0, noise_dims: str = "motion"):
+        if noise_dims not in NOISE_DIMS:
+            raise ValueError(f"noise_dims must be one of {sorted(NOISE_DIMS)}, got {noise_dims!r}")
         self.task = get_task(task)
         self.noise_std = float(noise_std)
+        self.noise_dims = NOISE_DIMS[noise_dims]
         self.gripper_noise = float(gripper_noise)   # per reaching step: chance a spurious close starts
         self.spurious_close = 0                      # steps left of the current one
         self.jitter_std = float(jitter_std)
@@ -214,7 +221,7 @@ class ScriptedExpert:
         # off-path states, label each with what the expert would do there).
         self.clean_action = a.astype(np.float32)
         if self.noise_std > 0:
-            a[:6] += self.rng.normal(0, self.noise_std, 6)
+            a[:6] += self.rng.normal(0, self.noise_std, 6) * self.noise_dims
         a[:6] = np.clip(a[:6], -1, 1)
         a[6] = grip
         if self.gripper_noise > 0:
@@ -233,6 +240,6 @@ class ScriptedExpert:
 
 
 def make_expert(name: str, noise_std: float = 0.0, seed: int = 0, jitter_std: float = 0.0,
-                gripper_noise: float = 0.0) -> ScriptedExpert:
+                gripper_noise: float = 0.0, noise_dims: str = "motion") -> ScriptedExpert:
     return ScriptedExpert(name, noise_std=noise_std, seed=seed, jitter_std=jitter_std,
-                          gripper_noise=gripper_noise)
+                          gripper_noise=gripper_noise, noise_dims=noise_dims)

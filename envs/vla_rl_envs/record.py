@@ -54,7 +54,7 @@ def record_episode(env: TabletopEnv, expert, init_state=None, seed=None):
 
 def record(tasks: list[str], episodes_per_task: int, out_dir: str, image_size: int = 128, seed: int = 0,
            noise_std: float = 0.0, init_states: str = "fixed", progress: bool = True,
-           jitter_std: float = 0.0, gripper_noise: float = 0.0) -> list[dict]:
+           jitter_std: float = 0.0, gripper_noise: float = 0.0, noise_dims: str = "motion") -> list[dict]:
     """Writes out_dir/<suite>/<task_short>/<episode:04d>.safetensors and out_dir/index.json.
     init_states="fixed": episode e starts from fixed init state e % 50; "random": from a random
     state with seed (seed * 1_000_000 + e). Returns the index entries."""
@@ -70,7 +70,7 @@ def record(tasks: list[str], episodes_per_task: int, out_dir: str, image_size: i
         task = get_task(name)
         env = TabletopEnv(task, image_size=image_size)
         expert = make_expert(name, noise_std=noise_std, seed=seed * 1000 + ti, jitter_std=jitter_std,
-                             gripper_noise=gripper_noise)
+                             gripper_noise=gripper_noise, noise_dims=noise_dims)
         d = os.path.join(out_dir, task.suite, task.short)
         os.makedirs(d, exist_ok=True)
         for e in range(episodes_per_task):
@@ -82,7 +82,7 @@ def record(tasks: list[str], episodes_per_task: int, out_dir: str, image_size: i
             meta = {"task": task.name, "suite": task.suite, "instruction": task.instruction,
                     "success": "true" if ok else "false", "init_state": "random" if k is None else str(k),
                     "seed": "" if s is None else str(s), "image_size": str(image_size),
-                    "noise_std": str(noise_std), "gripper_noise": str(gripper_noise),
+                    "noise_std": str(noise_std), "gripper_noise": str(gripper_noise), "noise_dims": noise_dims,
                     "scene_state_names": ",".join(env.scene_state()[0])}
             rel = os.path.join(task.suite, task.short, f"{e:04d}.safetensors")
             save_file(tensors, os.path.join(out_dir, rel), metadata=meta)
@@ -114,6 +114,8 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--noise-std", type=float, default=0.0)
     ap.add_argument("--jitter-std", type=float, default=0.0)
+    ap.add_argument("--noise-dims", default="motion", choices=["motion", "translation"],
+                    help="the motion dims --noise-std perturbs: all six, or the three translations")
     ap.add_argument("--gripper-noise", type=float, default=0.0,
                     help="per reaching step, the chance of a spurious close of 2-5 steps (labels stay open)")
     ap.add_argument("--init-states", choices=["fixed", "random"], default="fixed")
@@ -121,7 +123,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     idx = record(a.tasks, a.episodes, a.out, image_size=a.image_size, seed=a.seed, noise_std=a.noise_std,
                  init_states=a.init_states, progress=not a.no_progress, jitter_std=a.jitter_std,
-                 gripper_noise=a.gripper_noise)
+                 gripper_noise=a.gripper_noise, noise_dims=a.noise_dims)
     n_ok = sum(e["success"] for e in idx)
     print(f"recorded {len(idx)} episodes ({n_ok} successful) into {a.out}")
 

@@ -99,6 +99,8 @@ pub struct Recording<'a> {
     pub seed: u64,
     /// Std of the Gaussian noise on the executed motion (the labels stay the expert's).
     pub noise_std: f64,
+    /// The motion dims it perturbs: "motion" (all six) or "translation" (the first three).
+    pub noise_dims: &'a str,
     /// Per reaching step, the chance of a spurious close of 2-5 steps (the labels stay open).
     pub gripper_noise: f64,
     /// "fixed" (episode e from fixed init state e % 50) or "random" (from the random init state
@@ -116,6 +118,7 @@ pub fn record_demos(tasks: &[String], how: &Recording<'_>, out: &std::path::Path
         kwargs.set_item("image_size", how.image_size)?;
         kwargs.set_item("seed", how.seed)?;
         kwargs.set_item("noise_std", how.noise_std)?;
+        kwargs.set_item("noise_dims", how.noise_dims)?;
         kwargs.set_item("gripper_noise", how.gripper_noise)?;
         kwargs.set_item("init_states", how.init_states)?;
         kwargs.set_item("progress", true)?;

@@ -143,6 +143,9 @@ pub struct DemosConfig {
     /// Gaussian noise std on the executed motion actions (diverse states; the labels stay the
     /// expert's noise-free actions).
     pub noise_std: f64,
+    /// The motion dims `noise_std` perturbs (`NoiseDims`).
+    #[serde(default)]
+    pub noise_dims: NoiseDims,
     /// Per step of reaching for an object, the chance that the executed gripper closes for 2-5
     /// steps while the labels stay open: the demos then show how to recover from a close on
     /// nothing (envs/README.md, "Scripted experts"). 0: none.
@@ -536,6 +539,28 @@ impl InitStates {
     }
 }
 
+/// `demos.noise_dims`: where the recording noise goes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NoiseDims {
+    /// All six motion dims (translation and rotation).
+    #[default]
+    Motion,
+    /// The three translations only: a rotation error of noise 0.05 (0.3 degrees) is invisible
+    /// in the image, so its correction, the rotation label, is noise the policy cannot predict.
+    Translation,
+}
+
+impl NoiseDims {
+    /// As the recorder (`vla_rl_envs.record`) names it.
+    pub fn name(self) -> &'static str {
+        match self {
+            NoiseDims::Motion => "motion",
+            NoiseDims::Translation => "translation",
+        }
+    }
+}
+
 /// `ppo.advantage`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -853,6 +878,7 @@ mod tests {
             ("curriculum.rule=\"hard_first\"", "target50"),
             ("env.libero_protocol=\"tensorflow\"", "openvla_center_crop"),
             ("sft.lr_schedule=\"linear\"", "cosine"),
+            ("demos.noise_dims=\"rotation\"", "translation"),
         ] {
             let err = refused(set);
             assert!(err.contains(allowed), "{set}: {err}");

@@ -56,6 +56,9 @@ pub struct RecordArgs {
     /// Std of Gaussian noise added to the executed actions (labels stay the expert's clean ones).
     #[arg(long, default_value_t = 0.0)]
     pub noise_std: f64,
+    /// The motion dims --noise-std perturbs: all six, or the three translations.
+    #[arg(long, default_value = "motion", value_parser = ["motion", "translation"])]
+    pub noise_dims: String,
     /// Per reaching step, the chance of a spurious close of 2-5 steps (the labels stay open).
     #[arg(long, default_value_t = 0.0)]
     pub gripper_noise: f64,
@@ -218,6 +221,7 @@ fn record(args: RecordArgs) -> Result<()> {
         image_size: args.image_size,
         seed: args.seed,
         noise_std: args.noise_std,
+        noise_dims: &args.noise_dims,
         gripper_noise: args.gripper_noise,
         init_states: &args.init_states,
     };
