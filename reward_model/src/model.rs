@@ -56,7 +56,12 @@ impl Rprm {
     /// progress head of `head_mlp_dim`, and LoRA adapters of `lora_rank` and `lora_alpha` on the
     /// LLM's linears when the rank is > 0 (the base then frozen); vision frozen unless
     /// `train_vision`. Only those four fields are read here.
-    pub fn from_vlm(dir: &Path, device: Device, train: &crate::train::RprmTrainConfig, seed: u64) -> Result<Self> {
+    pub fn from_vlm(
+        dir: &Path,
+        device: Device,
+        train: &crate::train::RprmTrainConfig,
+        seed: u64,
+    ) -> Result<Self> {
         let crate::train::RprmTrainConfig { head_mlp_dim, lora_rank, lora_alpha, train_vision, .. } = *train;
         let checkpoint = openvla::load(dir, LoadOptions { device, kind: Kind::Float })
             .with_context(|| format!("loading the RPRM's VLM from {}", dir.display()))?;

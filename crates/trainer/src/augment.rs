@@ -30,7 +30,9 @@ pub fn shift(images: &Tensor, offsets: &[(i64, i64)]) -> Tensor {
     let shifted: Vec<Tensor> = offsets
         .iter()
         .enumerate()
-        .map(|(i, &(dy, dx))| images.get(i as i64).index_select(0, &along(h, dy)).index_select(1, &along(w, dx)))
+        .map(|(i, &(dy, dx))| {
+            images.get(i as i64).index_select(0, &along(h, dy)).index_select(1, &along(w, dx))
+        })
         .collect();
     Tensor::stack(&shifted, 0)
 }

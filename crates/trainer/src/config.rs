@@ -891,7 +891,8 @@ mod tests {
     /// Cosine: `lr` at the first step, half of it halfway, near 0 at the last; constant: `lr`.
     #[test]
     fn the_sft_learning_rate_follows_its_schedule() {
-        let c = TrainConfig::load(None, &["sft.lr_schedule=\"cosine\"".into(), "sft.steps=100".into()]).unwrap();
+        let c =
+            TrainConfig::load(None, &["sft.lr_schedule=\"cosine\"".into(), "sft.steps=100".into()]).unwrap();
         let lr = c.sft.lr;
         assert_eq!(c.sft.lr_at(0), lr);
         assert!((c.sft.lr_at(50) - lr / 2.0).abs() < 1e-12 * lr);

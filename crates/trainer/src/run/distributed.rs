@@ -33,10 +33,7 @@ use dist::{Options, ProcessGroup, World};
 use rollout::tasks;
 use tch::{Device, Tensor};
 
-use super::{
-    atomic, checkpoint, demos_stage, evaluate_and_log, finish, lock, make_env_shard, percent, rl_stage,
-    rprm_stage, sft_stage, Start, Until,
-};
+use super::{atomic, checkpoint, demos_stage, lock, make_env_shard, sft_stage, AfterSft, Start, Until};
 use crate::actors::Actor;
 use crate::config::{Advantage, DeviceChoice, TrainConfig};
 use crate::run::tensorboard::EventWriter;
@@ -155,49 +152,17 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
         return Ok(());
     }
     let mut env = make_env_shard(config, &task_names, rank, ranks)?;
-    println!(
-        "[3/4] evaluating the SFT policy: {} episodes per task from random init states (seeds {}..), \
-         shared by {ranks} ranks",
-        config.eval.episodes_per_task, config.eval.seed,
-    );
-    let before = evaluate_and_log(
+    let rest = AfterSft {
         config,
-        &mut *policy,
-        &mut env,
-        &task_names,
-        &run_dir,
-        log.as_mut(),
-        "eval_before",
-        0,
-        &group,
-    )?;
-    println!("      success {}", percent(&before.overall));
-    // The RPRM: rank 0 records the SFT policy's episodes, then every rank trains on its slice.
-    let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, demo_dir.as_deref(), device, &group)?;
-    let env_steps = rl_stage(
-        config,
-        &mut *policy,
-        &mut env,
-        &task_names,
-        rprm,
-        resume,
-        &run_dir,
-        log.as_mut(),
-        &group,
+        task_names: &task_names,
+        run_dir: &run_dir,
+        demo_dir: demo_dir.as_deref(),
         device,
-    )?;
-    finish(
-        config,
-        &mut *policy,
-        &mut env,
-        &task_names,
-        &run_dir,
-        log.as_mut(),
-        &before,
-        env_steps,
+        group: &group,
+        resume,
         started,
-        &group,
-    )
+    };
+    rest.run(&mut *policy, &mut env, log.as_mut())
 }
 
 /// The demonstrations rank 0's stage used (none when the run starts from a checkpoint).

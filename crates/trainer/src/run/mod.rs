@@ -93,80 +93,108 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
     }
 
     let mut env = make_env(config, &task_names)?;
-    println!(
-        "[3/4] evaluating the SFT policy: {} episodes per task from random init states (seeds {}..)",
-        config.eval.episodes_per_task, config.eval.seed
-    );
-    let before = evaluate_and_log(
+    let rest = AfterSft {
         config,
-        &mut *policy,
-        &mut env,
-        &task_names,
-        &run_dir,
-        Some(&mut log),
-        "eval_before",
-        0,
-        &group,
-    )?;
-    println!("      success {}", percent(&before.overall));
-    let rprm = rprm_stage(config, &mut *policy, &mut env, &task_names, demo_dir.as_deref(), device, &group)?;
-    let env_steps = rl_stage(
-        config,
-        &mut *policy,
-        &mut env,
-        &task_names,
-        rprm,
-        resume,
-        &run_dir,
-        Some(&mut log),
-        &group,
+        task_names: &task_names,
+        run_dir: &run_dir,
+        demo_dir: demo_dir.as_deref(),
         device,
-    )?;
-    finish(
-        config,
-        &mut *policy,
-        &mut env,
-        &task_names,
-        &run_dir,
-        Some(&mut log),
-        &before,
-        env_steps,
+        group: &group,
+        resume,
         started,
-        &group,
-    )
+    };
+    rest.run(&mut *policy, &mut env, Some(&mut log))
 }
 
-/// After RL: the held-out evaluation again (on every rank's envs), the before/after table,
-/// where things are (rank 0: `log` is `None` on the others).
-#[allow(clippy::too_many_arguments)]
-fn finish(
-    config: &TrainConfig,
-    policy: &mut dyn Actor,
-    env: &mut VecEnv,
-    task_names: &[String],
-    run_dir: &Path,
-    log: Option<&mut EventWriter>,
-    before: &EvalReport,
-    env_steps: u64,
+/// The stages after SFT, the same for one process and for several (each rank on its shard of
+/// the envs): the SFT policy's held-out evaluation, the RPRM (dense rewards), PPO, the
+/// evaluation again and the results table.
+struct AfterSft<'a> {
+    config: &'a TrainConfig,
+    task_names: &'a [String],
+    run_dir: &'a Path,
+    demo_dir: Option<&'a Path>,
+    device: Device,
+    group: &'a Arc<ProcessGroup>,
+    resume: bool,
     started: Instant,
-    group: &ProcessGroup,
-) -> Result<()> {
-    let after =
-        evaluate_and_log(config, policy, env, task_names, run_dir, log, "eval_after", env_steps, group)?;
-    if !group.world().is_main() {
+}
+
+impl AfterSft<'_> {
+    /// `log`: TensorBoard, on rank 0 only (`None` on the others).
+    fn run(&self, policy: &mut dyn Actor, env: &mut VecEnv, mut log: Option<&mut EventWriter>) -> Result<()> {
+        let (config, group) = (self.config, self.group);
+        let ranks = group.world_size();
         println!(
-            "rank {}: done ({:.0} s); rank 0 writes the results",
-            group.rank(),
-            started.elapsed().as_secs_f64()
+            "[3/4] evaluating the SFT policy: {} episodes per task from random init states (seeds {}..){}",
+            config.eval.episodes_per_task,
+            config.eval.seed,
+            if ranks > 1 { format!(", shared by {ranks} ranks") } else { String::new() }
         );
-        return Ok(());
+        let before = evaluate_and_log(
+            config,
+            policy,
+            env,
+            self.task_names,
+            self.run_dir,
+            log.as_deref_mut(),
+            "eval_before",
+            0,
+            group,
+        )?;
+        println!("      success {}", percent(&before.overall));
+        // With several ranks, rank 0 records the SFT policy's episodes, then every rank trains
+        // on its slice.
+        let rprm = rprm_stage(config, policy, env, self.task_names, self.demo_dir, self.device, group)?;
+        let env_steps = rl_stage(
+            config,
+            policy,
+            env,
+            self.task_names,
+            rprm,
+            self.resume,
+            self.run_dir,
+            log.as_deref_mut(),
+            group,
+            self.device,
+        )?;
+        self.finish(policy, env, log, &before, env_steps)
     }
-    let results = table(before, &after);
-    atomic::write(&run_dir.join("results.md"), &results)?;
-    println!("\nSuccess on held-out init states (Wilson 95% intervals), SFT -> after RL:\n\n{results}");
-    println!("run folder: {}  ({:.0} s in all)", run_dir.display(), started.elapsed().as_secs_f64());
-    println!("TensorBoard: .venv/bin/python -m tensorboard.main --logdir {}", config.runs_dir.display());
-    Ok(())
+
+    /// After RL: the held-out evaluation again (on every rank's envs), the before/after table,
+    /// where things are (rank 0: `log` is `None` on the others).
+    fn finish(
+        &self,
+        policy: &mut dyn Actor,
+        env: &mut VecEnv,
+        log: Option<&mut EventWriter>,
+        before: &EvalReport,
+        env_steps: u64,
+    ) -> Result<()> {
+        let (config, group, run_dir) = (self.config, self.group, self.run_dir);
+        let after = evaluate_and_log(
+            config,
+            policy,
+            env,
+            self.task_names,
+            run_dir,
+            log,
+            "eval_after",
+            env_steps,
+            group,
+        )?;
+        let elapsed = self.started.elapsed().as_secs_f64();
+        if !group.world().is_main() {
+            println!("rank {}: done ({elapsed:.0} s); rank 0 writes the results", group.rank());
+            return Ok(());
+        }
+        let results = table(before, &after);
+        atomic::write(&run_dir.join("results.md"), &results)?;
+        println!("\nSuccess on held-out init states (Wilson 95% intervals), SFT -> after RL:\n\n{results}");
+        println!("run folder: {}  ({elapsed:.0} s in all)", run_dir.display());
+        println!("TensorBoard: .venv/bin/python -m tensorboard.main --logdir {}", config.runs_dir.display());
+        Ok(())
+    }
 }
 
 /// What RL starts from, decided before anything runs (`Start::plan`).

@@ -12,8 +12,8 @@ use rand_chacha::ChaCha8Rng;
 use tch::{Kind, Tensor};
 
 use super::HyperPolicy;
-use crate::augment::{draw_shifts, shift};
 use crate::actors::SftLog;
+use crate::augment::{draw_shifts, shift};
 use crate::config::SftConfig;
 use crate::demos::DemoSet;
 use crate::optim::AdamW;
