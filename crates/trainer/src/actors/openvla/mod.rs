@@ -721,11 +721,17 @@ mod tests {
         let moved = policy.act(&obs, &instr, 1.0).unwrap();
         let rescored = policy.score_patches(&moved.patches, &instr, &moved.out.tokens, 1.0).unwrap();
         let gap = (&moved.logp - &rescored.logp).abs().max().double_value(&[]);
-        assert!(gap < 0.5, "after the change, bf16 sampler vs f32 scorer: |Δ log π| = {gap}");
         // The change matters: a sampler left on the old weights would be far off.
         let old = policy.score_patches(&bf16_act.patches, &instr, &bf16_act.out.tokens, 1.0).unwrap();
         let moved_by = (&bf16_act.logp - &old.logp).abs().max().double_value(&[]);
         assert!(moved_by > 0.5, "the adapters' change moved log π by only {moved_by}");
+        // The new sampler is off by bf16 rounding alone. Its size depends on the draws (the
+        // global torch generator, shared with tests running beside this one): 0.05-0.6 over
+        // runs, where a stale sampler is off by 3.7-16; so the bound is relative to that.
+        assert!(
+            gap < 0.25 * moved_by,
+            "after the change, bf16 sampler vs f32 scorer: |Δ log π| = {gap}, a stale sampler's {moved_by}"
+        );
         policy.set_in_rollout(false);
         assert_eq!(policy.act(&obs, &instr, 0.0).unwrap().patches.kind(), Kind::Float);
         std::fs::remove_dir_all(dir).unwrap();
