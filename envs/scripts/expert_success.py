@@ -1,7 +1,8 @@
 """Measure scripted-expert success on the fixed init states of every task.
 
     MUJOCO_GL=egl .venv/bin/python envs/scripts/expert_success.py [--states 50] [--tasks NAME ...]
-        [--noise 0.0] [--jitter 0.0] [--workers 2] [--json out.json]
+        [--noise 0.0] [--noise-dims motion|translation] [--gripper-noise 0.0] [--jitter 0.0]
+        [--workers 2] [--json out.json]
 """
 import argparse
 import json
@@ -15,11 +16,12 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 
 def run_task(args):
-    name, states, noise, jitter = args
+    name, states, noise, jitter, noise_dims, gripper_noise = args
     import numpy as np
     import vla_rl_envs as V
     env = V.make(name, image_size=64)
-    ex = V.make_expert(name, noise_std=noise, seed=0, jitter_std=jitter)
+    ex = V.make_expert(name, noise_std=noise, seed=0, jitter_std=jitter, noise_dims=noise_dims,
+                       gripper_noise=gripper_noise)
     succ, lens = [], []
     for k in range(states):
         env.reset(init_state=k)
@@ -44,6 +46,8 @@ def main():
     ap.add_argument("--states", type=int, default=50)
     ap.add_argument("--tasks", nargs="*", default=None)
     ap.add_argument("--noise", type=float, default=0.0)
+    ap.add_argument("--noise-dims", default="motion", choices=["motion", "translation"])
+    ap.add_argument("--gripper-noise", type=float, default=0.0)
     ap.add_argument("--jitter", type=float, default=0.0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", default=None)
@@ -51,7 +55,7 @@ def main():
     tasks = a.tasks or V.suites()["tabletop_40"]
     t0 = time.time()
     with mp.get_context("spawn").Pool(a.workers) as pool:
-        res = pool.map(run_task, [(t, a.states, a.noise, a.jitter) for t in tasks], chunksize=1)
+        res = pool.map(run_task, [(t, a.states, a.noise, a.jitter, a.noise_dims, a.gripper_noise) for t in tasks], chunksize=1)
     by_suite = {}
     for r in res:
         print(f"{r['task']:70s} success {r['success_rate']:.2f}  len mean {r['mean_len']} max {r['max_len']} "

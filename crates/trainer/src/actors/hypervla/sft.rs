@@ -60,8 +60,8 @@ pub fn train(
         let b = idx.len() as i64;
         let firsts: Vec<i64> = idx.iter().map(|&i| demos.episode_rows[i].0 as i64).collect();
         let rows: Vec<i64> = idx.iter().map(|&i| i as i64).collect();
-        // One ViT pass over the frames and their episodes' first frames.
-        // Each frame and its episode's first frame with their own offsets.
+        // Each frame and its episode's first frame shifted by offsets of their own (drawn for
+        // the whole batch on every rank), then one ViT pass over both.
         let offsets = draw_shifts(2 * batch.len(), config.random_shift_px, &mut rng);
         let (frame_offsets, first_offsets) = offsets.split_at(batch.len());
         let offsets = [shard.take(frame_offsets), shard.take(first_offsets)].concat();

@@ -727,7 +727,8 @@ mod tests {
         assert!(moved_by > 0.5, "the adapters' change moved log π by only {moved_by}");
         // The new sampler is off by bf16 rounding alone. Its size depends on the draws (the
         // global torch generator, shared with tests running beside this one): 0.05-0.6 over
-        // runs, where a stale sampler is off by 3.7-16; so the bound is relative to that.
+        // seven runs (six printed locally, one CI failure), where a stale sampler was off by
+        // 3.7-16; so the bound is relative to that.
         assert!(
             gap < 0.25 * moved_by,
             "after the change, bf16 sampler vs f32 scorer: |Δ log π| = {gap}, a stale sampler's {moved_by}"
