@@ -181,3 +181,44 @@ fn an_env_worker_killed_during_evaluation_does_not_change_the_table() {
     assert_eq!(faulted["lost"], 0);
     assert_eq!(table(&faulted.to_string()), table(&reference));
 }
+
+/// The files of `dir`, by name, with their bytes.
+fn files(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap())
+        .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
+        .collect()
+}
+
+/// `vla-rl sft` killed after its first SFT checkpoint: a rerun with other SFT settings is
+/// refused, naming the setting; the rerun with the same ones continues from the checkpoint and
+/// writes the uninterrupted SFT's policy, byte for byte, and drops the checkpoint.
+#[test]
+fn sft_killed_midway_resumes_from_its_checkpoint_to_the_same_policy() {
+    let runs = tempfile::tempdir().unwrap();
+    let sft = |name: &str, extra: &[&str]| {
+        let args = with(
+            tiny_args(runs.path(), name),
+            &["sft", "--set", "sft.steps=12", "--set", "sft.checkpoint_every=4"],
+        );
+        with(args, extra)
+    };
+    let whole = vla_rl(&sft("whole", &[]));
+    assert!(whole.status.success(), "{}", text(&whole));
+    let demos = format!("demos.dir={:?}", runs.path().join("whole/demos").to_str().unwrap());
+    let killed = sft("killed", &["--set", &demos]);
+    let dir = runs.path().join("killed");
+    kill_when(spawn(&killed), "the first SFT checkpoint", || dir.join("sft-checkpoint/state.json").is_file());
+    assert!(!dir.join("sft").exists());
+
+    let other = vla_rl(&with(killed.clone(), &["--set", "sft.lr=1e-3"]));
+    assert!(!other.status.success(), "{}", text(&other));
+    assert!(text(&other).contains("sft.lr = 0.0003 (this run: 0.001)"), "{}", text(&other));
+
+    let resumed = vla_rl(&killed);
+    assert!(resumed.status.success(), "{}", text(&resumed));
+    assert!(text(&resumed).contains("resuming SFT from step"), "{}", text(&resumed));
+    assert_eq!(files(&dir.join("sft")), files(&runs.path().join("whole/sft")));
+    assert!(!dir.join("sft-checkpoint").exists(), "the SFT checkpoint outlived the SFT policy");
+}

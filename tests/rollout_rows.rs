@@ -155,6 +155,7 @@ impl Actor for Tagged {
         _config: &trainer::config::SftConfig,
         _seed: u64,
         _log: SftLog<'_>,
+        _checkpoints: &trainer::run::sft_checkpoint::SftCheckpoints,
         _group: &dist::ProcessGroup,
     ) -> Result<f64> {
         bail!("not needed")

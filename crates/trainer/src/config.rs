@@ -174,6 +174,14 @@ pub struct SftConfig {
     /// edges replicated (DrQ's augmentation); 0: the images as recorded.
     #[serde(default)]
     pub random_shift_px: u32,
+    /// Every this many steps `<run>/sft-checkpoint` holds what a killed SFT needs to continue
+    /// exactly (weights, AdamW moments, the batch generator); 0: none.
+    #[serde(default = "default_sft_checkpoint_every")]
+    pub checkpoint_every: usize,
+}
+
+fn default_sft_checkpoint_every() -> usize {
+    500
 }
 
 impl SftConfig {

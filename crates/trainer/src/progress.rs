@@ -13,6 +13,18 @@ impl LossTracker {
         Self { bar: progress(steps as u64, "SFT"), recent: Default::default() }
     }
 
+    /// Continues a run that stopped after `done` of `steps` steps with these last losses.
+    pub fn resumed(steps: usize, done: usize, recent: Vec<f64>) -> Self {
+        let tracker = Self { bar: progress(steps as u64, "SFT"), recent: recent.into() };
+        tracker.bar.set_position(done as u64);
+        tracker
+    }
+
+    /// The last (at most 20) losses, oldest first.
+    pub fn recent(&self) -> Vec<f64> {
+        self.recent.iter().copied().collect()
+    }
+
     pub fn step(&mut self, loss: f64) {
         self.recent.push_back(loss);
         if self.recent.len() > 20 {

@@ -171,13 +171,15 @@ pub trait Actor {
     /// Supervised fine-tuning on demonstrations; returns the final loss. With several ranks
     /// (`group`) every rank holds the whole demo set and steps on its slice of each step's
     /// batch, the gradients averaged over the ranks (`dist::batch`): the steps, the logged
-    /// scalars and the returned loss are one process's on the whole batch.
+    /// scalars and the returned loss are one process's on the whole batch. It starts from
+    /// `checkpoints`' newest checkpoint if there is one, and writes them as it goes.
     fn behaviour_cloning(
         &mut self,
         demos: &DemoSet,
         config: &SftConfig,
         seed: u64,
         log: SftLog<'_>,
+        checkpoints: &crate::run::sft_checkpoint::SftCheckpoints,
         group: &dist::ProcessGroup,
     ) -> Result<f64>;
 

@@ -81,17 +81,17 @@ fn all_finite(vs: &nn::VarStore) -> Option<String> {
 
 /// The variables training changes (frozen ones, e.g. the input embeddings, come from the run's
 /// starting checkpoint and are not repeated in every RL checkpoint).
-fn trained(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
+pub(crate) fn trained(vs: &nn::VarStore) -> Vec<(String, Tensor)> {
     vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect()
 }
 
-fn write_tensors(path: &Path, tensors: &[(String, Tensor)]) -> Result<()> {
+pub(crate) fn write_tensors(path: &Path, tensors: &[(String, Tensor)]) -> Result<()> {
     let named: Vec<(&str, Tensor)> =
         tensors.iter().map(|(n, t)| (n.as_str(), t.to_device(tch::Device::Cpu))).collect();
     Tensor::write_safetensors(&named, path).with_context(|| format!("writing {}", path.display()))
 }
 
-fn sync_file(path: &Path) -> Result<()> {
+pub(crate) fn sync_file(path: &Path) -> Result<()> {
     fs::File::open(path).and_then(|f| f.sync_all()).with_context(|| format!("syncing {}", path.display()))
 }
 
@@ -182,7 +182,8 @@ fn load_into(dir: &Path, policy: &mut dyn Actor) -> Result<Restored> {
     })
 }
 
-fn copy_into(path: &Path, vs: &mut nn::VarStore) -> Result<()> {
+/// Copies the tensors of `path` into `vs`'s trained variables (names and shapes must match).
+pub(crate) fn copy_into(path: &Path, vs: &mut nn::VarStore) -> Result<()> {
     let saved: std::collections::BTreeMap<String, Tensor> = Tensor::read_safetensors(path)
         .with_context(|| format!("reading {}", path.display()))?
         .into_iter()

@@ -12,6 +12,7 @@ pub mod lock;
 pub mod metrics;
 pub mod record;
 pub mod rprm;
+pub mod sft_checkpoint;
 pub mod tensorboard;
 
 use std::path::{Path, PathBuf};
@@ -31,6 +32,7 @@ use crate::rl::{PpoTrainer, RewardShaper};
 use eval::{evaluate, table, EvalReport, Shard};
 use record::EpisodeRecorder;
 use reward_model::shaping::Kind as RewardKind;
+use sft_checkpoint::{SftCheckpoints, SftFingerprint};
 use tensorboard::EventWriter;
 
 /// How far `run` goes: each stage is also a subcommand (`vla-rl demos`, `vla-rl sft`).
@@ -358,8 +360,14 @@ fn sft_stage(
         }
         return initial_actor(config, run_dir, device, group);
     };
+    let checkpoint_dir = run_dir.join("sft-checkpoint");
     if cached_on_every_rank(&sft_dir.join("config.json"), "an SFT policy", group)? {
         println!("[2/4] SFT {} policy: {} (cached)", config.model.actor, sft_dir.display());
+        if group.world().is_main() && checkpoint_dir.exists() {
+            // Left by a kill between writing `sft/` and removing it.
+            std::fs::remove_dir_all(&checkpoint_dir)
+                .with_context(|| format!("removing {}", checkpoint_dir.display()))?;
+        }
         return actors::create(config, &sft_dir.to_string_lossy(), run_dir, device);
     }
     let demos = DemoSet::load(demo_dir)?;
@@ -384,10 +392,16 @@ fn sft_stage(
             String::new()
         }
     );
+    let checkpoints = SftCheckpoints::new(
+        checkpoint_dir,
+        config.sft.checkpoint_every,
+        SftFingerprint::new(policy.kind(), config.seed, demos.len(), &config.sft),
+        group.world().is_main(),
+    );
     let sft_started = Instant::now();
     let loss = {
         let mut write = progress_log(log.as_deref_mut(), config.sft.steps, "sft/loss", sft_started);
-        policy.behaviour_cloning(&demos, &config.sft, config.seed, &mut write, group)?
+        policy.behaviour_cloning(&demos, &config.sft, config.seed, &mut write, &checkpoints, group)?
     };
     if let Some(log) = log {
         log.flush()?;
@@ -400,6 +414,7 @@ fn sft_stage(
     }
     if group.world().is_main() {
         atomic::folder(&sft_dir, |tmp| policy.save(tmp))?;
+        checkpoints.remove()?;
     }
     group.wait_for_stage("rank 0's writing of the SFT policy")?;
     Ok(policy)

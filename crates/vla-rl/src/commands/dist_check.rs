@@ -338,7 +338,10 @@ fn sft_step(a: SftStepArgs) -> Result<()> {
         Ok(())
     };
     let loss = match a.stage {
-        CheckStage::Sft => policy.behaviour_cloning(&demos, &sft, config.seed, &mut log, &group)?,
+        CheckStage::Sft => {
+            let none = trainer::run::sft_checkpoint::SftCheckpoints::none();
+            policy.behaviour_cloning(&demos, &sft, config.seed, &mut log, &none, &group)?
+        }
         CheckStage::Vision => {
             let vision = trainer::config::VisionStageConfig {
                 steps: a.steps,

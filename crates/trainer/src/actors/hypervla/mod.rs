@@ -381,9 +381,10 @@ impl Actor for HyperPolicy {
         config: &crate::config::SftConfig,
         seed: u64,
         log: actors::SftLog<'_>,
+        checkpoints: &crate::run::sft_checkpoint::SftCheckpoints,
         group: &dist::ProcessGroup,
     ) -> Result<f64> {
-        sft::train(self, demos, config, seed, log, group)
+        sft::train(self, demos, config, seed, log, checkpoints, group)
     }
 }
 

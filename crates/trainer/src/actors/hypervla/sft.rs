@@ -7,8 +7,6 @@
 use anyhow::Result;
 use dist::{check_batch_size, BatchShard, ProcessGroup};
 use rand::seq::index::sample;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use tch::{Kind, Tensor};
 
 use super::HyperPolicy;
@@ -16,8 +14,7 @@ use crate::actors::SftLog;
 use crate::augment::{draw_shifts, shift};
 use crate::config::SftConfig;
 use crate::demos::DemoSet;
-use crate::optim::AdamW;
-use crate::progress::LossTracker;
+use crate::run::sft_checkpoint::SftCheckpoints;
 
 /// HyperVLA behaviour cloning; every variable trains (the frozen text table aside), the shared
 /// ViT included. Returns the final loss (mean over the last 20 steps).
@@ -27,6 +24,7 @@ pub fn train(
     config: &SftConfig,
     seed: u64,
     log: SftLog<'_>,
+    checkpoints: &SftCheckpoints,
     group: &ProcessGroup,
 ) -> Result<f64> {
     let ranks = group.world_size();
@@ -50,11 +48,10 @@ pub fn train(
         .collect();
     let targets = Tensor::from_slice(&targets).view([-1, 7]);
     let device = policy.device();
-    let mut opt = AdamW::new(&policy.checkpoint.vs, config.lr, config.weight_decay);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut tracker = LossTracker::new(config.steps);
-    for step in 0..config.steps {
-        let batch: Vec<usize> = sample(&mut rng, demos.len(), config.batch_size.min(demos.len())).into_vec();
+    let mut state = checkpoints.start(&mut policy.checkpoint.vs, config, seed, group)?;
+    for step in state.start..config.steps {
+        let batch: Vec<usize> =
+            sample(&mut state.rng, demos.len(), config.batch_size.min(demos.len())).into_vec();
         let shard = BatchShard::new(batch.len(), group.rank(), ranks);
         let idx = shard.take(&batch);
         let b = idx.len() as i64;
@@ -62,7 +59,7 @@ pub fn train(
         let rows: Vec<i64> = idx.iter().map(|&i| i as i64).collect();
         // Each frame and its episode's first frame shifted by offsets of their own (drawn for
         // the whole batch on every rank), then one ViT pass over both.
-        let offsets = draw_shifts(2 * batch.len(), config.random_shift_px, &mut rng);
+        let offsets = draw_shifts(2 * batch.len(), config.random_shift_px, &mut state.rng);
         let (frame_offsets, first_offsets) = offsets.split_at(batch.len());
         let offsets = [shard.take(frame_offsets), shard.take(first_offsets)].concat();
         let images = demos.images.index_select(0, &Tensor::from_slice(&[rows.clone(), firsts].concat()));
@@ -91,17 +88,18 @@ pub fn train(
             tch::Reduction::Mean,
         );
         let loss = &mse + &bce;
-        opt.zero_grad();
+        state.opt.zero_grad();
         shard.backward(&loss);
         group.mean_gradients(&[&policy.checkpoint.vs], "SFT")?;
-        opt.clip_grad_norm(1.0);
-        opt.lr = config.lr_at(step);
-        opt.step();
+        state.opt.clip_grad_norm(1.0);
+        state.opt.lr = config.lr_at(step);
+        state.opt.step();
         let mut scalars = [loss.double_value(&[]), mse.double_value(&[]), bce.double_value(&[])];
         group.global_means(&mut scalars, &shard)?;
         let [loss, mse, bce] = scalars;
         log(step, &[("sft/loss", loss), ("sft/action_mse", mse), ("sft/gripper_bce", bce)])?;
-        tracker.step(loss);
+        state.tracker.step(loss);
+        checkpoints.after_step(step + 1, config.steps, &policy.checkpoint.vs, &state)?;
     }
-    Ok(tracker.finish())
+    Ok(state.tracker.finish())
 }

@@ -507,9 +507,10 @@ impl actors::Actor for Policy {
         config: &crate::config::SftConfig,
         seed: u64,
         log: actors::SftLog<'_>,
+        checkpoints: &crate::run::sft_checkpoint::SftCheckpoints,
         group: &dist::ProcessGroup,
     ) -> Result<f64> {
-        sft::train(self, demos, config, seed, log, group)
+        sft::train(self, demos, config, seed, log, checkpoints, group)
     }
 
     fn pretrain_vision(

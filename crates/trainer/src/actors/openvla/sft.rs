@@ -7,8 +7,6 @@
 use anyhow::Result;
 use dist::{check_batch_size, BatchShard, ProcessGroup};
 use rand::seq::index::sample;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use tch::{Kind, Tensor};
 
 use super::Policy;
@@ -16,8 +14,7 @@ use crate::actors::SftLog;
 use crate::augment::{draw_shifts, shift};
 use crate::config::SftConfig;
 use crate::demos::DemoSet;
-use crate::optim::AdamW;
-use crate::progress::LossTracker;
+use crate::run::sft_checkpoint::SftCheckpoints;
 
 /// Trains the policy's weights on `demos`; returns the final loss (mean over the last 20 steps).
 pub fn train(
@@ -26,6 +23,7 @@ pub fn train(
     config: &SftConfig,
     seed: u64,
     log: SftLog<'_>,
+    checkpoints: &SftCheckpoints,
     group: &ProcessGroup,
 ) -> Result<f64> {
     let ranks = group.world_size();
@@ -35,29 +33,27 @@ pub fn train(
     let stats = demos.action_stats();
     let tokens = demos.action_tokens(&stats, &policy.action_tokenizer)?;
     policy.set_action_stats(stats);
-    let mut opt = AdamW::new(&policy.checkpoint.vs, config.lr, config.weight_decay);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut tracker = LossTracker::new(config.steps);
-    for step in 0..config.steps {
-        let batch: Vec<i64> = sample(&mut rng, demos.len(), config.batch_size.min(demos.len()))
+    let mut state = checkpoints.start(&mut policy.checkpoint.vs, config, seed, group)?;
+    for step in state.start..config.steps {
+        let batch: Vec<i64> = sample(&mut state.rng, demos.len(), config.batch_size.min(demos.len()))
             .iter()
             .map(|i| i as i64)
             .collect();
         let shard = BatchShard::new(batch.len(), group.rank(), ranks);
         let idx = shard.take(&batch);
         let idx_t = Tensor::from_slice(idx);
-        let offsets = draw_shifts(batch.len(), config.random_shift_px, &mut rng);
+        let offsets = draw_shifts(batch.len(), config.random_shift_px, &mut state.rng);
         let images = shift(&demos.images.index_select(0, &idx_t), shard.take(&offsets));
         let instructions: Vec<&str> =
             idx.iter().map(|&i| demos.instructions[demos.instruction_ids[i as usize]].as_str()).collect();
         let acted = policy.score(&images, &instructions, &tokens.index_select(0, &idx_t), 1.0)?;
         let loss = -acted.out.log_probs.mean(Kind::Float);
-        opt.zero_grad();
+        state.opt.zero_grad();
         shard.backward(&loss);
         group.mean_gradients(&[&policy.checkpoint.vs], "SFT")?;
-        opt.clip_grad_norm(1.0);
-        opt.lr = config.lr_at(step);
-        opt.step();
+        state.opt.clip_grad_norm(1.0);
+        state.opt.lr = config.lr_at(step);
+        state.opt.step();
         // Fraction of the batch's tokens the greedy policy would get right: probability > 1/2
         // guarantees the argmax, so this is a lower bound that needs no extra forward pass.
         let confident = acted.out.log_probs.gt((0.5f64).ln()).to_kind(Kind::Float).mean(Kind::Float);
@@ -65,7 +61,8 @@ pub fn train(
         group.global_means(&mut scalars, &shard)?;
         let [loss, confident] = scalars;
         log(step, &[("sft/loss", loss), ("sft/confident_token_fraction", confident)])?;
-        tracker.step(loss);
+        state.tracker.step(loss);
+        checkpoints.after_step(step + 1, config.steps, &policy.checkpoint.vs, &state)?;
     }
-    Ok(tracker.finish())
+    Ok(state.tracker.finish())
 }

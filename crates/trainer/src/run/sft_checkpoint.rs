@@ -1,0 +1,324 @@
+//! SFT checkpoints: a long behaviour cloning that is killed continues where it stopped, and
+//! ends with the weights the uninterrupted run would have had.
+//!
+//! Every `sft.checkpoint_every` optimiser steps rank 0 writes `<run>/sft-checkpoint/`:
+//! - `weights.safetensors`: the trained variables (frozen ones come from the run's initial
+//!   actor, which a rerun builds again),
+//! - `optimizer.safetensors`: AdamW's moments,
+//! - `state.json`: the steps done, AdamW's step count, the batch generator's state, the last
+//!   losses (the reported final loss is their mean) and what the SFT was (`SftFingerprint`).
+//!
+//! The folder is replaced whole (`atomic::folder`), so a kill mid-write leaves the previous
+//! checkpoint. The SFT stage removes it once `<run>/sft` is written. A rerun with other SFT
+//! settings, another seed or other demonstrations is refused, naming what differs.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use dist::ProcessGroup;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::nn::VarStore;
+use tch::Tensor;
+
+use super::{atomic, checkpoint};
+use crate::config::SftConfig;
+use crate::optim::AdamW;
+use crate::progress::LossTracker;
+
+const FORMAT: &str = "vla_rl.sft_checkpoint.v1";
+
+/// What an SFT run is: a checkpoint continues only the run that wrote it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SftFingerprint {
+    pub actor: String,
+    pub seed: u64,
+    /// Demonstration frames (steps) SFT samples from.
+    pub demo_frames: usize,
+    /// `[sft]` (`checkpoint_every` aside: changing it does not change the run).
+    pub sft: SftConfig,
+}
+
+impl SftFingerprint {
+    pub fn new(actor: impl ToString, seed: u64, demo_frames: usize, sft: &SftConfig) -> Self {
+        let sft = SftConfig { checkpoint_every: 0, ..sft.clone() };
+        Self { actor: actor.to_string(), seed, demo_frames, sft }
+    }
+
+    /// The fields that differ, as `name = saved (this run: now)`.
+    fn differences(&self, now: &Self) -> Vec<String> {
+        let flat = |f: &Self| -> Vec<(String, serde_json::Value)> {
+            let mut out = vec![
+                ("model.actor".to_string(), f.actor.clone().into()),
+                ("seed".to_string(), f.seed.into()),
+                ("demonstration frames".to_string(), f.demo_frames.into()),
+            ];
+            if let Ok(serde_json::Value::Object(map)) = serde_json::to_value(&f.sft) {
+                out.extend(map.into_iter().map(|(k, v)| (format!("sft.{k}"), v)));
+            }
+            out
+        };
+        flat(self)
+            .into_iter()
+            .zip(flat(now))
+            .filter(|(a, b)| a.1 != b.1)
+            .map(|((name, saved), (_, now))| format!("{name} = {saved} (this run: {now})"))
+            .collect()
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+struct State {
+    format: String,
+    /// Optimiser steps done.
+    step: usize,
+    optimizer_steps: i64,
+    /// The generator that draws the batches (and image shifts), as it is after `step` steps.
+    rng: ChaCha8Rng,
+    recent_losses: Vec<f64>,
+    fingerprint: SftFingerprint,
+}
+
+/// Where and how often an SFT run checkpoints (`none()`: never, e.g. in tests of the loop).
+pub struct SftCheckpoints {
+    dir: Option<PathBuf>,
+    every: usize,
+    fingerprint: Option<SftFingerprint>,
+    /// Rank 0 writes; every rank reads.
+    writes: bool,
+}
+
+/// An SFT loop's state: fresh, or as a checkpoint left it.
+pub struct SftLoop {
+    pub opt: AdamW,
+    pub rng: ChaCha8Rng,
+    pub tracker: LossTracker,
+    /// The first step to run (0 unless resumed).
+    pub start: usize,
+}
+
+impl SftCheckpoints {
+    pub fn new(dir: PathBuf, every: usize, fingerprint: SftFingerprint, writes: bool) -> Self {
+        Self { dir: Some(dir), every, fingerprint: Some(fingerprint), writes }
+    }
+
+    pub fn none() -> Self {
+        Self { dir: None, every: 0, fingerprint: None, writes: false }
+    }
+
+    /// The loop's optimiser, generator and loss tracker: from the checkpoint if there is one
+    /// (its weights copied into `vs`), else fresh from `seed`. Every rank must find the same.
+    pub fn start(
+        &self,
+        vs: &mut VarStore,
+        config: &SftConfig,
+        seed: u64,
+        group: &ProcessGroup,
+    ) -> Result<SftLoop> {
+        let mut opt = AdamW::new(vs, config.lr, config.weight_decay);
+        let state = match &self.dir {
+            Some(dir) if dir.join("state.json").is_file() => Some(self.restore(dir, vs, &mut opt)?),
+            _ => None,
+        };
+        let start = state.as_ref().map_or(0, |s| s.step);
+        group.ensure_same(
+            start as u64,
+            "the step SFT resumes from (every rank must see <run>/sft-checkpoint)",
+        )?;
+        Ok(match state {
+            Some(s) => {
+                println!(
+                    "      resuming SFT from step {} of {} ({})",
+                    s.step,
+                    config.steps,
+                    self.dir.as_deref().unwrap_or(Path::new("")).display()
+                );
+                SftLoop {
+                    opt,
+                    rng: s.rng,
+                    tracker: LossTracker::resumed(config.steps, s.step, s.recent_losses),
+                    start,
+                }
+            }
+            None => SftLoop {
+                opt,
+                rng: ChaCha8Rng::seed_from_u64(seed),
+                tracker: LossTracker::new(config.steps),
+                start: 0,
+            },
+        })
+    }
+
+    fn restore(&self, dir: &Path, vs: &mut VarStore, opt: &mut AdamW) -> Result<State> {
+        let path = dir.join("state.json");
+        let text = fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let state: State =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        if state.format != FORMAT {
+            bail!("{}: format {:?}, expected {FORMAT:?}", path.display(), state.format);
+        }
+        if let Some(now) = &self.fingerprint {
+            let differences = state.fingerprint.differences(now);
+            if !differences.is_empty() {
+                bail!(
+                    "{} holds another SFT run's checkpoint (step {}):\n  {}\nrerun with those settings \
+                     to continue it, or delete {} to start SFT over",
+                    dir.display(),
+                    state.step,
+                    differences.join("\n  "),
+                    dir.display()
+                );
+            }
+        }
+        checkpoint::copy_into(&dir.join("weights.safetensors"), vs)
+            .with_context(|| format!("loading the SFT checkpoint {}", dir.display()))?;
+        let moments = dir.join("optimizer.safetensors");
+        let moments =
+            Tensor::read_safetensors(&moments).with_context(|| format!("reading {}", moments.display()))?;
+        opt.load_state(moments, state.optimizer_steps)
+            .with_context(|| format!("loading the SFT checkpoint {}", dir.display()))?;
+        Ok(state)
+    }
+
+    /// After `done` steps of `steps`: rank 0 writes a checkpoint every `every` steps (none at the
+    /// end: the SFT stage writes `<run>/sft` then).
+    pub fn after_step(&self, done: usize, steps: usize, vs: &VarStore, state: &SftLoop) -> Result<()> {
+        let (Some(dir), Some(fingerprint)) = (&self.dir, &self.fingerprint) else { return Ok(()) };
+        if !self.writes || self.every == 0 || !done.is_multiple_of(self.every) || done >= steps {
+            return Ok(());
+        }
+        let saved = State {
+            format: FORMAT.to_string(),
+            step: done,
+            optimizer_steps: state.opt.steps,
+            rng: state.rng.clone(),
+            recent_losses: state.tracker.recent(),
+            fingerprint: fingerprint.clone(),
+        };
+        let mut weights = checkpoint::trained(vs);
+        weights.sort_by(|a, b| a.0.cmp(&b.0));
+        atomic::folder(dir, |tmp| {
+            fs::create_dir_all(tmp).with_context(|| format!("creating {}", tmp.display()))?;
+            checkpoint::write_tensors(&tmp.join("weights.safetensors"), &weights)?;
+            checkpoint::write_tensors(&tmp.join("optimizer.safetensors"), &state.opt.state_tensors())?;
+            let json = tmp.join("state.json");
+            fs::write(&json, serde_json::to_string_pretty(&saved)?)
+                .with_context(|| format!("writing {}", json.display()))?;
+            for f in ["weights.safetensors", "optimizer.safetensors", "state.json"] {
+                checkpoint::sync_file(&tmp.join(f))?;
+            }
+            Ok(())
+        })
+        .with_context(|| format!("writing the SFT checkpoint {} (step {done})", dir.display()))
+    }
+
+    /// Drops the checkpoint once the SFT policy is written (rank 0).
+    pub fn remove(&self) -> Result<()> {
+        match &self.dir {
+            Some(dir) if self.writes && dir.exists() => {
+                fs::remove_dir_all(dir).with_context(|| format!("removing {}", dir.display()))
+            }
+            _ => Ok(()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::LrSchedule;
+
+    fn sft() -> SftConfig {
+        SftConfig {
+            steps: 100,
+            batch_size: 8,
+            lr: 3e-4,
+            weight_decay: 0.0,
+            lr_schedule: LrSchedule::Constant,
+            random_shift_px: 0,
+            checkpoint_every: 10,
+        }
+    }
+
+    #[test]
+    fn a_fingerprint_names_what_differs_and_ignores_the_checkpoint_interval() {
+        let a = SftFingerprint::new("openvla", 0, 500, &sft());
+        let same = SftFingerprint::new("openvla", 0, 500, &SftConfig { checkpoint_every: 3, ..sft() });
+        assert!(a.differences(&same).is_empty());
+        let b = SftFingerprint::new("openvla", 1, 500, &SftConfig { lr: 1e-3, ..sft() });
+        let d = a.differences(&b);
+        assert_eq!(d.len(), 2, "{d:?}");
+        assert!(d[0].starts_with("seed = 0 (this run: 1)"), "{d:?}");
+        assert!(d[1].starts_with("sft.lr = 0.0003 (this run: 0.001)"), "{d:?}");
+    }
+
+    /// Ten steps straight and five + five through a checkpoint on disk end with the same
+    /// weights, moments and generator.
+    #[test]
+    fn a_resumed_loop_continues_the_uninterrupted_one_exactly() {
+        let config = SftConfig { steps: 10, checkpoint_every: 5, ..sft() };
+        let group = ProcessGroup::single();
+        let model = |vs: &VarStore| tch::nn::linear(vs.root() / "fc", 4, 3, Default::default());
+        let run = |vs: &mut VarStore, ckpt: &SftCheckpoints, stop: usize| -> Vec<u64> {
+            let fc = model(vs);
+            let mut l = ckpt.start(vs, &config, 7, &group).unwrap();
+            let mut draws = Vec::new();
+            for step in l.start..stop {
+                use rand::Rng;
+                let r: u64 = l.rng.random();
+                draws.push(r);
+                let x = Tensor::from_slice(&[(r % 97) as f32, 1.0, -2.0, 0.5]).view([1, 4]);
+                let loss = tch::nn::Module::forward(&fc, &x).square().sum(tch::Kind::Float);
+                l.opt.zero_grad();
+                loss.backward();
+                l.opt.lr = config.lr_at(step);
+                l.opt.step();
+                l.tracker.step(loss.double_value(&[]));
+                ckpt.after_step(step + 1, config.steps, vs, &l).unwrap();
+            }
+            draws
+        };
+        let weights = |vs: &VarStore| {
+            let mut v: Vec<(String, Vec<f32>)> = vs
+                .variables()
+                .into_iter()
+                .map(|(n, t)| (n, Vec::<f32>::try_from(t.flatten(0, -1)).unwrap()))
+                .collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v
+        };
+        tch::manual_seed(0);
+        let mut whole = VarStore::new(tch::Device::Cpu);
+        let whole_draws = run(&mut whole, &SftCheckpoints::none(), 10);
+
+        let tmp = tempfile::tempdir().unwrap();
+        let fp = SftFingerprint::new("openvla", 7, 1, &config);
+        let ckpt = SftCheckpoints::new(tmp.path().join("sft-checkpoint"), 5, fp.clone(), true);
+        tch::manual_seed(0);
+        let mut first = VarStore::new(tch::Device::Cpu);
+        let mut draws = run(&mut first, &ckpt, 7); // "killed" after step 7; the checkpoint is of step 5
+        draws.truncate(5);
+        tch::manual_seed(0); // the rerun's initial weights are the run's initial actor again
+        let mut second = VarStore::new(tch::Device::Cpu);
+        draws.extend(run(&mut second, &ckpt, 10));
+        assert_eq!(draws, whole_draws);
+        assert_eq!(weights(&second), weights(&whole));
+
+        // Another learning rate: refused, naming it.
+        let other = SftConfig { lr: 1e-3, ..config.clone() };
+        let refusing = SftCheckpoints::new(
+            tmp.path().join("sft-checkpoint"),
+            5,
+            SftFingerprint::new("openvla", 7, 1, &other),
+            true,
+        );
+        let mut vs = VarStore::new(tch::Device::Cpu);
+        let _ = model(&vs);
+        let err = format!("{:#}", refusing.start(&mut vs, &other, 7, &group).err().unwrap());
+        assert!(err.contains("sft.lr = 0.0003 (this run: 0.001)") && err.contains("delete"), "{err}");
+        ckpt.remove().unwrap();
+        assert!(!tmp.path().join("sft-checkpoint").exists());
+    }
+}
