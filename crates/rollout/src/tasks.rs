@@ -91,26 +91,88 @@ fn libero_unavailable() -> Result<String> {
     })
 }
 
+/// Where the recording noise goes (`demos.noise_dims`, `--noise-dims`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NoiseDims {
+    /// All six motion dims (translation and rotation).
+    #[default]
+    Motion,
+    /// The three translations only: a rotation error of noise 0.05 (0.3 degrees) is invisible
+    /// in the image, so its correction, the rotation label, is noise the policy cannot predict.
+    Translation,
+}
+
+/// Which layouts the demos start from (`demos.init_states`, `--init-states`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InitStates {
+    /// Every demo from its own random layout (seed * 1e6 + e).
+    Random,
+    /// Episode e from fixed init state e % 50.
+    Fixed,
+}
+
+impl NoiseDims {
+    /// As the recorder (`vla_rl_envs.record`) names it.
+    pub fn name(self) -> &'static str {
+        match self {
+            NoiseDims::Motion => "motion",
+            NoiseDims::Translation => "translation",
+        }
+    }
+}
+
+impl InitStates {
+    /// As the recorder (`vla_rl_envs.record`) names it.
+    pub fn name(self) -> &'static str {
+        match self {
+            InitStates::Random => "random",
+            InitStates::Fixed => "fixed",
+        }
+    }
+}
+
+impl std::str::FromStr for NoiseDims {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        [NoiseDims::Motion, NoiseDims::Translation]
+            .into_iter()
+            .find(|d| d.name() == s)
+            .ok_or_else(|| anyhow!("noise dims {s:?}: expected motion or translation"))
+    }
+}
+
+impl std::str::FromStr for InitStates {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        [InitStates::Random, InitStates::Fixed]
+            .into_iter()
+            .find(|d| d.name() == s)
+            .ok_or_else(|| anyhow!("init states {s:?}: expected random or fixed"))
+    }
+}
+
 /// How `record_demos` records: the recorder's arguments (`vla_rl_envs.record.record`).
-#[derive(Clone, Debug)]
-pub struct Recording<'a> {
+#[derive(Clone, Copy, Debug)]
+pub struct Recording {
     pub episodes_per_task: usize,
     pub image_size: u32,
     pub seed: u64,
     /// Std of the Gaussian noise on the executed motion (the labels stay the expert's).
     pub noise_std: f64,
-    /// The motion dims it perturbs: "motion" (all six) or "translation" (the first three).
-    pub noise_dims: &'a str,
+    /// The motion dims it perturbs.
+    pub noise_dims: NoiseDims,
     /// Per reaching step, the chance of a spurious close of 2-5 steps (the labels stay open).
     pub gripper_noise: f64,
-    /// "fixed" (episode e from fixed init state e % 50) or "random" (from the random init state
-    /// of seed `seed * 1000000 + e`).
-    pub init_states: &'a str,
+    /// Fixed (episode e from fixed init state e % 50) or random (from the random init state of
+    /// seed `seed * 1000000 + e`).
+    pub init_states: InitStates,
 }
 
 /// Records scripted-expert demonstrations of `tasks` into `out` (format `vla_rl_envs.demos.v1`,
 /// envs/README.md), with a progress bar.
-pub fn record_demos(tasks: &[String], how: &Recording<'_>, out: &std::path::Path) -> Result<()> {
+pub fn record_demos(tasks: &[String], how: &Recording, out: &std::path::Path) -> Result<()> {
     python::init()?;
     Python::attach(|py| -> Result<()> {
         let record = py.import("vla_rl_envs.record").map_err(|e| anyhow!("{e}"))?;
@@ -118,9 +180,9 @@ pub fn record_demos(tasks: &[String], how: &Recording<'_>, out: &std::path::Path
         kwargs.set_item("image_size", how.image_size)?;
         kwargs.set_item("seed", how.seed)?;
         kwargs.set_item("noise_std", how.noise_std)?;
-        kwargs.set_item("noise_dims", how.noise_dims)?;
+        kwargs.set_item("noise_dims", how.noise_dims.name())?;
         kwargs.set_item("gripper_noise", how.gripper_noise)?;
-        kwargs.set_item("init_states", how.init_states)?;
+        kwargs.set_item("init_states", how.init_states.name())?;
         kwargs.set_item("progress", true)?;
         record
             .call_method(

@@ -7,6 +7,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 
+pub use rollout::tasks::{InitStates, NoiseDims};
+
 use crate::rl::curriculum::CurriculumConfig;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -524,48 +526,6 @@ impl ActorKind {
 impl std::fmt::Display for ActorKind {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(self.name())
-    }
-}
-
-/// `demos.init_states`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum InitStates {
-    /// Every demo from its own random layout (seed * 1e6 + e).
-    Random,
-    /// Episode e from fixed init state e % 50.
-    Fixed,
-}
-
-impl InitStates {
-    /// As the recorder (`vla_rl_envs.record`) names it.
-    pub fn name(self) -> &'static str {
-        match self {
-            InitStates::Random => "random",
-            InitStates::Fixed => "fixed",
-        }
-    }
-}
-
-/// `demos.noise_dims`: where the recording noise goes.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum NoiseDims {
-    /// All six motion dims (translation and rotation).
-    #[default]
-    Motion,
-    /// The three translations only: a rotation error of noise 0.05 (0.3 degrees) is invisible
-    /// in the image, so its correction, the rotation label, is noise the policy cannot predict.
-    Translation,
-}
-
-impl NoiseDims {
-    /// As the recorder (`vla_rl_envs.record`) names it.
-    pub fn name(self) -> &'static str {
-        match self {
-            NoiseDims::Motion => "motion",
-            NoiseDims::Translation => "translation",
-        }
     }
 }
 

@@ -316,9 +316,9 @@ fn demos_stage(
             image_size: config.env.image_size,
             seed: config.seed,
             noise_std: config.demos.noise_std,
-            noise_dims: config.demos.noise_dims.name(),
+            noise_dims: config.demos.noise_dims,
             gripper_noise: config.demos.gripper_noise,
-            init_states: config.demos.init_states.name(),
+            init_states: config.demos.init_states,
         };
         tasks::record_demos(task_names, &how, tmp)
     })?;

@@ -57,14 +57,14 @@ pub struct RecordArgs {
     #[arg(long, default_value_t = 0.0)]
     pub noise_std: f64,
     /// The motion dims --noise-std perturbs: all six, or the three translations.
-    #[arg(long, default_value = "motion", value_parser = ["motion", "translation"])]
-    pub noise_dims: String,
+    #[arg(long, default_value = "motion", value_parser = str::parse::<tasks::NoiseDims>)]
+    pub noise_dims: tasks::NoiseDims,
     /// Per reaching step, the chance of a spurious close of 2-5 steps (the labels stay open).
     #[arg(long, default_value_t = 0.0)]
     pub gripper_noise: f64,
     /// Init states: `fixed` (episode e from fixed state e % 50) or `random` (seed * 1e6 + e).
-    #[arg(long, default_value = "fixed", value_parser = ["fixed", "random"])]
-    pub init_states: String,
+    #[arg(long, default_value = "fixed", value_parser = str::parse::<tasks::InitStates>)]
+    pub init_states: tasks::InitStates,
 }
 
 pub fn run(command: EnvsCommand) -> Result<()> {
@@ -221,9 +221,9 @@ fn record(args: RecordArgs) -> Result<()> {
         image_size: args.image_size,
         seed: args.seed,
         noise_std: args.noise_std,
-        noise_dims: &args.noise_dims,
+        noise_dims: args.noise_dims,
         gripper_noise: args.gripper_noise,
-        init_states: &args.init_states,
+        init_states: args.init_states,
     };
     tasks::record_demos(&names, &how, &args.out)?;
     println!("demonstrations written to {} (index.json lists them)", args.out.display());
