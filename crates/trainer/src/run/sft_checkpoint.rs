@@ -10,7 +10,8 @@
 //!
 //! The folder is replaced whole (`atomic::folder`), so a kill mid-write leaves the previous
 //! checkpoint. The SFT stage removes it once `<run>/sft` is written. A rerun with other SFT
-//! settings, another seed or other demonstrations is refused, naming what differs.
+//! settings, another seed or other demonstrations is refused, naming what differs; only
+//! `sft.steps` may change, under a constant learning rate (the steps before are the same).
 
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -24,7 +25,7 @@ use tch::nn::VarStore;
 use tch::Tensor;
 
 use super::{atomic, checkpoint};
-use crate::config::SftConfig;
+use crate::config::{LrSchedule, SftConfig};
 use crate::optim::AdamW;
 use crate::progress::LossTracker;
 
@@ -47,8 +48,18 @@ impl SftFingerprint {
         Self { actor: actor.to_string(), seed, demo_frames, sft }
     }
 
-    /// The fields that differ, as `name = saved (this run: now)`.
-    fn differences(&self, now: &Self) -> Vec<String> {
+    /// The fields that differ, as `name = saved (this run: now)`, for a checkpoint after `step`
+    /// steps. Under a constant learning rate no step depends on the number of steps, so a run
+    /// with more steps (or fewer, down to `step`) continues the same trajectory: `sft.steps`
+    /// may then differ.
+    fn differences(&self, now: &Self, step: usize) -> Vec<String> {
+        let constant =
+            self.sft.lr_schedule == LrSchedule::Constant && now.sft.lr_schedule == LrSchedule::Constant;
+        if constant && self.sft.steps != now.sft.steps && step <= now.sft.steps {
+            let same_steps =
+                Self { sft: SftConfig { steps: now.sft.steps, ..self.sft.clone() }, ..self.clone() };
+            return same_steps.differences(now, step);
+        }
         let flat = |f: &Self| -> Vec<(String, serde_json::Value)> {
             let mut out = vec![
                 ("model.actor".to_string(), f.actor.clone().into()),
@@ -160,7 +171,7 @@ impl SftCheckpoints {
             bail!("{}: format {:?}, expected {FORMAT:?}", path.display(), state.format);
         }
         if let Some(now) = &self.fingerprint {
-            let differences = state.fingerprint.differences(now);
+            let differences = state.fingerprint.differences(now, state.step);
             if !differences.is_empty() {
                 bail!(
                     "{} holds another SFT run's checkpoint (step {}):\n  {}\nrerun with those settings \
@@ -228,7 +239,6 @@ impl SftCheckpoints {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::LrSchedule;
 
     fn sft() -> SftConfig {
         SftConfig {
@@ -246,12 +256,30 @@ mod tests {
     fn a_fingerprint_names_what_differs_and_ignores_the_checkpoint_interval() {
         let a = SftFingerprint::new("openvla", 0, 500, &sft());
         let same = SftFingerprint::new("openvla", 0, 500, &SftConfig { checkpoint_every: 3, ..sft() });
-        assert!(a.differences(&same).is_empty());
+        assert!(a.differences(&same, 50).is_empty());
         let b = SftFingerprint::new("openvla", 1, 500, &SftConfig { lr: 1e-3, ..sft() });
-        let d = a.differences(&b);
+        let d = a.differences(&b, 50);
         assert_eq!(d.len(), 2, "{d:?}");
         assert!(d[0].starts_with("seed = 0 (this run: 1)"), "{d:?}");
         assert!(d[1].starts_with("sft.lr = 0.0003 (this run: 0.001)"), "{d:?}");
+    }
+
+    /// A constant-rate SFT may be continued to more steps (or fewer, not below the checkpoint);
+    /// a cosine one may not: its rate at every step depends on the total.
+    #[test]
+    fn only_a_constant_rate_sft_may_change_its_step_count() {
+        let at = |steps, lr_schedule| {
+            SftFingerprint::new("openvla", 0, 500, &SftConfig { steps, lr_schedule, ..sft() })
+        };
+        let constant = at(100, LrSchedule::Constant);
+        assert!(constant.differences(&at(300, LrSchedule::Constant), 50).is_empty());
+        assert!(constant.differences(&at(60, LrSchedule::Constant), 50).is_empty());
+        assert_eq!(
+            constant.differences(&at(40, LrSchedule::Constant), 50),
+            ["sft.steps = 100 (this run: 40)"]
+        );
+        let cosine = at(100, LrSchedule::Cosine);
+        assert_eq!(cosine.differences(&at(300, LrSchedule::Cosine), 50), ["sft.steps = 100 (this run: 300)"]);
     }
 
     /// Ten steps straight and five + five through a checkpoint on disk end with the same
