@@ -35,6 +35,8 @@ const FORMAT: &str = "vla_rl.sft_checkpoint.v1";
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SftFingerprint {
     pub actor: String,
+    /// `model.init` (or the HyperVLA config): the variables SFT does not train come from it.
+    pub init: String,
     pub seed: u64,
     /// Demonstration frames (steps) SFT samples from.
     pub demo_frames: usize,
@@ -43,9 +45,9 @@ pub struct SftFingerprint {
 }
 
 impl SftFingerprint {
-    pub fn new(actor: impl ToString, seed: u64, demo_frames: usize, sft: &SftConfig) -> Self {
+    pub fn new(actor: impl ToString, init: &str, seed: u64, demo_frames: usize, sft: &SftConfig) -> Self {
         let sft = SftConfig { checkpoint_every: 0, ..sft.clone() };
-        Self { actor: actor.to_string(), seed, demo_frames, sft }
+        Self { actor: actor.to_string(), init: init.to_string(), seed, demo_frames, sft }
     }
 
     /// The fields that differ, as `name = saved (this run: now)`, for a checkpoint after `step`
@@ -53,16 +55,12 @@ impl SftFingerprint {
     /// with more steps (or fewer, down to `step`) continues the same trajectory: `sft.steps`
     /// may then differ.
     fn differences(&self, now: &Self, step: usize) -> Vec<String> {
-        let constant =
-            self.sft.lr_schedule == LrSchedule::Constant && now.sft.lr_schedule == LrSchedule::Constant;
-        if constant && self.sft.steps != now.sft.steps && step <= now.sft.steps {
-            let same_steps =
-                Self { sft: SftConfig { steps: now.sft.steps, ..self.sft.clone() }, ..self.clone() };
-            return same_steps.differences(now, step);
-        }
+        let constant = [self, now].iter().all(|f| f.sft.lr_schedule == LrSchedule::Constant);
+        let steps_may_differ = constant && step <= now.sft.steps;
         let flat = |f: &Self| -> Vec<(String, serde_json::Value)> {
             let mut out = vec![
                 ("model.actor".to_string(), f.actor.clone().into()),
+                ("the initial actor (model.init)".to_string(), f.init.clone().into()),
                 ("seed".to_string(), f.seed.into()),
                 ("demonstration frames".to_string(), f.demo_frames.into()),
             ];
@@ -74,7 +72,7 @@ impl SftFingerprint {
         flat(self)
             .into_iter()
             .zip(flat(now))
-            .filter(|(a, b)| a.1 != b.1)
+            .filter(|((name, saved), (_, now))| saved != now && !(steps_may_differ && name == "sft.steps"))
             .map(|((name, saved), (_, now))| format!("{name} = {saved} (this run: {now})"))
             .collect()
     }
@@ -254,14 +252,20 @@ mod tests {
 
     #[test]
     fn a_fingerprint_names_what_differs_and_ignores_the_checkpoint_interval() {
-        let a = SftFingerprint::new("openvla", 0, 500, &sft());
-        let same = SftFingerprint::new("openvla", 0, 500, &SftConfig { checkpoint_every: 3, ..sft() });
+        let a = SftFingerprint::new("openvla", "tiny", 0, 500, &sft());
+        let same =
+            SftFingerprint::new("openvla", "tiny", 0, 500, &SftConfig { checkpoint_every: 3, ..sft() });
         assert!(a.differences(&same, 50).is_empty());
-        let b = SftFingerprint::new("openvla", 1, 500, &SftConfig { lr: 1e-3, ..sft() });
+        let b = SftFingerprint::new("openvla", "tiny", 1, 500, &SftConfig { lr: 1e-3, ..sft() });
         let d = a.differences(&b, 50);
         assert_eq!(d.len(), 2, "{d:?}");
         assert!(d[0].starts_with("seed = 0 (this run: 1)"), "{d:?}");
         assert!(d[1].starts_with("sft.lr = 0.0003 (this run: 0.001)"), "{d:?}");
+        let elsewhere = SftFingerprint::new("openvla", "ckpt/dir", 0, 500, &sft());
+        assert_eq!(
+            a.differences(&elsewhere, 50),
+            [r#"the initial actor (model.init) = "tiny" (this run: "ckpt/dir")"#]
+        );
     }
 
     /// A constant-rate SFT may be continued to more steps (or fewer, not below the checkpoint);
@@ -269,7 +273,7 @@ mod tests {
     #[test]
     fn only_a_constant_rate_sft_may_change_its_step_count() {
         let at = |steps, lr_schedule| {
-            SftFingerprint::new("openvla", 0, 500, &SftConfig { steps, lr_schedule, ..sft() })
+            SftFingerprint::new("openvla", "tiny", 0, 500, &SftConfig { steps, lr_schedule, ..sft() })
         };
         let constant = at(100, LrSchedule::Constant);
         assert!(constant.differences(&at(300, LrSchedule::Constant), 50).is_empty());
@@ -322,7 +326,7 @@ mod tests {
         let whole_draws = run(&mut whole, &SftCheckpoints::none(), 10);
 
         let tmp = tempfile::tempdir().unwrap();
-        let fp = SftFingerprint::new("openvla", 7, 1, &config);
+        let fp = SftFingerprint::new("openvla", "tiny", 7, 1, &config);
         let ckpt = SftCheckpoints::new(tmp.path().join("sft-checkpoint"), 5, fp.clone(), true);
         tch::manual_seed(0);
         let mut first = VarStore::new(tch::Device::Cpu);
@@ -339,7 +343,7 @@ mod tests {
         let refusing = SftCheckpoints::new(
             tmp.path().join("sft-checkpoint"),
             5,
-            SftFingerprint::new("openvla", 7, 1, &other),
+            SftFingerprint::new("openvla", "tiny", 7, 1, &other),
             true,
         );
         let mut vs = VarStore::new(tch::Device::Cpu);
