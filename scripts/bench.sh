@@ -42,11 +42,13 @@ if [ -n "${BENCH_QUICK:-}" ]; then
   # A smoke run of this script (seconds of benchmarking, meaningless figures): BENCH_QUICK=1.
   section decode "$bin" bench decode --configs tiny --batches 2 --reps 1 --threads "$threads"
   section update "$bin" bench update --configs tiny --batches 4 --reps 1 --threads "$threads"
+  section sft "$bin" bench sft --batch 4 --steps 2 --reps 1 --threads "$threads"
   section envs "$bin" envs bench --tasks tabletop_40 --workers 1,2 --envs 2 --steps 5 --image-size 64
   section rollout "$bin" bench rollout --envs 2 --steps 2 --warmup 1 --threads "$threads" --baseline
 else
   section decode "$bin" bench decode --configs tiny,small --batches 1,16,64 --threads "$threads"
   section update "$bin" bench update --configs tiny --batches 64 --reps 5 --threads "$threads"
+  section sft "$bin" bench sft --steps 30 --reps 10 --threads "$threads"
   section envs "$bin" envs bench --tasks tabletop_40 --workers 1,2 --envs 32 --steps 100 --image-size 64
   section rollout "$bin" bench rollout --tasks tabletop_40 --envs 32 --workers 2 --image-size 64 \
     --steps 200 --warmup 5 --threads "$threads" --baseline

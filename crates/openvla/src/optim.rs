@@ -1,10 +1,19 @@
 //! AdamW (Loshchilov & Hutter) over a VarStore, with its state in plain tensors so a checkpoint
 //! can save and restore it exactly (tch's optimisers keep theirs inside libtorch, out of reach).
+//!
+//! Tall variables are updated row by row where gradients have ever arrived: the OpenVLA loss
+//! takes the logits of the 256 action tokens only, so 31,808 of the LM head's 32,064 rows never
+//! get a gradient, yet a dense sweep over them was most of the tiny model's optimiser time. A
+//! row that never had a gradient has both moments zero, so the dense rule leaves it unchanged
+//! too: the trajectory is the dense one, bit for bit.
 
 use std::collections::BTreeMap;
 
 use anyhow::{bail, Result};
 use tch::{nn, Kind, Tensor};
+
+/// Variables with at least this many rows are updated on their touched rows only.
+pub const ROW_SPARSE_MIN_ROWS: i64 = 4096;
 
 pub struct AdamW {
     /// Trainable variables by name, in name order (the order of every sweep below).
@@ -12,6 +21,10 @@ pub struct AdamW {
     /// First and second moments, allocated on a variable's first gradient.
     m: BTreeMap<String, Tensor>,
     v: BTreeMap<String, Tensor>,
+    /// Tall variables: the rows whose gradient has ever been non-zero.
+    rows: BTreeMap<String, TouchedRows>,
+    /// Variables with at least this many rows (and two dimensions) are updated row-sparsely.
+    row_sparse_min_rows: i64,
     pub steps: i64,
     pub lr: f64,
     pub beta1: f64,
@@ -28,6 +41,8 @@ impl AdamW {
             params,
             m: BTreeMap::new(),
             v: BTreeMap::new(),
+            rows: BTreeMap::new(),
+            row_sparse_min_rows: ROW_SPARSE_MIN_ROWS,
             steps: 0,
             lr,
             beta1: 0.9,
@@ -40,6 +55,26 @@ impl AdamW {
     pub fn eps(mut self, eps: f64) -> Self {
         self.eps = eps;
         self
+    }
+
+    /// Variables with at least `rows` rows are updated on their touched rows only (`i64::MAX`:
+    /// every variable densely, the reference the row-sparse path is tested and benchmarked
+    /// against).
+    pub fn row_sparse_from(mut self, rows: i64) -> Self {
+        self.row_sparse_min_rows = rows;
+        self
+    }
+
+    fn is_row_sparse(&self, p: &Tensor) -> bool {
+        p.dim() == 2 && p.size()[0] >= self.row_sparse_min_rows
+    }
+
+    /// The touched rows of a tall variable after adding those of its gradient `g`.
+    fn touched_rows(&mut self, name: &str, g: &Tensor) -> Tensor {
+        let now = g.ne(0.0).any_dim(1, false);
+        let entry = self.rows.entry(name.to_string()).or_insert_with(|| TouchedRows::none(&now));
+        entry.add(&now);
+        entry.index.shallow_clone()
     }
 
     /// Variables that receive gradients (frozen ones, `requires_grad == false`, are skipped).
@@ -61,22 +96,50 @@ impl AdamW {
     }
 
     /// The global L2 norm of the gradients; scales them to at most `max` (if `max` > 0).
-    pub fn clip_grad_norm(&self, max: f64) -> f64 {
+    pub fn clip_grad_norm(&mut self, max: f64) -> f64 {
         tch::no_grad(|| {
-            let squares: Vec<Tensor> =
-                self.with_grads().map(|(_, _, g)| g.square().sum(Kind::Double)).collect();
+            // Tall variables by their touched rows: the others are exactly zero.
+            let grads = self.grads_by_rows();
+            let squares: Vec<Tensor> = grads
+                .iter()
+                .map(|(_, g, rows)| match rows {
+                    Some(rows) => g.index_select(0, rows).square().sum(Kind::Double),
+                    None => g.square().sum(Kind::Double),
+                })
+                .collect();
             if squares.is_empty() {
                 return 0.0;
             }
             let norm = Tensor::stack(&squares, 0).sum(Kind::Double).sqrt().double_value(&[]);
             if max > 0.0 && norm > max {
                 let scale = max / (norm + 1e-6);
-                for (_, _, mut g) in self.with_grads() {
-                    let _ = g.g_mul_scalar_(scale);
+                for (_, mut g, rows) in grads {
+                    match rows {
+                        Some(rows) => {
+                            let scaled = g.index_select(0, &rows) * scale;
+                            let _ = g.index_copy_(0, &rows, &scaled);
+                        }
+                        None => {
+                            let _ = g.g_mul_scalar_(scale);
+                        }
+                    }
                 }
             }
             norm
         })
+    }
+
+    /// Every gradient, with the touched rows of the tall variables' (updated from it).
+    fn grads_by_rows(&mut self) -> Vec<(String, Tensor, Option<Tensor>)> {
+        let grads: Vec<(String, Tensor, Tensor)> =
+            self.with_grads().map(|(n, p, g)| (n.clone(), p.shallow_clone(), g)).collect();
+        grads
+            .into_iter()
+            .map(|(name, p, g)| {
+                let rows = self.is_row_sparse(&p).then(|| self.touched_rows(&name, &g));
+                (name, g, rows)
+            })
+            .collect()
     }
 
     pub fn step(&mut self) {
@@ -85,21 +148,38 @@ impl AdamW {
         let (b1, b2) = (self.beta1, self.beta2);
         let bias2 = 1.0 - b2.powf(t);
         let step_size = self.lr / (1.0 - b1.powf(t));
+        let (lr, weight_decay, eps) = (self.lr, self.weight_decay, self.eps);
         tch::no_grad(|| {
             let grads: Vec<(String, Tensor, Tensor)> =
                 self.with_grads().map(|(n, p, g)| (n.clone(), p.shallow_clone(), g)).collect();
             for (name, mut p, g) in grads {
+                let rows = self.is_row_sparse(&p).then(|| self.touched_rows(&name, &g));
                 let m = self.m.entry(name.clone()).or_insert_with(|| p.zeros_like());
-                let _ = m.g_mul_scalar_(b1);
-                let _ = m.g_add_(&(&g * (1.0 - b1)));
                 let v = self.v.entry(name.clone()).or_insert_with(|| p.zeros_like());
-                let _ = v.g_mul_scalar_(b2);
-                let _ = v.g_add_(&(g.square() * (1.0 - b2)));
-                let update = &self.m[&name] / ((&self.v[&name] / bias2).sqrt() + self.eps) * step_size;
-                if self.weight_decay > 0.0 {
-                    let _ = p.g_mul_scalar_(1.0 - self.lr * self.weight_decay);
+                if weight_decay > 0.0 {
+                    let _ = p.g_mul_scalar_(1.0 - lr * weight_decay);
                 }
-                let _ = p.g_sub_(&update);
+                match rows {
+                    // The same elementwise operations on the touched rows alone.
+                    Some(rows) => {
+                        let g = g.index_select(0, &rows);
+                        let m_rows = m.index_select(0, &rows) * b1 + &g * (1.0 - b1);
+                        let v_rows = v.index_select(0, &rows) * b2 + g.square() * (1.0 - b2);
+                        let update = &m_rows / ((&v_rows / bias2).sqrt() + eps) * step_size;
+                        let p_rows = p.index_select(0, &rows) - update;
+                        let _ = m.index_copy_(0, &rows, &m_rows);
+                        let _ = v.index_copy_(0, &rows, &v_rows);
+                        let _ = p.index_copy_(0, &rows, &p_rows);
+                    }
+                    None => {
+                        let _ = m.g_mul_scalar_(b1);
+                        let _ = m.g_add_(&(&g * (1.0 - b1)));
+                        let _ = v.g_mul_scalar_(b2);
+                        let _ = v.g_add_(&(g.square() * (1.0 - b2)));
+                        let update = &*m / ((&*v / bias2).sqrt() + eps) * step_size;
+                        let _ = p.g_sub_(&update);
+                    }
+                }
             }
         });
     }
@@ -128,8 +208,41 @@ impl AdamW {
                 _ => bail!("optimizer state `{key}`: expected an m. or v. prefix"),
             };
         }
-        (self.m, self.v, self.steps) = (m, v, steps);
+        // A row with both moments zero moves no more than an untouched one: the touched rows
+        // are those with a non-zero moment.
+        let mut rows = BTreeMap::new();
+        for (name, p) in &self.params {
+            if let (true, Some(m), Some(v)) = (self.is_row_sparse(p), m.get(name), v.get(name)) {
+                let touched: Tensor = m.ne(0.0).logical_or(&v.ne(0.0)).any_dim(1, false);
+                let mut entry = TouchedRows::none(&touched);
+                entry.add(&touched);
+                rows.insert(name.clone(), entry);
+            }
+        }
+        (self.m, self.v, self.rows, self.steps) = (m, v, rows, steps);
         Ok(())
+    }
+}
+
+/// The rows of a tall variable whose gradient has ever been non-zero.
+struct TouchedRows {
+    /// bool [rows].
+    mask: Tensor,
+    /// int64 [touched]: the true entries of `mask`, ascending.
+    index: Tensor,
+}
+
+impl TouchedRows {
+    fn none(like: &Tensor) -> Self {
+        Self { mask: like.zeros_like(), index: Tensor::zeros([0], (Kind::Int64, like.device())) }
+    }
+
+    fn add(&mut self, now: &Tensor) {
+        // Most steps touch no new row: the index is rebuilt only when one appears.
+        if now.logical_and(&self.mask.logical_not()).any().int64_value(&[]) != 0 {
+            self.mask = self.mask.logical_or(now);
+            self.index = self.mask.nonzero().squeeze_dim(1);
+        }
     }
 }
 
@@ -158,6 +271,51 @@ mod tests {
             let got = w.double_value(&[0]);
             assert!((got - p).abs() < 1e-5, "step {t}: {got} vs {p}");
         }
+    }
+
+    /// The row-sparse update of a tall variable is the dense one bit for bit: rows that get a
+    /// gradient from the first step, one that first gets one later, clipping, weight decay, and
+    /// a restart from saved state, which must find the touched rows again.
+    #[test]
+    fn row_sparse_updates_match_the_dense_rule_exactly() {
+        let rows = ROW_SPARSE_MIN_ROWS + 7;
+        let start: Vec<f32> = (0..rows * 3).map(|i| ((i * 37 % 101) as f32 - 50.0) / 100.0).collect();
+        let make = || {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let w = vs.root().var("head", &[rows, 3], nn::Init::Const(0.0));
+            tch::no_grad(|| w.view([-1]).copy_(&Tensor::from_slice(&start)));
+            (vs, w)
+        };
+        // Rows 10..14 from the start, row `rows - 1` from step 4 on.
+        let train = |w: &Tensor, opt: &mut AdamW, steps: std::ops::Range<i64>| {
+            for step in steps {
+                opt.zero_grad();
+                let mut loss = (w.narrow(0, 10, 4) * (step as f64 + 1.0)).square().sum(Kind::Float);
+                if step >= 4 {
+                    loss += w.narrow(0, rows - 1, 1).sum(Kind::Float) * 3.0;
+                }
+                loss.backward();
+                opt.clip_grad_norm(2.0);
+                opt.step();
+            }
+        };
+        let (dense_vs, dense_w) = make();
+        let mut dense = AdamW::new(&dense_vs, 0.05, 0.01).row_sparse_from(i64::MAX);
+        train(&dense_w, &mut dense, 0..8);
+
+        let (sparse_vs, sparse_w) = make();
+        let mut sparse = AdamW::new(&sparse_vs, 0.05, 0.01);
+        train(&sparse_w, &mut sparse, 0..5);
+        assert_eq!(sparse.rows["head"].index.size(), [5], "rows 10..14 and the last");
+        let saved: Vec<(String, Tensor)> =
+            sparse.state_tensors().into_iter().map(|(n, t)| (n, t.copy())).collect();
+        let mut resumed = AdamW::new(&sparse_vs, 0.05, 0.01);
+        resumed.load_state(saved, sparse.steps).unwrap();
+        train(&sparse_w, &mut resumed, 5..8);
+
+        assert!(sparse_w.equal(&dense_w), "row-sparse AdamW left the dense trajectory");
+        let moved = sparse_w.view([-1]).ne_tensor(&Tensor::from_slice(&start)).view([rows, 3]);
+        assert_eq!(moved.any_dim(1, false).sum(Kind::Int64).int64_value(&[]), rows, "decay moves every row");
     }
 
     #[test]

@@ -6,6 +6,7 @@ pub mod allreduce;
 pub mod decode;
 pub mod rollout;
 pub mod serve;
+pub mod sft;
 pub mod update;
 
 use std::path::{Path, PathBuf};
@@ -21,6 +22,9 @@ use trainer::config::DeviceChoice;
 pub enum BenchCommand {
     /// OpenVLA action decoding (vision + projector + prefill + 6 cached steps), Rust vs Python.
     Decode(decode::DecodeBenchArgs),
+    /// Seconds per SFT step of the OpenVLA actor through the trainer's loop, and AdamW's share
+    /// of it (row-sparse, as the trainer runs it, against a dense sweep).
+    Sft(sft::SftBenchArgs),
     /// The PPO update's scoring pass (teacher-forced log-probs + backward) per minibatch: from
     /// images with trainable vision, and from cached patch embeddings with frozen vision.
     Update(BenchCaseArgs),
@@ -128,6 +132,7 @@ pub fn write_json(path: &Path, value: &Value) -> Result<()> {
 pub fn run(command: BenchCommand) -> Result<()> {
     match command {
         BenchCommand::Decode(args) => decode::run(args),
+        BenchCommand::Sft(args) => sft::run(args),
         BenchCommand::Update(args) => update::run(args),
         BenchCommand::Actor(args) => actor::run(args),
         BenchCommand::Rollout(args) => rollout::run(args),
