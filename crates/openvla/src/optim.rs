@@ -5,7 +5,8 @@
 //! takes the logits of the 256 action tokens only, so 31,808 of the LM head's 32,064 rows never
 //! get a gradient, yet a dense sweep over them was most of the tiny model's optimiser time. A
 //! row that never had a gradient has both moments zero, so the dense rule leaves it unchanged
-//! too: the trajectory is the dense one, bit for bit.
+//! too: the touched rows get the dense rule's elementwise update (the clipping norm sums the
+//! same squares in another order).
 
 use std::collections::BTreeMap;
 
