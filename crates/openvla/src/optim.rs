@@ -36,8 +36,15 @@ pub struct AdamW {
 
 impl AdamW {
     pub fn new(vs: &nn::VarStore, lr: f64, weight_decay: f64) -> Self {
-        let mut params: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+        Self::over(&[vs], lr, weight_decay)
+    }
+
+    /// One optimiser over the variables of several stores (e.g. a model and an auxiliary head
+    /// trained with it); their names must differ.
+    pub fn over(stores: &[&nn::VarStore], lr: f64, weight_decay: f64) -> Self {
+        let mut params: Vec<(String, Tensor)> = stores.iter().flat_map(|vs| vs.variables()).collect();
         params.sort_by(|a, b| a.0.cmp(&b.0));
+        assert!(params.windows(2).all(|w| w[0].0 != w[1].0), "AdamW::over: a variable name in two stores");
         Self {
             params,
             m: BTreeMap::new(),

@@ -180,6 +180,13 @@ pub struct SftConfig {
     /// exactly (weights, AdamW moments, the batch generator); 0: none.
     #[serde(default = "default_sft_checkpoint_every")]
     pub checkpoint_every: usize,
+    /// Above 0: an auxiliary loss, weighted by this, on top of the action tokens' cross-entropy: the
+    /// LLM's hidden state at the first action position (the critic's input) regresses, through
+    /// a linear head, the positions of the scene objects the instruction names (the object,
+    /// then the destination; `DemoSet::goal_targets`). It trains what a multi-task policy
+    /// must learn, which object the words name. OpenVLA actor only; 0: off.
+    #[serde(default)]
+    pub goal_position_coef: f64,
 }
 
 fn default_sft_checkpoint_every() -> usize {
@@ -421,6 +428,16 @@ impl TrainConfig {
                 self.vision.steps > 0 && self.model.actor == ActorKind::Hypervla,
                 "vision.steps > 0: the vision stage trains the OpenVLA actor's towers, and model.actor = \
                  \"hypervla\" has its own image encoder (set vision.steps = 0)"
+                    .to_string(),
+            ),
+            (
+                !finite_nonneg(self.sft.goal_position_coef),
+                format!("sft.goal_position_coef = {}: expected a finite number ≥ 0", self.sft.goal_position_coef),
+            ),
+            (
+                self.sft.goal_position_coef > 0.0 && self.model.actor == ActorKind::Hypervla,
+                "sft.goal_position_coef > 0: the goal-position loss reads the OpenVLA actor's LLM hidden \
+                 state, which model.actor = \"hypervla\" has not (set sft.goal_position_coef = 0)"
                     .to_string(),
             ),
             (!finite_nonneg(self.sft.lr) || !finite_nonneg(self.sft.weight_decay), format!("sft.lr = {} and sft.weight_decay = {}: expected finite numbers ≥ 0", self.sft.lr, self.sft.weight_decay)),

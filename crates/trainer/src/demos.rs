@@ -36,6 +36,17 @@ pub struct SceneTargets {
     pub values: Tensor,
 }
 
+/// What the goal-position loss (`sft.goal_position_coef`) regresses from each sample: the
+/// position of the first scene entity its instruction names (`goal0`, the object to move: x, y,
+/// z) and of the second (`goal1`, the destination: x, y), e.g. the red cube's and the plate's
+/// for "put the red cube on the plate".
+pub struct GoalTargets {
+    /// `goal0.x` ... `goal1.y`.
+    pub names: Vec<String>,
+    /// f32 [N, 5]; NaN where the instruction names no second entity (or it has no such column).
+    pub values: Tensor,
+}
+
 /// Column names of the built-in suite's and LIBERO's 8-wide proprio (envs/README.md).
 pub const PROPRIO_NAMES: [&str; 8] =
     ["ee.x", "ee.y", "ee.z", "ee.roll", "ee.pitch", "ee.yaw", "finger_left", "finger_right"];
@@ -163,6 +174,48 @@ impl DemoSet {
         self.instruction_ids.is_empty()
     }
 
+    /// The goal-position targets (`GoalTargets`), from the scene state's columns and the
+    /// entities each instruction names; an instruction that names none is an error naming it.
+    pub fn goal_targets(&self) -> Result<GoalTargets> {
+        let scene = self.scene.as_ref().map_err(|why| anyhow::anyhow!("{why}"))?;
+        let column = |name: &str| scene.names.iter().position(|n| n == name);
+        let mut entities: Vec<&str> = Vec::new();
+        for name in &scene.names {
+            if let Some((entity, _)) = name.rsplit_once('.') {
+                if !PROPRIO_NAMES.contains(&name.as_str())
+                    && entity != "proprio"
+                    && !entities.contains(&entity)
+                {
+                    entities.push(entity);
+                }
+            }
+        }
+        let axes: [(usize, &str); 5] = [(0, "x"), (0, "y"), (0, "z"), (1, "x"), (1, "y")];
+        // Per instruction, the scene columns of its five targets (None: no such entity or axis).
+        let mut columns: Vec<[Option<usize>; 5]> = Vec::new();
+        for instruction in &self.instructions {
+            let named = named_entities(instruction, &entities);
+            ensure!(
+                !named.is_empty(),
+                "sft.goal_position_coef > 0: the instruction {instruction:?} names none of the scene's \
+                 objects and fixtures ({})",
+                entities.join(", ")
+            );
+            columns.push(axes.map(|(k, axis)| named.get(k).and_then(|e| column(&format!("{e}.{axis}")))));
+        }
+        let values = Vec::<f32>::try_from(scene.values.flatten(0, -1))?;
+        let width = scene.names.len();
+        let rows: Vec<f32> = (0..self.len())
+            .flat_map(|i| {
+                columns[self.instruction_ids[i]].map(|c| c.map_or(f32::NAN, |c| values[i * width + c]))
+            })
+            .collect();
+        Ok(GoalTargets {
+            names: axes.iter().map(|(k, axis)| format!("goal{k}.{axis}")).collect(),
+            values: Tensor::from_slice(&rows).view([self.len() as i64, 5]),
+        })
+    }
+
     /// OpenVLA's normalisation statistics of the actions (`action_stats`).
     pub fn action_stats(&self) -> ActionStats {
         action_stats(&self.actions)
@@ -180,6 +233,33 @@ impl DemoSet {
             .collect();
         Ok(Tensor::from_slice(&tokens).view([-1, 7]))
     }
+}
+
+/// The entities (scene names such as `red_cube`, read as "red cube") that `instruction` names,
+/// in the order it names them; a name inside a longer one that is also named ("block" in
+/// "green block") does not count on its own.
+pub fn named_entities<'a>(instruction: &str, entities: &[&'a str]) -> Vec<&'a str> {
+    let text = instruction.to_lowercase();
+    let is_word = |c: char| c.is_alphanumeric();
+    let mut found: Vec<(usize, usize, &str)> = Vec::new();
+    for &entity in entities {
+        let phrase = entity.replace('_', " ").to_lowercase();
+        let hit = text.match_indices(&phrase).find(|&(at, _)| {
+            let before = text[..at].chars().next_back().is_none_or(|c| !is_word(c));
+            let after = text[at + phrase.len()..].chars().next().is_none_or(|c| !is_word(c));
+            before && after
+        });
+        if let Some((at, _)) = hit {
+            found.push((at, at + phrase.len(), entity));
+        }
+    }
+    let inside = |a: &(usize, usize, &str), b: &(usize, usize, &str)| {
+        a != b && b.0 <= a.0 && a.1 <= b.1 && (b.1 - b.0) > (a.1 - a.0)
+    };
+    let mut named: Vec<(usize, usize, &str)> =
+        found.iter().filter(|a| !found.iter().any(|b| inside(a, b))).copied().collect();
+    named.sort();
+    named.into_iter().map(|(_, _, e)| e).collect()
 }
 
 /// q01/q99 of each action dimension of `actions` [N, 7] (OpenVLA's normalisation statistics:
@@ -310,6 +390,51 @@ mod tests {
         write(dir.path(), &[b, Episode::still("s/old", 2, true)]).unwrap();
         let why = DemoSet::load(dir.path()).unwrap().scene.err().unwrap();
         assert!(why.contains("s/old/0001.safetensors has no `scene_state`"), "{why}");
+    }
+
+    #[test]
+    fn an_instruction_names_its_entities_in_order_and_whole_words_only() {
+        let entities = ["plate", "red_cube", "green_block", "block", "basket"];
+        let named = |i: &str| named_entities(i, &entities);
+        assert_eq!(named("put the red cube on the plate"), ["red_cube", "plate"]);
+        assert_eq!(named("stack the red cube on the green block"), ["red_cube", "green_block"]);
+        assert_eq!(named("Pick up the green block and lift it"), ["green_block"]);
+        assert_eq!(named("put the block in the basket"), ["block", "basket"]);
+        assert_eq!(named("move the plates"), Vec::<&str>::new(), "not inside another word");
+    }
+
+    /// The goal targets: the first named entity's x, y, z, the second's x, y; NaN where a
+    /// task names one; an instruction naming nothing is refused by name.
+    #[test]
+    fn goal_targets_follow_the_instruction_and_name_one_that_names_nothing() {
+        use rollout::demos::SceneState;
+        let names: Vec<String> =
+            ["red_cube.x", "red_cube.y", "red_cube.z", "plate.x", "plate.y"].map(String::from).to_vec();
+        let dir = tempfile::tempdir().unwrap();
+        let mut put = Episode::still("s/put", 2, true);
+        put.instruction = "put the red cube on the plate".into();
+        put.scene_state =
+            Some(SceneState { names: names.clone(), rows: vec![vec![1.0, 2.0, 3.0, 4.0, 5.0]; 2] });
+        let mut lift = Episode::still("s/lift", 1, true);
+        lift.instruction = "lift the red cube".into();
+        lift.scene_state =
+            Some(SceneState { names: names.clone(), rows: vec![vec![6.0, 7.0, 8.0, 9.0, 10.0]] });
+        write(dir.path(), &[put, lift]).unwrap();
+        let set = DemoSet::load(dir.path()).unwrap();
+        let goal = set.goal_targets().unwrap();
+        assert_eq!(goal.names, ["goal0.x", "goal0.y", "goal0.z", "goal1.x", "goal1.y"]);
+        let row = |i: i64| Vec::<f32>::try_from(goal.values.get(i)).unwrap();
+        assert_eq!(row(1), [1.0, 2.0, 3.0, 4.0, 5.0]);
+        assert_eq!(row(2)[..3], [6.0, 7.0, 8.0]);
+        assert!(row(2)[3].is_nan() && row(2)[4].is_nan(), "the lift names no destination: {:?}", row(2));
+
+        let dir = tempfile::tempdir().unwrap();
+        let mut odd = Episode::still("s/odd", 1, true);
+        odd.instruction = "wave".into();
+        odd.scene_state = Some(SceneState { names, rows: vec![vec![0.0; 5]] });
+        write(dir.path(), &[odd]).unwrap();
+        let err = format!("{:#}", DemoSet::load(dir.path()).unwrap().goal_targets().err().unwrap());
+        assert!(err.contains("\"wave\" names none") && err.contains("red_cube, plate"), "{err}");
     }
 
     #[test]

@@ -184,11 +184,16 @@ fn load_into(dir: &Path, policy: &mut dyn Actor) -> Result<Restored> {
 
 /// Copies the tensors of `path` into `vs`'s trained variables (names and shapes must match).
 pub(crate) fn copy_into(path: &Path, vs: &mut nn::VarStore) -> Result<()> {
+    copy_into_stores(path, &mut [vs])
+}
+
+/// `copy_into` for the trained variables of several stores together (names must differ).
+pub(crate) fn copy_into_stores(path: &Path, stores: &mut [&mut nn::VarStore]) -> Result<()> {
     let saved: std::collections::BTreeMap<String, Tensor> = Tensor::read_safetensors(path)
         .with_context(|| format!("reading {}", path.display()))?
         .into_iter()
         .collect();
-    let vars: std::collections::BTreeMap<String, Tensor> = trained(vs).into_iter().collect();
+    let vars: std::collections::BTreeMap<String, Tensor> = stores.iter().flat_map(|vs| trained(vs)).collect();
     let mut problems = Vec::new();
     for (name, var) in &vars {
         match saved.get(name) {

@@ -117,18 +117,23 @@ impl SftCheckpoints {
         Self { dir: None, every: 0, fingerprint: None, writes: false }
     }
 
-    /// The loop's optimiser, generator and loss tracker: from the checkpoint if there is one
-    /// (its weights copied into `vs`), else fresh from `seed`. Every rank must find the same.
+    /// The loop's optimiser (over the trained variables of `stores`: the actor's, and an
+    /// auxiliary head's if SFT trains one), generator and loss tracker: from the checkpoint if
+    /// there is one (its weights copied into the stores), else fresh from `seed`. Every rank
+    /// must find the same.
     pub fn start(
         &self,
-        vs: &mut VarStore,
+        stores: &mut [&mut VarStore],
         config: &SftConfig,
         seed: u64,
         group: &ProcessGroup,
     ) -> Result<SftLoop> {
-        let mut opt = AdamW::new(vs, config.lr, config.weight_decay);
+        let mut opt = {
+            let shared: Vec<&VarStore> = stores.iter().map(|vs| &**vs).collect();
+            AdamW::over(&shared, config.lr, config.weight_decay)
+        };
         let state = match &self.dir {
-            Some(dir) if dir.join("state.json").is_file() => Some(self.restore(dir, vs, &mut opt)?),
+            Some(dir) if dir.join("state.json").is_file() => Some(self.restore(dir, stores, &mut opt)?),
             _ => None,
         };
         let start = state.as_ref().map_or(0, |s| s.step);
@@ -160,7 +165,7 @@ impl SftCheckpoints {
         })
     }
 
-    fn restore(&self, dir: &Path, vs: &mut VarStore, opt: &mut AdamW) -> Result<State> {
+    fn restore(&self, dir: &Path, stores: &mut [&mut VarStore], opt: &mut AdamW) -> Result<State> {
         let path = dir.join("state.json");
         let text = fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
         let state: State =
@@ -181,7 +186,7 @@ impl SftCheckpoints {
                 );
             }
         }
-        checkpoint::copy_into(&dir.join("weights.safetensors"), vs)
+        checkpoint::copy_into_stores(&dir.join("weights.safetensors"), stores)
             .with_context(|| format!("loading the SFT checkpoint {}", dir.display()))?;
         let moments = dir.join("optimizer.safetensors");
         let moments =
@@ -193,7 +198,7 @@ impl SftCheckpoints {
 
     /// After `done` steps of `steps`: rank 0 writes a checkpoint every `every` steps (none at the
     /// end: the SFT stage writes `<run>/sft` then).
-    pub fn after_step(&self, done: usize, steps: usize, vs: &VarStore, state: &SftLoop) -> Result<()> {
+    pub fn after_step(&self, done: usize, steps: usize, stores: &[&VarStore], state: &SftLoop) -> Result<()> {
         let (Some(dir), Some(fingerprint)) = (&self.dir, &self.fingerprint) else { return Ok(()) };
         if !self.writes || self.every == 0 || !done.is_multiple_of(self.every) || done >= steps {
             return Ok(());
@@ -206,7 +211,8 @@ impl SftCheckpoints {
             recent_losses: state.tracker.recent(),
             fingerprint: fingerprint.clone(),
         };
-        let mut weights = checkpoint::trained(vs);
+        let mut weights: Vec<(String, Tensor)> =
+            stores.iter().flat_map(|vs| checkpoint::trained(vs)).collect();
         weights.sort_by(|a, b| a.0.cmp(&b.0));
         atomic::folder(dir, |tmp| {
             fs::create_dir_all(tmp).with_context(|| format!("creating {}", tmp.display()))?;
@@ -247,6 +253,7 @@ mod tests {
             lr_schedule: LrSchedule::Constant,
             random_shift_px: 0,
             checkpoint_every: 10,
+            goal_position_coef: 0.0,
         }
     }
 
@@ -295,7 +302,7 @@ mod tests {
         let model = |vs: &VarStore| tch::nn::linear(vs.root() / "fc", 4, 3, Default::default());
         let run = |vs: &mut VarStore, ckpt: &SftCheckpoints, stop: usize| -> Vec<u64> {
             let fc = model(vs);
-            let mut l = ckpt.start(vs, &config, 7, &group).unwrap();
+            let mut l = ckpt.start(&mut [&mut *vs], &config, 7, &group).unwrap();
             let mut draws = Vec::new();
             for step in l.start..stop {
                 use rand::Rng;
@@ -308,7 +315,7 @@ mod tests {
                 l.opt.lr = config.lr_at(step);
                 l.opt.step();
                 l.tracker.step(loss.double_value(&[]));
-                ckpt.after_step(step + 1, config.steps, vs, &l).unwrap();
+                ckpt.after_step(step + 1, config.steps, &[&*vs], &l).unwrap();
             }
             draws
         };
@@ -348,7 +355,7 @@ mod tests {
         );
         let mut vs = VarStore::new(tch::Device::Cpu);
         let _ = model(&vs);
-        let err = format!("{:#}", refusing.start(&mut vs, &other, 7, &group).err().unwrap());
+        let err = format!("{:#}", refusing.start(&mut [&mut vs], &other, 7, &group).err().unwrap());
         assert!(err.contains("sft.lr = 0.0003 (this run: 0.001)") && err.contains("delete"), "{err}");
         ckpt.remove().unwrap();
         assert!(!tmp.path().join("sft-checkpoint").exists());

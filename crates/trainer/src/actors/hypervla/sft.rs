@@ -48,7 +48,7 @@ pub fn train(
         .collect();
     let targets = Tensor::from_slice(&targets).view([-1, 7]);
     let device = policy.device();
-    let mut state = checkpoints.start(&mut policy.checkpoint.vs, config, seed, group)?;
+    let mut state = checkpoints.start(&mut [&mut policy.checkpoint.vs], config, seed, group)?;
     for step in state.start..config.steps {
         let batch: Vec<usize> =
             sample(&mut state.rng, demos.len(), config.batch_size.min(demos.len())).into_vec();
@@ -99,7 +99,7 @@ pub fn train(
         let [loss, mse, bce] = scalars;
         log(step, &[("sft/loss", loss), ("sft/action_mse", mse), ("sft/gripper_bce", bce)])?;
         state.tracker.step(loss);
-        checkpoints.after_step(step + 1, config.steps, &policy.checkpoint.vs, &state)?;
+        checkpoints.after_step(step + 1, config.steps, &[&policy.checkpoint.vs], &state)?;
     }
     Ok(state.tracker.finish())
 }

@@ -3,11 +3,18 @@
 //! With several ranks each takes its slice of every step's batch (`dist::batch`); every sample
 //! has the same 7 tokens, so the mean over tokens is the mean over samples and the ranks'
 //! slice means combine by their sample counts.
+//!
+//! With `sft.goal_position_coef` > 0 a linear head on the hidden state that predicts the first
+//! action token (the critic's input) also regresses the positions of the objects the
+//! instruction names (`DemoSet::goal_targets`, standardised), and that loss, weighted, joins
+//! the cross-entropy. The head trains with the actor (one AdamW, one checkpoint) and is
+//! dropped after SFT.
 
 use anyhow::Result;
 use dist::{check_batch_size, BatchShard, ProcessGroup};
 use rand::seq::index::sample;
-use tch::{Kind, Tensor};
+use tch::nn::{self, Module};
+use tch::{Device, Kind, Tensor};
 
 use super::Policy;
 use crate::actors::SftLog;
@@ -33,7 +40,15 @@ pub fn train(
     let stats = demos.action_stats();
     let tokens = demos.action_tokens(&stats, &policy.action_tokenizer)?;
     policy.set_action_stats(stats);
-    let mut state = checkpoints.start(&mut policy.checkpoint.vs, config, seed, group)?;
+    let hidden = policy.checkpoint.model.config.text_config.hidden_size;
+    let mut goal = match config.goal_position_coef > 0.0 {
+        true => Some(GoalHead::new(demos, hidden, policy.device(), seed)?),
+        false => None,
+    };
+    let mut state = match &mut goal {
+        Some(g) => checkpoints.start(&mut [&mut policy.checkpoint.vs, &mut g.vs], config, seed, group)?,
+        None => checkpoints.start(&mut [&mut policy.checkpoint.vs], config, seed, group)?,
+    };
     for step in state.start..config.steps {
         let batch: Vec<i64> = sample(&mut state.rng, demos.len(), config.batch_size.min(demos.len()))
             .iter()
@@ -48,21 +63,163 @@ pub fn train(
             idx.iter().map(|&i| demos.instructions[demos.instruction_ids[i as usize]].as_str()).collect();
         let acted = policy.score(&images, &instructions, &tokens.index_select(0, &idx_t), 1.0)?;
         let loss = -acted.out.log_probs.mean(Kind::Float);
+        let goal_loss = goal.as_ref().map(|g| g.loss(&acted.out.hidden, &idx_t));
+        let total = match &goal_loss {
+            Some(aux) => &loss + aux * config.goal_position_coef,
+            None => loss.shallow_clone(),
+        };
         state.opt.zero_grad();
-        shard.backward(&loss);
-        group.mean_gradients(&[&policy.checkpoint.vs], "SFT")?;
+        shard.backward(&total);
+        let stores: Vec<&nn::VarStore> =
+            std::iter::once(&policy.checkpoint.vs).chain(goal.as_ref().map(|g| &g.vs)).collect();
+        group.mean_gradients(&stores, "SFT")?;
         state.opt.clip_grad_norm(1.0);
         state.opt.lr = config.lr_at(step);
         state.opt.step();
         // Fraction of the batch's tokens the greedy policy would get right: probability > 1/2
         // guarantees the argmax, so this is a lower bound that needs no extra forward pass.
         let confident = acted.out.log_probs.gt((0.5f64).ln()).to_kind(Kind::Float).mean(Kind::Float);
-        let mut scalars = [loss.double_value(&[]), confident.double_value(&[])];
+        let aux = goal_loss.as_ref().map_or(0.0, |l| l.double_value(&[]));
+        let mut scalars = [loss.double_value(&[]), confident.double_value(&[]), aux];
         group.global_means(&mut scalars, &shard)?;
-        let [loss, confident] = scalars;
-        log(step, &[("sft/loss", loss), ("sft/confident_token_fraction", confident)])?;
+        let [loss, confident, aux] = scalars;
+        let mut logged = vec![("sft/loss", loss), ("sft/confident_token_fraction", confident)];
+        if goal.is_some() {
+            logged.push(("sft/goal_position_loss", aux));
+        }
+        log(step, &logged)?;
         state.tracker.step(loss);
-        checkpoints.after_step(step + 1, config.steps, &policy.checkpoint.vs, &state)?;
+        checkpoints.after_step(step + 1, config.steps, &stores, &state)?;
     }
     Ok(state.tracker.finish())
+}
+
+/// The goal-position loss's head and targets.
+struct GoalHead {
+    vs: nn::VarStore,
+    head: nn::Linear,
+    /// Standardised targets [N, 5] (0 where missing) and their weights (1 present, 0 missing).
+    targets: Tensor,
+    weight: Tensor,
+}
+
+/// Target columns vary by at least this much (metres) before they are standardised.
+const GOAL_MIN_STD: f64 = 0.01;
+
+impl GoalHead {
+    fn new(demos: &DemoSet, hidden: i64, device: Device, seed: u64) -> Result<Self> {
+        let goal = demos.goal_targets().map_err(|e| anyhow::anyhow!("sft.goal_position_coef > 0: {e:#}"))?;
+        let present = goal.values.isfinite();
+        let weight = present.to_kind(Kind::Float);
+        let values = goal.values.nan_to_num(0.0, None, None);
+        let count = weight.sum_dim_intlist(0, false, Kind::Float).clamp_min(1.0);
+        let mean = (&values * &weight).sum_dim_intlist(0, false, Kind::Float) / &count;
+        let var = ((&values - &mean).square() * &weight).sum_dim_intlist(0, false, Kind::Float) / &count;
+        let targets = (&values - &mean) / var.sqrt().clamp_min(GOAL_MIN_STD) * &weight;
+        // Seeded here, so a resumed run's head starts as the uninterrupted run's did.
+        tch::manual_seed((seed ^ 0x676f_616c) as i64);
+        let vs = nn::VarStore::new(device);
+        let head = nn::linear(vs.root() / "sft_goal_head", hidden, 5, Default::default());
+        Ok(Self { vs, head, targets: targets.to_device(device), weight: weight.to_device(device) })
+    }
+
+    /// Mean squared error over the batch's present targets (missing ones count as zero error,
+    /// so the mean over a rank's slice combines over ranks as the cross-entropy does).
+    fn loss(&self, hidden: &Tensor, rows: &Tensor) -> Tensor {
+        let rows = rows.to_device(self.targets.device());
+        let predicted = self.head.forward(&hidden.to_kind(Kind::Float));
+        let error =
+            (predicted - self.targets.index_select(0, &rows)).square() * self.weight.index_select(0, &rows);
+        error.mean(Kind::Float)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::TrainConfig;
+    use crate::demos::SceneTargets;
+    use crate::run::sft_checkpoint::SftFingerprint;
+
+    /// Frames of a cube and a plate at random places; "put the red cube on the plate" names both.
+    fn cube_and_plate(n: i64) -> DemoSet {
+        tch::manual_seed(9);
+        let images = Tensor::zeros([n, 64, 64, 3], (Kind::Uint8, Device::Cpu));
+        let corners = Tensor::randint(56, [n, 4], (Kind::Int64, Device::Cpu));
+        let mut values = Vec::new();
+        for i in 0..n {
+            let at = |k: i64| corners.int64_value(&[i, k]);
+            let _ = images.get(i).narrow(0, at(0), 8).narrow(1, at(1), 8).fill_(255);
+            let _ = images.get(i).narrow(0, at(2), 8).narrow(1, at(3), 8).narrow(2, 0, 1).fill_(128);
+            let m = |k: i64| (at(k) + 4) as f32 / 64.0 * 0.3;
+            values.extend([m(0), m(1), 0.02, m(2), m(3)]);
+        }
+        let samples = n as usize;
+        DemoSet {
+            images,
+            actions: Tensor::rand([n, 7], (Kind::Float, Device::Cpu)) * 2.0 - 1.0,
+            instruction_ids: vec![0; samples],
+            instructions: vec!["put the red cube on the plate".into()],
+            episodes: 1,
+            episode_rows: vec![(0, samples); samples],
+            scene: Ok(SceneTargets {
+                names: ["red_cube.x", "red_cube.y", "red_cube.z", "plate.x", "plate.y"]
+                    .map(String::from)
+                    .to_vec(),
+                values: Tensor::from_slice(&values).view([n, 5]),
+            }),
+        }
+    }
+
+    /// With the goal-position loss the SFT logs it and it falls (a head or a hidden state that
+    /// ignores the image stays at the targets' variance); a run stopped after its checkpoint and
+    /// rerun ends with the uninterrupted run's weights, the head's included in the checkpoint.
+    #[test]
+    fn the_goal_position_loss_trains_and_resumes_exactly() {
+        let demos = cube_and_plate(64);
+        let mut config = TrainConfig::load(None, &[]).unwrap().sft;
+        (config.steps, config.batch_size, config.lr, config.goal_position_coef) = (60, 16, 1e-3, 1.0);
+        let group = ProcessGroup::single();
+        let scratch = tempfile::tempdir().unwrap();
+        let weights = |p: &Policy| -> Vec<(String, Vec<f32>)> {
+            let mut v: Vec<_> = p
+                .checkpoint
+                .vs
+                .variables()
+                .into_iter()
+                .map(|(n, t)| (n, Vec::<f32>::try_from(t.flatten(0, -1)).unwrap()))
+                .collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v
+        };
+        let mut whole = Policy::create("tiny", scratch.path(), 32, Device::Cpu, 4).unwrap();
+        let mut goal_losses = Vec::new();
+        let mut log = |_: usize, scalars: &[(&str, f64)]| -> Result<()> {
+            goal_losses.extend(scalars.iter().filter(|(k, _)| *k == "sft/goal_position_loss").map(|s| s.1));
+            Ok(())
+        };
+        train(&mut whole, &demos, &config, 4, &mut log, &SftCheckpoints::none(), &group).unwrap();
+        assert_eq!(goal_losses.len(), 60);
+        // Standardised targets, all present: predicting a constant scores 1 at best.
+        let last = goal_losses[50..].iter().sum::<f64>() / 10.0;
+        assert!(last < 0.8, "the goal-position loss did not fall below a constant's: {goal_losses:?}");
+
+        let dir = scratch.path().join("sft-checkpoint");
+        let fingerprint = SftFingerprint::new("openvla", "tiny", 4, demos.len(), &config);
+        let checkpoints = SftCheckpoints::new(dir.clone(), 25, fingerprint, true);
+        let mut killed = Policy::create("tiny", scratch.path(), 32, Device::Cpu, 4).unwrap();
+        let mut stop = |step: usize, _: &[(&str, f64)]| -> Result<()> {
+            anyhow::ensure!(step < 30, "killed");
+            Ok(())
+        };
+        assert!(train(&mut killed, &demos, &config, 4, &mut stop, &checkpoints, &group).is_err());
+        let saved = Tensor::read_safetensors(dir.join("weights.safetensors")).unwrap();
+        assert!(
+            saved.iter().any(|(n, _)| n.starts_with("sft_goal_head.")),
+            "the head is not in the checkpoint"
+        );
+        let mut resumed = Policy::create("tiny", scratch.path(), 32, Device::Cpu, 4).unwrap();
+        train(&mut resumed, &demos, &config, 4, &mut |_, _| Ok(()), &checkpoints, &group).unwrap();
+        assert!(weights(&resumed) == weights(&whole), "the resumed SFT left the uninterrupted one");
+    }
 }
