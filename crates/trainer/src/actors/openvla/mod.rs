@@ -706,30 +706,33 @@ mod tests {
         let f32_act = policy.act(&obs, &instr, 0.0).unwrap();
         assert_eq!(f32_act.patches.kind(), Kind::Float, "outside rollouts the f32 policy acts");
         policy.set_in_rollout(true);
-        let bf16_act = policy.act(&obs, &instr, 1.0).unwrap();
+        // Greedy (log π of the temperature-1 distribution): no draws from the global generator.
+        let bf16_act = policy.act(&obs, &instr, 0.0).unwrap();
         assert_eq!(bf16_act.patches.kind(), Kind::BFloat16, "inside rollouts the bf16 sampler acts");
         let scored = policy.score_patches(&bf16_act.patches, &instr, &bf16_act.out.tokens, 1.0).unwrap();
         let gap = (&bf16_act.logp - &scored.logp).abs().max().double_value(&[]);
         assert!(gap > 0.0 && gap < 0.5, "bf16 sampler vs f32 scorer: |Δ log π| = {gap}");
-        // Move the adapters: the next rollout action must come from the new weights.
+        // Move the adapters by a fixed pattern: the next rollout action must come from the new
+        // weights.
         tch::no_grad(|| {
             for (_, mut v) in policy.actor_vs().variables() {
-                let _ = v.g_add_(&(v.randn_like() * 0.05));
+                let pattern = Tensor::arange(v.numel() as i64, (Kind::Float, v.device())).sin().view_as(&v);
+                let _ = v.g_add_(&(pattern * 0.05));
             }
         });
         // The next rollout starts from the new weights.
         policy.set_in_rollout(true);
-        let moved = policy.act(&obs, &instr, 1.0).unwrap();
+        let moved = policy.act(&obs, &instr, 0.0).unwrap();
         let rescored = policy.score_patches(&moved.patches, &instr, &moved.out.tokens, 1.0).unwrap();
         let gap = (&moved.logp - &rescored.logp).abs().max().double_value(&[]);
         // The change matters: a sampler left on the old weights would be far off.
         let old = policy.score_patches(&bf16_act.patches, &instr, &bf16_act.out.tokens, 1.0).unwrap();
         let moved_by = (&bf16_act.logp - &old.logp).abs().max().double_value(&[]);
         assert!(moved_by > 0.5, "the adapters' change moved log π by only {moved_by}");
-        // The new sampler is off by bf16 rounding alone. Its size depends on the draws (the
-        // global torch generator, shared with tests running beside this one): 0.05-0.6 over
-        // seven runs (six printed locally, one CI failure), where a stale sampler was off by
-        // 3.7-16; so the bound is relative to that.
+        // The new sampler is off by bf16 rounding alone. With sampled actions and random moves
+        // it was 0.05-0.6 over seven runs (one CI failure), where a stale sampler was off by
+        // 3.7-16; the bound stays relative to the latter, the initial weights being drawn from
+        // the global generator that tests running beside this one share.
         assert!(
             gap < 0.25 * moved_by,
             "after the change, bf16 sampler vs f32 scorer: |Δ log π| = {gap}, a stale sampler's {moved_by}"
