@@ -63,6 +63,29 @@ fn steps_a_batch_deterministically_and_resets_at_the_episode_limit() {
     assert_eq!(env.stats().lost_episodes, 0);
 }
 
+/// An env that auto-resets into another task's episode (evaluations and curricula hand envs
+/// from task to task) reports that task's instruction and step limit from then on: the policy
+/// is told what the env now asks, not what its previous episode asked.
+#[test]
+fn an_auto_reset_into_another_task_reports_its_instruction_and_limit() {
+    let mut env = VecEnv::new(config(&[LIFT, LIFT], 1)).unwrap();
+    env.reset(&[spec(LIFT, 0), spec(LIFT, 0)]).unwrap();
+    let mut place = VecEnv::new(config(&[PLACE], 1)).unwrap();
+    place.reset(&[spec(PLACE, 0)]).unwrap();
+    let (lift_text, lift_limit) = (env.instruction(0).to_string(), env.max_steps(0));
+    assert_ne!(place.instruction(0), lift_text);
+    assert_ne!(place.max_steps(0), lift_limit, "pick two tasks with different limits");
+    let still = [[0.0f32, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]; 2];
+    for _ in 0..lift_limit {
+        env.step(&still, &[spec(PLACE, 0), spec(LIFT, 1)]).unwrap();
+    }
+    assert_eq!(task_of(&env, 0), PLACE);
+    assert_eq!(env.instruction(0), place.instruction(0), "env 0 now runs the place task");
+    assert_eq!(env.max_steps(0), place.max_steps(0));
+    assert_eq!(env.obs(0).image, place.obs(0).image);
+    assert_eq!((env.instruction(1), env.max_steps(1)), (lift_text.as_str(), lift_limit), "env 1 still lifts");
+}
+
 /// The split step (one worker's envs at a time, as the overlapped rollout does) gives what
 /// `step` gives, and misuse is an error naming the group.
 #[test]

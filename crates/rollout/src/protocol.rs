@@ -100,6 +100,8 @@ pub struct SlotStep {
     pub reset: bool,
     /// Why the episode ended abnormally (a Python exception), if it did.
     pub error: Option<String>,
+    /// With `reset`: the next episode's instruction and step limit (it may be another task's).
+    pub next_info: Option<SlotInfo>,
 }
 
 /// Facts about one environment once created.

@@ -421,9 +421,14 @@ impl VecEnv {
                 return Ok(out);
             }
         };
-        for (k, s) in steps.into_iter().enumerate() {
+        for (k, mut s) in steps.into_iter().enumerate() {
             if s.reset {
                 self.tasks[s.slot] = pending.next[k].task.clone();
+                // The instruction and step limit of the episode the env auto-reset into: with
+                // several tasks it may be another task's than the one that ended.
+                if let Some(info) = s.next_info.take() {
+                    self.infos[s.slot] = info;
+                }
             }
             if s.error.is_some() {
                 self.stats.lost_episodes += 1;
@@ -672,6 +677,16 @@ fn order_steps(envs: &[usize], steps: Vec<SlotStep>) -> Result<Vec<SlotStep>, St
             .map_err(|_| format!("answered for env {}, which was not stepped", s.slot))?;
         if ordered[k].is_some() {
             return Err(format!("answered twice for env {}", s.slot));
+        }
+        match (&s.next_info, s.reset) {
+            (Some(info), true) if info.slot != s.slot => {
+                return Err(format!("gave env {}'s next episode the info of env {}", s.slot, info.slot))
+            }
+            (None, true) => return Err(format!("reset env {} without its next episode's info", s.slot)),
+            (Some(_), false) => {
+                return Err(format!("sent next-episode info for env {}, which did not reset", s.slot))
+            }
+            _ => {}
         }
         ordered[k] = Some(s);
     }

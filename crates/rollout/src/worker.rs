@@ -216,26 +216,41 @@ impl Worker {
             // The episode cannot go on: end it as truncated and start the next one.
             Err(e) => {
                 let error = Some(format!("{e:#}"));
-                self.finish_episode(i)?;
-                return Ok(SlotStep { slot, truncated: true, reset: true, error, ..SlotStep::default() });
+                let next_info = Some(self.finish_episode(i)?);
+                return Ok(SlotStep {
+                    slot,
+                    truncated: true,
+                    reset: true,
+                    error,
+                    next_info,
+                    ..SlotStep::default()
+                });
             }
         };
         // The cap ends an episode the task would let go on, as its own limit does.
         let cap = self.max_episode_steps;
         let truncated = truncated || (!terminated && cap > 0 && episode_step >= cap);
         let done = terminated || truncated;
-        if done {
-            self.finish_episode(i)?;
-        }
-        Ok(SlotStep { slot, reward, terminated, truncated, success, episode_step, reset: done, error: None })
+        let next_info = if done { Some(self.finish_episode(i)?) } else { None };
+        Ok(SlotStep {
+            slot,
+            reward,
+            terminated,
+            truncated,
+            success,
+            episode_step,
+            reset: done,
+            error: None,
+            next_info,
+        })
     }
 
-    /// Keeps the final observation and resets the env with its next spec (auto-reset).
-    fn finish_episode(&mut self, i: usize) -> Result<()> {
+    /// Keeps the final observation and resets the env with its next spec (auto-reset); the
+    /// next episode's facts, which the engine must learn (its task may differ).
+    fn finish_episode(&mut self, i: usize) -> Result<SlotInfo> {
         self.shm.save_final(self.envs[i].slot);
         let next = self.envs[i].next.clone().context("no next episode given")?;
-        self.reset_one(i, &next)?;
-        Ok(())
+        self.reset_one(i, &next)
     }
 }
 
