@@ -24,6 +24,9 @@ pub struct AdamW {
     v: BTreeMap<String, Tensor>,
     /// Tall variables: the rows whose gradient has ever been non-zero.
     rows: BTreeMap<String, TouchedRows>,
+    /// `rows` already holds the present gradients' rows (clipping found them; scaling a
+    /// gradient by a positive factor keeps its zeros), so `step` need not scan them again.
+    rows_current: bool,
     /// Variables with at least this many rows (and two dimensions) are updated row-sparsely.
     row_sparse_min_rows: i64,
     pub steps: i64,
@@ -50,6 +53,7 @@ impl AdamW {
             m: BTreeMap::new(),
             v: BTreeMap::new(),
             rows: BTreeMap::new(),
+            rows_current: false,
             row_sparse_min_rows: ROW_SPARSE_MIN_ROWS,
             steps: 0,
             lr,
@@ -79,6 +83,11 @@ impl AdamW {
 
     /// The touched rows of a tall variable after adding those of its gradient `g`.
     fn touched_rows(&mut self, name: &str, g: &Tensor) -> Tensor {
+        if self.rows_current {
+            if let Some(entry) = self.rows.get(name) {
+                return entry.index.shallow_clone();
+            }
+        }
         let now = g.ne(0.0).any_dim(1, false);
         let entry = self.rows.entry(name.to_string()).or_insert_with(|| TouchedRows::none(&now));
         entry.add(&now);
@@ -94,6 +103,7 @@ impl AdamW {
     }
 
     pub fn zero_grad(&mut self) {
+        self.rows_current = false;
         for (_, p) in &self.params {
             let mut g = p.grad();
             if g.defined() {
@@ -103,7 +113,8 @@ impl AdamW {
         }
     }
 
-    /// The global L2 norm of the gradients; scales them to at most `max` (if `max` > 0).
+    /// The global L2 norm of the gradients; scales them to at most `max` (if `max` > 0). Call it
+    /// after the last backward of a step: the following `step` reuses the rows it found.
     pub fn clip_grad_norm(&mut self, max: f64) -> f64 {
         tch::no_grad(|| {
             // Tall variables by their touched rows: the others are exactly zero.
@@ -141,13 +152,15 @@ impl AdamW {
     fn grads_by_rows(&mut self) -> Vec<(String, Tensor, Option<Tensor>)> {
         let grads: Vec<(String, Tensor, Tensor)> =
             self.with_grads().map(|(n, p, g)| (n.clone(), p.shallow_clone(), g)).collect();
-        grads
+        let grads = grads
             .into_iter()
             .map(|(name, p, g)| {
                 let rows = self.is_row_sparse(&p).then(|| self.touched_rows(&name, &g));
                 (name, g, rows)
             })
-            .collect()
+            .collect::<Vec<_>>();
+        self.rows_current = true;
+        grads
     }
 
     pub fn step(&mut self) {
@@ -190,6 +203,8 @@ impl AdamW {
                 }
             }
         });
+        // Gradients added after this step (no zero_grad between) are scanned again.
+        self.rows_current = false;
     }
 
     /// The moments as named tensors (`m.<var>`, `v.<var>`) for a checkpoint; `steps` goes to JSON.
@@ -303,7 +318,11 @@ mod tests {
                     loss += w.narrow(0, rows - 1, 1).sum(Kind::Float) * 3.0;
                 }
                 loss.backward();
-                opt.clip_grad_norm(2.0);
+                // Not before every step: the late row first appears on an unclipped step, which
+                // must find it without the rows that clipping finds (and `step` then reuses).
+                if step % 3 != 1 {
+                    opt.clip_grad_norm(2.0);
+                }
                 opt.step();
             }
         };

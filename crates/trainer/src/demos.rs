@@ -47,6 +47,31 @@ pub struct GoalTargets {
     pub values: Tensor,
 }
 
+/// Target columns standardised over their present entries, as the vision stage and the
+/// goal-position loss regress them.
+pub struct StandardisedTargets {
+    /// (value - column mean) / column std, 0 where the entry is missing.
+    pub values: Tensor,
+    /// f32: 1 where the entry is present, 0 where it is missing.
+    pub weight: Tensor,
+    /// f32 [C]: each column's std, at least `min_std` (multiply back for metres).
+    pub std: Tensor,
+}
+
+impl StandardisedTargets {
+    /// `values`: f32 [N, C], NaN where missing. A column varying less than `min_std` (a
+    /// top-down gripper's roll) is centred but not blown up into noise.
+    pub fn new(values: &Tensor, min_std: f64) -> Self {
+        let weight = values.isfinite().to_kind(Kind::Float);
+        let values = values.nan_to_num(0.0, None, None);
+        let count = weight.sum_dim_intlist(0, false, Kind::Float).clamp_min(1.0);
+        let mean = (&values * &weight).sum_dim_intlist(0, false, Kind::Float) / &count;
+        let var = ((&values - &mean).square() * &weight).sum_dim_intlist(0, false, Kind::Float) / &count;
+        let std = var.sqrt().clamp_min(min_std);
+        Self { values: (&values - &mean) / &std * &weight, weight, std }
+    }
+}
+
 /// Column names of the built-in suite's and LIBERO's 8-wide proprio (envs/README.md).
 pub const PROPRIO_NAMES: [&str; 8] =
     ["ee.x", "ee.y", "ee.z", "ee.roll", "ee.pitch", "ee.yaw", "finger_left", "finger_right"];
@@ -325,6 +350,32 @@ pub fn normalize(action: &[f64], stats: &ActionStats) -> Vec<f64> {
 mod tests {
     use super::*;
     use rollout::demos::fixture::{write, Episode};
+
+    /// Present entries come out with mean 0 and std 1 per column, missing ones as 0 with weight
+    /// 0 (they do not move the column's mean), and a constant column stays 0, not noise.
+    #[test]
+    fn targets_are_standardised_over_their_present_entries() {
+        let nan = f32::NAN;
+        #[rustfmt::skip]
+        let values = Tensor::from_slice(&[
+            1.0f32, 0.5, nan,
+            3.0,    0.5, 2.0,
+            nan,    0.5, 4.0,
+            5.0,    0.5, nan,
+        ]).view([4, 3]);
+        let t = StandardisedTargets::new(&values, 0.01);
+        let got = |r: i64, c: i64| t.values.double_value(&[r, c]);
+        let std0 = (8.0f64 / 3.0).sqrt(); // column 0: 1, 3, 5 (mean 3)
+        for (r, want) in [(0, -2.0 / std0), (1, 0.0), (2, 0.0), (3, 2.0 / std0)] {
+            assert!((got(r, 0) - want).abs() < 1e-6, "row {r}: {} vs {want}", got(r, 0));
+        }
+        assert!((t.std.double_value(&[0]) - std0).abs() < 1e-6);
+        assert_eq!((0..4).map(|r| got(r, 1)).collect::<Vec<_>>(), [0.0; 4], "a constant column");
+        assert_eq!(t.std.double_value(&[1]), 0.01_f32 as f64);
+        assert_eq!((got(1, 2), got(2, 2)), (-1.0, 1.0), "column 2: 2, 4 (mean 3, std 1)");
+        let weight: Vec<f32> = Vec::try_from(t.weight.flatten(0, 1)).unwrap();
+        assert_eq!(weight, [1., 1., 0., 1., 1., 1., 0., 1., 1., 1., 1., 0.]);
+    }
 
     #[test]
     fn loads_the_successful_episodes_only() {

@@ -20,7 +20,7 @@ use super::Policy;
 use crate::actors::SftLog;
 use crate::augment::{draw_shifts, shift};
 use crate::config::SftConfig;
-use crate::demos::DemoSet;
+use crate::demos::{DemoSet, StandardisedTargets};
 use crate::run::sft_checkpoint::SftCheckpoints;
 
 /// Trains the policy's weights on `demos`; returns the final loss (mean over the last 20 steps).
@@ -41,14 +41,12 @@ pub fn train(
     let tokens = demos.action_tokens(&stats, &policy.action_tokenizer)?;
     policy.set_action_stats(stats);
     let hidden = policy.checkpoint.model.config.text_config.hidden_size;
-    let mut goal = match config.goal_position_coef > 0.0 {
-        true => Some(GoalHead::new(demos, hidden, policy.device(), seed)?),
-        false => None,
-    };
-    let mut state = match &mut goal {
-        Some(g) => checkpoints.start(&mut [&mut policy.checkpoint.vs, &mut g.vs], config, seed, group)?,
-        None => checkpoints.start(&mut [&mut policy.checkpoint.vs], config, seed, group)?,
-    };
+    let mut goal = (config.goal_position_coef > 0.0)
+        .then(|| GoalHead::new(demos, hidden, policy.device(), seed))
+        .transpose()?;
+    let mut trained: Vec<&mut nn::VarStore> =
+        std::iter::once(&mut policy.checkpoint.vs).chain(goal.as_mut().map(|g| &mut g.vs)).collect();
+    let mut state = checkpoints.start(&mut trained, config, seed, group)?;
     for step in state.start..config.steps {
         let batch: Vec<i64> = sample(&mut state.rng, demos.len(), config.batch_size.min(demos.len()))
             .iter()
@@ -109,13 +107,8 @@ const GOAL_MIN_STD: f64 = 0.01;
 impl GoalHead {
     fn new(demos: &DemoSet, hidden: i64, device: Device, seed: u64) -> Result<Self> {
         let goal = demos.goal_targets().map_err(|e| anyhow::anyhow!("sft.goal_position_coef > 0: {e:#}"))?;
-        let present = goal.values.isfinite();
-        let weight = present.to_kind(Kind::Float);
-        let values = goal.values.nan_to_num(0.0, None, None);
-        let count = weight.sum_dim_intlist(0, false, Kind::Float).clamp_min(1.0);
-        let mean = (&values * &weight).sum_dim_intlist(0, false, Kind::Float) / &count;
-        let var = ((&values - &mean).square() * &weight).sum_dim_intlist(0, false, Kind::Float) / &count;
-        let targets = (&values - &mean) / var.sqrt().clamp_min(GOAL_MIN_STD) * &weight;
+        let StandardisedTargets { values: targets, weight, .. } =
+            StandardisedTargets::new(&goal.values, GOAL_MIN_STD);
         // Seeded here, so a resumed run's head starts as the uninterrupted run's did.
         tch::manual_seed((seed ^ 0x676f_616c) as i64);
         let vs = nn::VarStore::new(device);

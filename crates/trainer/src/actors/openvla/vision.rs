@@ -20,7 +20,7 @@ use tch::{Kind, Tensor};
 use super::Policy;
 use crate::actors::SftLog;
 use crate::config::VisionStageConfig;
-use crate::demos::DemoSet;
+use crate::demos::{DemoSet, StandardisedTargets};
 use crate::optim::AdamW;
 use crate::progress::LossTracker;
 
@@ -53,14 +53,8 @@ pub fn train(
         check_batch_size("vision.batch_size", config.batch_size, train_rows.len(), ranks)?;
     }
     let device = policy.device();
-    let present = targets.values.isfinite();
-    let values = targets.values.nan_to_num(0.0, None, None);
-    let weight = present.to_kind(Kind::Float);
-    let count = weight.sum_dim_intlist(0, false, Kind::Float).clamp_min(1.0);
-    let mean = (&values * &weight).sum_dim_intlist(0, false, Kind::Float) / &count;
-    let var = ((&values - &mean).square() * &weight).sum_dim_intlist(0, false, Kind::Float) / &count;
-    let std = var.sqrt().clamp_min(MIN_STD);
-    let standardised = ((&values - &mean) / &std) * &weight;
+    let StandardisedTargets { values: standardised, weight, std } =
+        StandardisedTargets::new(&targets.values, MIN_STD);
     let position_columns =
         Tensor::from_slice(&targets.names.iter().map(|n| is_position(n)).collect::<Vec<bool>>());
     let position = (&weight * position_columns.to_kind(Kind::Float)).to_device(device);
