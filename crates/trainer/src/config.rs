@@ -136,6 +136,10 @@ fn is_zero(n: &u32) -> bool {
     *n == 0
 }
 
+fn is_zero_f64(x: &f64) -> bool {
+    *x == 0.0
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DemosConfig {
@@ -300,6 +304,14 @@ pub struct PpoSection {
     /// succeeded or all failed), as DAPO's dynamic sampling: they carry no policy gradient, yet
     /// they dilute each minibatch's mean and cost scoring time.
     pub skip_zero_advantage: bool,
+    /// `group`: A = (R − mean) / max(std, this). 0 (the default): the group's std, as GRPO,
+    /// so any group that does not agree exactly gets advantages of size ~1. A group of 8 with
+    /// one success has std 0.33 under the sparse reward, so a floor below that leaves sparse
+    /// advantages as they are, while a group of failures that a dense reward tells apart by a
+    /// few hundredths keeps advantages of a few hundredths instead of ±1. Left out of a written
+    /// config at 0, so run folders from before it compare equal.
+    #[serde(default, skip_serializing_if = "is_zero_f64")]
+    pub group_std_floor: f64,
     /// `group`: how the policy loss weighs samples. `step`: every step the same (a failed
     /// episode that runs to the time limit outweighs a short success). `episode`: every episode
     /// the same (each step's advantage x mean length / its episode's length; GRPO's 1/|o|).
@@ -443,6 +455,7 @@ impl TrainConfig {
             (!finite_nonneg(self.sft.lr) || !finite_nonneg(self.sft.weight_decay), format!("sft.lr = {} and sft.weight_decay = {}: expected finite numbers ≥ 0", self.sft.lr, self.sft.weight_decay)),
             (p.iterations > 0 && p.rollout_steps == 0, "ppo.rollout_steps must be ≥ 1".to_string()),
             (p.minibatch_size == 0, "ppo.minibatch_size must be ≥ 1".to_string()),
+            (!finite_nonneg(p.group_std_floor), format!("ppo.group_std_floor = {}: expected a finite number ≥ 0", p.group_std_floor)),
             (p.grad_accum == 0, "ppo.grad_accum must be ≥ 1".to_string()),
             (p.epochs == 0, "ppo.epochs must be ≥ 1".to_string()),
             (p.checkpoint_every == 0, "ppo.checkpoint_every must be ≥ 1".to_string()),
@@ -747,6 +760,17 @@ mod tests {
         assert_eq!(toml::from_str::<TrainConfig>(&written).unwrap(), c);
     }
 
+    /// Run folders from before `ppo.group_std_floor` compare equal to ones written now.
+    #[test]
+    fn the_group_std_floor_is_written_only_when_set() {
+        let c = TrainConfig::load(None, &[]).unwrap();
+        assert!(!toml::to_string_pretty(&c).unwrap().contains("group_std_floor"));
+        let c = TrainConfig::load(None, &["ppo.group_std_floor=0.3".into()]).unwrap();
+        let written = toml::to_string_pretty(&c).unwrap();
+        assert!(written.contains("group_std_floor = 0.3"), "{written}");
+        assert_eq!(toml::from_str::<TrainConfig>(&written).unwrap(), c);
+    }
+
     #[test]
     fn a_config_file_only_names_what_it_changes() {
         let dir = std::env::temp_dir().join(format!("vla-rl-config-{}", std::process::id()));
@@ -817,6 +841,7 @@ mod tests {
             ("sft.random_shift_px=32", "sft.random_shift_px"),
             ("demos.gripper_noise=1.5", "demos.gripper_noise"),
             ("demos.gripper_noise=nan", "demos.gripper_noise"),
+            ("ppo.group_std_floor=-0.1", "ppo.group_std_floor"),
         ] {
             let err = refused(set);
             assert!(err.contains(field), "{set}: {err}");

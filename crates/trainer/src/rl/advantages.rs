@@ -61,8 +61,9 @@ pub fn gae(
 
 /// Group-relative advantages (GRPO-style, as SimpleVLA-RL): environments `[g·G, (g+1)·G)` ran
 /// the same layout, so each one's first episode is compared with its group's, A = (R − mean) /
-/// std over the group's finished first episodes, given to every step of that episode. A group
-/// whose episodes all agree (all fail or all succeed) carries no signal and gets 0. Steps after
+/// max(std, `std_floor`) over the group's finished first episodes, given to every step of that
+/// episode. A group whose episodes all agree (all fail or all succeed) carries no signal and
+/// gets 0. Steps after
 /// an env's first episode (auto-reset into an episode the rollout cuts off) and first episodes
 /// that did not end within the rollout are not valid samples (`valid[i] = false`).
 pub fn group_advantages(
@@ -70,6 +71,7 @@ pub fn group_advantages(
     ends: &[StepEnd],
     n: usize,
     group_size: usize,
+    std_floor: f64,
 ) -> (Vec<f32>, Vec<bool>) {
     assert!(n > 0 && rewards.len().is_multiple_of(n), "rewards are not [T][{n}]");
     assert!(
@@ -100,7 +102,7 @@ pub fn group_advantages(
         let std = (finished.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / k.max(1.0)).sqrt();
         for &e in group {
             let Some((ret, len)) = first[e] else { continue };
-            let a = if std > 1e-6 { ((ret as f64 - mean) / std) as f32 } else { 0.0 };
+            let a = if std > 1e-6 { ((ret as f64 - mean) / std.max(std_floor)) as f32 } else { 0.0 };
             for t in 0..len {
                 advantages[t * n + e] = a;
                 valid[t * n + e] = true;
@@ -181,10 +183,29 @@ mod tests {
         let t = StepEnd::Terminated;
         let c = StepEnd::Truncated { bootstrap_value: 0.0 };
         let ends = [t, c, c, c, StepEnd::Continue, StepEnd::Continue, StepEnd::Continue, StepEnd::Continue];
-        let (adv, valid) = group_advantages(&rewards, &ends, n, group);
+        let (adv, valid) = group_advantages(&rewards, &ends, n, group, 0.0);
         assert_eq!(update_samples(&valid, &adv, false), [0, 1, 2, 3]);
         assert_eq!(update_samples(&valid, &adv, true), [0, 1]);
         assert!(adv[0] > 0.0 && adv[1] < 0.0 && adv[2] == 0.0 && adv[3] == 0.0, "{adv:?}");
+    }
+
+    /// A group of failures that a dense reward tells apart by 0.02: divided by its std the
+    /// difference becomes ±1, as large as a success against a failure; with a floor of 0.3 it
+    /// stays small, and the group with a success (std 0.45) is unchanged.
+    #[test]
+    fn a_std_floor_keeps_small_reward_differences_small() {
+        use super::*;
+        let (n, group) = (4, 2);
+        let f = StepEnd::Truncated { bootstrap_value: 0.0 };
+        // One step each: group 0 a success (1.0) and a failure (0.1); group 1 two failures
+        // whose shaping differs by 0.02.
+        let rewards = [1.0, 0.1, 0.12, 0.1];
+        let ends = [StepEnd::Terminated, f, f, f];
+        let (plain, _) = group_advantages(&rewards, &ends, n, group, 0.0);
+        let (floored, _) = group_advantages(&rewards, &ends, n, group, 0.3);
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+        assert!(close(&plain, &[1.0, -1.0, 1.0, -1.0]), "{plain:?}");
+        assert!(close(&floored, &[1.0, -1.0, 0.01 / 0.3, -0.01 / 0.3]), "{floored:?}");
     }
 
     /// A 1-step success and a 3-step failure in one group: per step the failure had 3x the
@@ -196,7 +217,7 @@ mod tests {
         let c = StepEnd::Continue;
         let rewards = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0];
         let ends = [StepEnd::Terminated, c, c, c, c, StepEnd::Truncated { bootstrap_value: 0.0 }];
-        let (mut adv, valid) = group_advantages(&rewards, &ends, n, 2);
+        let (mut adv, valid) = group_advantages(&rewards, &ends, n, 2, 0.0);
         let total = |adv: &[f32], e: usize| (0..3).map(|t| adv[t * n + e]).sum::<f32>();
         assert!((total(&adv, 0) - 1.0).abs() < 1e-6 && (total(&adv, 1) + 3.0).abs() < 1e-6, "{adv:?}");
         weight_by_episode(&mut adv, &valid, n);
@@ -306,7 +327,7 @@ mod tests {
             Continue, Continue, t, Continue, Terminated, Continue, Continue, Continue, Continue, t,
             Terminated, Continue,
         ];
-        let (a, valid) = group_advantages(&rewards, &ends, n, 2);
+        let (a, valid) = group_advantages(&rewards, &ends, n, 2, 0.0);
         // Group 0: returns 1 and 0, mean 0.5, std 0.5: +1 for every step of env 0's episode, -1 for env 1's.
         assert_eq!((a[0], a[4]), (1.0, 1.0));
         assert!(!valid[8], "env 0's second episode is not a sample");

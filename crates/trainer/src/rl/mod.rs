@@ -319,7 +319,8 @@ impl PpoTrainer {
         };
         let samples = match cfg.advantage {
             Advantage::Group => {
-                let (a, valid) = group_advantages(&b.rewards, &b.ends, envs, cfg.group_size);
+                let (a, valid) =
+                    group_advantages(&b.rewards, &b.ends, envs, cfg.group_size, cfg.group_std_floor);
                 adv.advantages = a;
                 if cfg.episode_weighting == EpisodeWeighting::Episode {
                     if distributed {
