@@ -54,7 +54,7 @@ def classify(env, tensors, meta, success):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dir", help="a folder written by vla-rl eval --save-episodes")
-    ap.add_argument("--json", help="also write the counts per task here")
+    ap.add_argument("--json", help="also write the counts per task and each episode's class here")
     a = ap.parse_args(argv)
     from vla_rl_envs.env import TabletopEnv
 
@@ -63,7 +63,7 @@ def main(argv=None):
         sys.exit(f"{path}: no index.json (expected a folder from vla-rl eval --save-episodes)")
     with open(path) as f:
         episodes = json.load(f)["episodes"]
-    envs, per_task = {}, {}
+    envs, per_task, classes = {}, {}, []
     for e in episodes:
         file = os.path.join(a.dir, e["path"])
         with safe_open(file, "np") as f:
@@ -71,7 +71,9 @@ def main(argv=None):
         task = meta["task"]
         if task not in envs:
             envs[task] = TabletopEnv(task, image_size=int(meta.get("image_size", 64)))
-        per_task.setdefault(task, Counter())[classify(envs[task], load_file(file), meta, e["success"])] += 1
+        cls = classify(envs[task], load_file(file), meta, e["success"])
+        per_task.setdefault(task, Counter())[cls] += 1
+        classes.append({"path": e["path"], "task": task, "class": cls})
     total = sum(per_task.values(), Counter())
     n = sum(total.values())
     print("| task | " + " | ".join(CLASSES) + " |")
@@ -82,7 +84,7 @@ def main(argv=None):
     print(f"{n} episodes")
     if a.json:
         with open(a.json, "w") as f:
-            json.dump({t: dict(c) for t, c in per_task.items()}, f, indent=1)
+            json.dump({"per_task": {t: dict(c) for t, c in per_task.items()}, "episodes": classes}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,206 @@
+"""What the RPRM's dense reward gives a policy's episodes, by how they fail, and what group
+advantages make of it.
+
+Inputs: a `vla-rl rprm eval --data DIR --out STEM` report (STEM.json: every episode's predicted
+progress φ per step) and `envs/scripts/failure_modes.py DIR --json F` (every episode's class),
+both on the same saved episodes (`vla-rl eval --save-episodes DIR`). Prints markdown tables and
+writes a figure:
+
+    .venv/bin/python scripts/rprm_diagnosis.py --report STEM.json --modes F --out FIG.png [--coef 0.5]
+
+1. Per class: φ at the first and last step, its maximum, how it follows time within an episode
+   (Spearman's ρ of φ vs t: a progress meter stays flat where nothing happens, a clock rises
+   anyway), and the shaping an episode collects under `reward.kind = "rprm_potential"` with
+   group advantages (γ = 1): λ (φ(s_T) − φ(s_0)) for a truncated failure, −λ φ(s_0) for a
+   success (φ of a terminal state is 0).
+2. Group advantages on episodes drawn from these (groups of --group-size, each a success with
+   probability p): the share of the update's advantage mass |A| that groups without a success
+   carry, for the sparse reward and for the dense one, with A divided by the group's std
+   (`ppo.group_scale = "std"`, GRPO) or not (`"none"`). Under the sparse reward such groups
+   agree and carry nothing; under the dense one they differ a little, and the std makes that
+   little as large as a success. (Layouts differ between the saved episodes where a real group
+   shares one, so the draw ignores how a layout ties its episodes together.)
+"""
+import argparse
+import json
+import pathlib
+import random
+import sys
+
+import numpy as np
+
+CLASSES = ["success", "never closed", "froze holding", "froze empty", "other"]
+
+
+def spearman(x, y):
+    """Spearman's ρ with average ranks for ties (as reward_model's metrics.rs)."""
+    def ranks(v):
+        v = np.asarray(v, dtype=float)
+        order = np.argsort(v, kind="mergesort")
+        r = np.empty(len(v))
+        i = 0
+        while i < len(v):
+            j = i
+            while j + 1 < len(v) and v[order[j + 1]] == v[order[i]]:
+                j += 1
+            r[order[i:j + 1]] = (i + j) / 2.0
+            i = j + 1
+        return r
+    if len(x) < 3:
+        return float("nan")
+    rx, ry = ranks(x), ranks(y)
+    sx, sy = rx.std(), ry.std()
+    if sx == 0 or sy == 0:
+        return float("nan")
+    return float(((rx - rx.mean()) * (ry - ry.mean())).mean() / (sx * sy))
+
+
+def load(report_path, modes_path):
+    report = json.loads(pathlib.Path(report_path).read_text())
+    modes = json.loads(pathlib.Path(modes_path).read_text())
+    if "episodes" not in modes:
+        sys.exit(f"{modes_path}: no per-episode classes (written by an older failure_modes.py: run it again)")
+    by_path = {e["path"]: e["class"] for e in modes["episodes"]}
+    episodes = []
+    for e in report["per_episode"]:
+        # The report names an episode by its folder joined with its index path.
+        cls = next((c for p, c in by_path.items() if e["name"].endswith(p)), None)
+        if cls is None:
+            sys.exit(f"{report_path}: episode {e['name']} is not in {modes_path}")
+        if (cls == "success") != e["success"]:
+            sys.exit(f"{e['name']}: success {e['success']} in the report, class {cls!r} in {modes_path}")
+        episodes.append({"class": cls, "phi": np.asarray(e["predicted"], dtype=float)})
+    return episodes
+
+
+def shaping_return(e, coef):
+    """Σ_t λ (φ(s_{t+1}) − φ(s_t)) with γ = 1; φ(terminal) = 0 for a success."""
+    phi = e["phi"]
+    end = 0.0 if e["class"] == "success" else phi[-1]
+    return coef * (end - phi[0])
+
+
+def class_table(episodes, coef):
+    rows = ["| class | episodes | φ(s_0) | φ(s_T) | max φ | ρ(φ, t) per episode | shaping collected (λ = %g) |" % coef,
+            "|---|---|---|---|---|---|---|"]
+    for cls in CLASSES:
+        es = [e for e in episodes if e["class"] == cls]
+        if not es:
+            continue
+        first = np.mean([e["phi"][0] for e in es])
+        last = np.mean([e["phi"][-1] for e in es])
+        peak = np.mean([e["phi"].max() for e in es])
+        rho = np.nanmean([spearman(e["phi"], np.arange(len(e["phi"]))) for e in es])
+        ret = [shaping_return(e, coef) for e in es]
+        rows.append(f"| {cls} | {len(es)} | {first:.3f} | {last:.3f} | {peak:.3f} | {rho:.2f} | "
+                    f"{np.mean(ret):+.3f} (sd {np.std(ret):.3f}) |")
+    return "\n".join(rows)
+
+
+def group_advantages(returns, scale):
+    """One group's advantages as trainer::rl::advantages::group_advantages."""
+    r = np.asarray(returns, dtype=float)
+    std = r.std()
+    if std <= 1e-6:
+        return np.zeros_like(r)
+    return (r - r.mean()) / std if scale == "std" else r - r.mean()
+
+
+def mass_shares(episodes, coef, p, group_size, groups, seed):
+    """Per (reward, scale): the share of Σ|A| that groups without a success carry, and the
+    mean |A| of a failure in such a group against that of a success in a mixed group."""
+    rng = random.Random(seed)
+    successes = [e for e in episodes if e["class"] == "success"]
+    failures = [e for e in episodes if e["class"] != "success"]
+    out = {}
+    for reward in ("sparse", "dense"):
+        for scale in ("std", "none"):
+            no_success, total, fail_abs, succ_abs = 0.0, 0.0, [], []
+            r = random.Random(rng.random())
+            for _ in range(groups):
+                group = [r.choice(successes) if r.random() < p else r.choice(failures) for _ in range(group_size)]
+                ret = [(1.0 if e["class"] == "success" else 0.0) + (shaping_return(e, coef) if reward == "dense" else 0.0)
+                       for e in group]
+                a = np.abs(group_advantages(ret, scale))
+                total += a.sum()
+                if all(e["class"] != "success" for e in group):
+                    no_success += a.sum()
+                    fail_abs.extend(a)
+                else:
+                    succ_abs.extend(a[i] for i, e in enumerate(group) if e["class"] == "success")
+            out[(reward, scale)] = (no_success / total if total else 0.0,
+                                    float(np.mean(fail_abs)) if fail_abs else 0.0,
+                                    float(np.mean(succ_abs)) if succ_abs else 0.0)
+    return out
+
+
+def mass_table(episodes, coef, rates, group_size, groups, seed):
+    rows = [f"| success rate p | groups of {group_size} without a success | reward, `ppo.group_scale` | "
+            "share of Σ|A| in those groups | mean |A| there | mean |A| of a success elsewhere |",
+            "|---|---|---|---|---|---|"]
+    for p in rates:
+        shares = mass_shares(episodes, coef, p, group_size, groups, seed)
+        for (reward, scale), (share, fail_a, succ_a) in shares.items():
+            rows.append(f"| {p:.2f} | {(1 - p) ** group_size:.0%} | {reward}, {scale} | {share:.0%} | "
+                        f"{fail_a:.3f} | {succ_a:.3f} |")
+    return "\n".join(rows)
+
+
+def figure(episodes, coef, out):
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("(matplotlib not installed: no figure)", file=sys.stderr)
+        return
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    colours = dict(zip(CLASSES, ["tab:green", "tab:blue", "tab:orange", "tab:red", "tab:gray"]))
+    for cls in CLASSES:
+        es = [e for e in episodes if e["class"] == cls]
+        if not es:
+            continue
+        longest = max(len(e["phi"]) for e in es)
+        mean = [np.mean([e["phi"][t] for e in es if len(e["phi"]) > t]) for t in range(longest)]
+        ax1.plot(mean, color=colours[cls], label=f"{cls} ({len(es)})")
+    ax1.set_xlabel("step")
+    ax1.set_ylabel("predicted progress φ (mean)")
+    ax1.set_title("RPRM progress by failure mode")
+    ax1.legend(fontsize=8)
+    data = [[shaping_return(e, coef) for e in episodes if e["class"] == cls] for cls in CLASSES]
+    kept = [(c, d) for c, d in zip(CLASSES, data) if d]
+    ax2.boxplot([d for _, d in kept], showfliers=True)
+    ax2.set_xticks(range(1, len(kept) + 1), [c for c, _ in kept], fontsize=8)
+    ax2.axhline(0, color="black", lw=0.5)
+    ax2.set_ylabel(f"shaping an episode collects (λ = {coef:g}, γ = 1)")
+    ax2.set_title("rprm_potential with group advantages")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    print(f"wrote {out}", file=sys.stderr)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--report", required=True, help="STEM.json of `vla-rl rprm eval`")
+    ap.add_argument("--modes", required=True, help="the --json of envs/scripts/failure_modes.py")
+    ap.add_argument("--out", help="write the figure here (PNG)")
+    ap.add_argument("--coef", type=float, default=0.5, help="λ (reward.coef)")
+    ap.add_argument("--group-size", type=int, default=8)
+    ap.add_argument("--rates", default="", help="success rates p to draw groups at, comma-separated "
+                    "(default: 0.09 and the episodes' own)")
+    ap.add_argument("--groups", type=int, default=20000)
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    episodes = load(a.report, a.modes)
+    own = sum(e["class"] == "success" for e in episodes) / len(episodes)
+    rates = [float(r) for r in a.rates.split(",")] if a.rates else [0.09, round(own, 2)]
+    print(f"{len(episodes)} episodes, {own:.1%} successful\n")
+    print(class_table(episodes, a.coef))
+    print()
+    print(mass_table(episodes, a.coef, rates, a.group_size, a.groups, a.seed))
+    if a.out:
+        figure(episodes, a.coef, a.out)
+
+
+if __name__ == "__main__":
+    main()
