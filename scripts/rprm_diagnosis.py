@@ -8,6 +8,8 @@ writes a figure:
 
     .venv/bin/python scripts/rprm_diagnosis.py --report STEM.json --modes F --out FIG.png [--coef 0.5]
 
+The figure needs matplotlib (`.venv/bin/pip install matplotlib -c requirements.txt`).
+
 1. Per class: φ at the first and last step, its maximum, how it follows time within an episode
    (Spearman's ρ of φ vs t: a progress meter stays flat where nothing happens, a clock rises
    anyway), and the shaping an episode collects under `reward.kind = "rprm_potential"` with
@@ -16,9 +18,9 @@ writes a figure:
 2. Group advantages on episodes drawn from these (groups of --group-size, each a success with
    probability p): the share of the update's advantage mass |A| that groups without a success
    carry, for the sparse reward and for the dense one, with A divided by the group's std
-   (`ppo.group_scale = "std"`, GRPO) or not (`"none"`). Under the sparse reward such groups
-   agree and carry nothing; under the dense one they differ a little, and the std makes that
-   little as large as a success. (Layouts differ between the saved episodes where a real group
+   (GRPO, `ppo.group_std_floor = 0`) or by max(std, --floor). Under the sparse reward such
+   groups agree and carry nothing; under the dense one they differ a little, and the std makes
+   that little as large as a success. (Layouts differ between the saved episodes where a real group
    shares one, so the draw ignores how a layout ties its episodes together.)
 """
 import argparse
@@ -64,7 +66,7 @@ def load(report_path, modes_path):
     episodes = []
     for e in report["per_episode"]:
         # The report names an episode by its folder joined with its index path.
-        cls = next((c for p, c in by_path.items() if e["name"].endswith(p)), None)
+        cls = next((c for p, c in by_path.items() if e["name"] == p or e["name"].endswith("/" + p)), None)
         if cls is None:
             sys.exit(f"{report_path}: episode {e['name']} is not in {modes_path}")
         if (cls == "success") != e["success"]:
@@ -97,51 +99,50 @@ def class_table(episodes, coef):
     return "\n".join(rows)
 
 
-def group_advantages(returns, scale):
+def group_advantages(returns, floor):
     """One group's advantages as trainer::rl::advantages::group_advantages."""
     r = np.asarray(returns, dtype=float)
     std = r.std()
     if std <= 1e-6:
         return np.zeros_like(r)
-    return (r - r.mean()) / std if scale == "std" else r - r.mean()
+    return (r - r.mean()) / max(std, floor)
 
 
-def mass_shares(episodes, coef, p, group_size, groups, seed):
-    """Per (reward, scale): the share of Σ|A| that groups without a success carry, and the
+def mass_shares(episodes, coef, p, group_size, groups, seed, floors):
+    """Per (reward, std floor): the share of Σ|A| that groups without a success carry, and the
     mean |A| of a failure in such a group against that of a success in a mixed group."""
-    rng = random.Random(seed)
     successes = [e for e in episodes if e["class"] == "success"]
     failures = [e for e in episodes if e["class"] != "success"]
     out = {}
     for reward in ("sparse", "dense"):
-        for scale in ("std", "none"):
+        for floor in floors:
             no_success, total, fail_abs, succ_abs = 0.0, 0.0, [], []
-            r = random.Random(rng.random())
+            r = random.Random(seed)  # the same groups for every arm
             for _ in range(groups):
                 group = [r.choice(successes) if r.random() < p else r.choice(failures) for _ in range(group_size)]
                 ret = [(1.0 if e["class"] == "success" else 0.0) + (shaping_return(e, coef) if reward == "dense" else 0.0)
                        for e in group]
-                a = np.abs(group_advantages(ret, scale))
+                a = np.abs(group_advantages(ret, floor))
                 total += a.sum()
                 if all(e["class"] != "success" for e in group):
                     no_success += a.sum()
                     fail_abs.extend(a)
                 else:
                     succ_abs.extend(a[i] for i, e in enumerate(group) if e["class"] == "success")
-            out[(reward, scale)] = (no_success / total if total else 0.0,
+            out[(reward, floor)] = (no_success / total if total else 0.0,
                                     float(np.mean(fail_abs)) if fail_abs else 0.0,
                                     float(np.mean(succ_abs)) if succ_abs else 0.0)
     return out
 
 
-def mass_table(episodes, coef, rates, group_size, groups, seed):
-    rows = [f"| success rate p | groups of {group_size} without a success | reward, `ppo.group_scale` | "
+def mass_table(episodes, coef, rates, group_size, groups, seed, floors):
+    rows = [f"| success rate p | groups of {group_size} without a success | reward, `ppo.group_std_floor` | "
             "share of Σ|A| in those groups | mean |A| there | mean |A| of a success elsewhere |",
             "|---|---|---|---|---|---|"]
     for p in rates:
-        shares = mass_shares(episodes, coef, p, group_size, groups, seed)
-        for (reward, scale), (share, fail_a, succ_a) in shares.items():
-            rows.append(f"| {p:.2f} | {(1 - p) ** group_size:.0%} | {reward}, {scale} | {share:.0%} | "
+        shares = mass_shares(episodes, coef, p, group_size, groups, seed, floors)
+        for (reward, floor), (share, fail_a, succ_a) in shares.items():
+            rows.append(f"| {p:.2f} | {(1 - p) ** group_size:.0%} | {reward}, {floor:g} | {share:.0%} | "
                         f"{fail_a:.3f} | {succ_a:.3f} |")
     return "\n".join(rows)
 
@@ -186,6 +187,7 @@ def main(argv=None):
     ap.add_argument("--out", help="write the figure here (PNG)")
     ap.add_argument("--coef", type=float, default=0.5, help="λ (reward.coef)")
     ap.add_argument("--group-size", type=int, default=8)
+    ap.add_argument("--floor", type=float, default=0.3, help="the std floor to compare with none")
     ap.add_argument("--rates", default="", help="success rates p to draw groups at, comma-separated "
                     "(default: 0.09 and the episodes' own)")
     ap.add_argument("--groups", type=int, default=20000)
@@ -197,7 +199,7 @@ def main(argv=None):
     print(f"{len(episodes)} episodes, {own:.1%} successful\n")
     print(class_table(episodes, a.coef))
     print()
-    print(mass_table(episodes, a.coef, rates, a.group_size, a.groups, a.seed))
+    print(mass_table(episodes, a.coef, rates, a.group_size, a.groups, a.seed, (0.0, a.floor)))
     if a.out:
         figure(episodes, a.coef, a.out)
 
