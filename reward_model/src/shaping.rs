@@ -6,6 +6,12 @@
 //! - `rprm_potential`: potential-based shaping λ · (γ φ(s_{t+1}) − φ(s_t)) (Ng et al. 1999),
 //!   which leaves the optimal policy unchanged; φ of a terminal state is 0, and a truncated
 //!   episode uses φ of its final observation (the episode would have gone on).
+//! - `rprm_peak`: λ · (max(φ̄_t, φ(s_{t+1})) − φ̄_t), φ̄_t the episode's best progress so far
+//!   (φ of its first observation to begin with): each new best is paid once, so an episode's
+//!   shaping sums to λ (max_t φ(s_t) − φ(s_0)), credit for the furthest a failed episode got
+//!   rather than for where it stopped. On the lift task the RPRM's φ of a failure's last frame
+//!   does not rank failures by how far they got (ρ −0.03), its maximum does (ρ 0.38;
+//!   docs/RESULTS.md, "Does the dense RPRM reward help?").
 
 use serde::{Deserialize, Serialize};
 
@@ -37,6 +43,7 @@ pub enum Kind {
     Sparse,
     Rprm,
     RprmPotential,
+    RprmPeak,
 }
 
 /// `reward.schedule`: how λ changes over RL.
@@ -66,7 +73,8 @@ impl RewardConfig {
     }
 }
 
-/// The shaping term of step t (to be multiplied by nothing more: λ is applied here).
+/// The shaping term of step t (to be multiplied by nothing more: λ is applied here). `phi_t` is
+/// the potential `potential` left for s_t: φ(s_t), or with `rprm_peak` the best so far.
 pub fn shaping(kind: Kind, coef: f64, gamma: f64, phi_t: f32, next: Next) -> f32 {
     let (coef, gamma) = (coef as f32, gamma as f32);
     match (kind, next) {
@@ -74,6 +82,17 @@ pub fn shaping(kind: Kind, coef: f64, gamma: f64, phi_t: f32, next: Next) -> f32
         (Kind::Rprm, Next::State(p) | Next::Terminal(p)) => coef * p,
         (Kind::RprmPotential, Next::State(p)) => coef * (gamma * p - phi_t),
         (Kind::RprmPotential, Next::Terminal(_)) => -coef * phi_t,
+        (Kind::RprmPeak, Next::State(p) | Next::Terminal(p)) => coef * (p - phi_t).max(0.0),
+    }
+}
+
+/// What step t+1's shaping compares with, once φ(s_{t+1}) = `now` is known: `now` itself, or
+/// with `rprm_peak` the best of the episode so far (`continues`: s_{t+1} is in the same
+/// episode as s_t, whose potential was `phi_t`; otherwise it starts a new one).
+pub fn potential(kind: Kind, phi_t: f32, now: f32, continues: bool) -> f32 {
+    match kind {
+        Kind::RprmPeak if continues => phi_t.max(now),
+        _ => now,
     }
 }
 
@@ -93,6 +112,25 @@ mod tests {
             })
             .sum();
         assert!((total - (-0.5 * phis[0])).abs() < 1e-6, "{total}");
+    }
+
+    /// Peak shaping pays each new best once: over an episode it sums to λ (max φ − φ(s_0)),
+    /// whatever came after the peak, and a new episode starts from its own first φ.
+    #[test]
+    fn peak_shaping_sums_to_the_best_progress_reached() {
+        let phis = [0.1f32, 0.5, 0.3, 0.7, 0.2];
+        let mut phi = potential(Kind::RprmPeak, 0.9, phis[0], false);
+        assert_eq!(phi, 0.1, "a new episode does not inherit the last one's best");
+        let mut total = 0.0;
+        for t in 0..phis.len() - 1 {
+            let next =
+                if t + 2 < phis.len() { Next::State(phis[t + 1]) } else { Next::Terminal(phis[t + 1]) };
+            total += shaping(Kind::RprmPeak, 0.5, 0.99, phi, next);
+            phi = potential(Kind::RprmPeak, phi, phis[t + 1], true);
+        }
+        assert!((total - 0.5 * (0.7 - 0.1)).abs() < 1e-6, "{total}");
+        assert_eq!(phi, 0.7);
+        assert_eq!(potential(Kind::RprmPotential, 0.7, 0.2, true), 0.2);
     }
 
     #[test]

@@ -6,7 +6,7 @@
 use std::time::Instant;
 
 use anyhow::Result;
-use reward_model::shaping::{shaping, Kind, Next};
+use reward_model::shaping::{potential, shaping, Kind, Next};
 use reward_model::{RewardConfig, Rprm};
 use tch::Tensor;
 
@@ -108,14 +108,17 @@ impl Shaping {
         let now = self.shaper.progress(images, patches, instructions)?;
         let mut completed = Vec::new();
         for (k, &i) in ids.iter().enumerate() {
-            if let Some(row) = self.pending[i].take() {
+            // A step waiting for this observation means it continues that step's episode;
+            // none (an episode's end, or the rollout's start) means it begins one.
+            let waiting = self.pending[i].take();
+            if let Some(row) = waiting {
                 completed.push((
                     k,
                     row,
                     shaping(self.kind, self.coef, self.gamma, self.phi[i], Next::State(now[k])),
                 ));
             }
-            self.phi[i] = now[k];
+            self.phi[i] = potential(self.kind, self.phi[i], now[k], waiting.is_some());
         }
         self.seconds += timer.elapsed().as_secs_f64();
         Ok(completed)
