@@ -62,17 +62,37 @@ def load(report_path, modes_path):
     modes = json.loads(pathlib.Path(modes_path).read_text())
     if "episodes" not in modes:
         sys.exit(f"{modes_path}: no per-episode classes (written by an older failure_modes.py: run it again)")
-    by_path = {e["path"]: e["class"] for e in modes["episodes"]}
-    episodes = []
+    by_path = {e["path"]: e for e in modes["episodes"]}
+    episodes, measures = [], {}
     for e in report["per_episode"]:
         # The report names an episode by its folder joined with its index path.
-        cls = next((c for p, c in by_path.items() if e["name"] == p or e["name"].endswith("/" + p)), None)
+        mode = next((m for p, m in by_path.items() if e["name"] == p or e["name"].endswith("/" + p)), None)
+        cls = mode and mode["class"]
+        if mode is not None and "max_lift_cm" in mode:
+            measures[e["name"]] = mode
         if cls is None:
             sys.exit(f"{report_path}: episode {e['name']} is not in {modes_path}")
         if (cls == "success") != e["success"]:
             sys.exit(f"{e['name']}: success {e['success']} in the report, class {cls!r} in {modes_path}")
-        episodes.append({"class": cls, "phi": np.asarray(e["predicted"], dtype=float)})
+        episodes.append({"class": cls, "phi": np.asarray(e["predicted"], dtype=float),
+                         "stage": stage(cls, measures.get(e["name"]))})
     return episodes
+
+
+# How far an episode got toward lifting its (first) object, from failure_modes.py's replay.
+STAGES = ["never closed", "closed > 3 cm away", "closed at it, no lift", "lifted 1-8 cm", "success"]
+
+
+def stage(cls, m):
+    if cls == "success":
+        return "success"
+    if m is None:
+        return None
+    if m["close_distance_cm"] is None:
+        return "never closed"
+    if m["max_lift_cm"] >= 1.0:
+        return "lifted 1-8 cm"
+    return "closed at it, no lift" if m["close_distance_cm"] <= 3.0 else "closed > 3 cm away"
 
 
 def shaping_return(e, coef):
@@ -96,6 +116,24 @@ def class_table(episodes, coef):
         ret = [shaping_return(e, coef) for e in es]
         rows.append(f"| {cls} | {len(es)} | {first:.3f} | {last:.3f} | {peak:.3f} | {rho:.2f} | "
                     f"{np.mean(ret):+.3f} (sd {np.std(ret):.3f}) |")
+    return "\n".join(rows)
+
+
+def stage_table(episodes, coef):
+    """φ at the last step by how far the episode got: a progress meter orders the stages."""
+    rows = ["| how far it got | episodes | φ(s_T) | max φ | shaping collected (λ = %g) |" % coef, "|---|---|---|---|---|"]
+    for st in STAGES:
+        es = [e for e in episodes if e["stage"] == st]
+        if es:
+            ret = [shaping_return(e, coef) for e in es]
+            rows.append(f"| {st} | {len(es)} | {np.mean([e['phi'][-1] for e in es]):.3f} | "
+                        f"{np.mean([e['phi'].max() for e in es]):.3f} | {np.mean(ret):+.3f} (sd {np.std(ret):.3f}) |")
+    failed = [e for e in episodes if e["stage"] not in (None, "success")]
+    reached = [STAGES.index(e["stage"]) for e in failed]
+    rho = {name: spearman(reached, [f(e["phi"]) for e in failed])
+           for name, f in [("φ(s_T)", lambda p: p[-1]), ("max φ", np.max), ("mean φ", np.mean)]}
+    rows.append(f"\nAmong the {len(failed)} failures, Spearman's ρ with the stage reached: "
+                + ", ".join(f"{k} {v:.2f}" for k, v in rho.items()))
     return "\n".join(rows)
 
 
@@ -199,6 +237,9 @@ def main(argv=None):
     print(f"{len(episodes)} episodes, {own:.1%} successful\n")
     print(class_table(episodes, a.coef))
     print()
+    if any(e["stage"] for e in episodes if e["class"] != "success"):
+        print(stage_table(episodes, a.coef))
+        print()
     print(mass_table(episodes, a.coef, rates, a.group_size, a.groups, a.seed, (0.0, a.floor)))
     if a.out:
         figure(episodes, a.coef, a.out)

@@ -33,10 +33,7 @@ def classify(env, tensors, meta, success):
     actions, events = tensors["actions"], tensors["gripper_events"]
     if len(events) == 0:
         return "never closed"
-    if meta.get("init_state", "random") == "random":
-        env.reset(init_state=None, seed=int(meta["seed"]))
-    else:
-        env.reset(init_state=int(meta["init_state"]))
+    _reset(env, meta)
     first = int(events[0])
     for a in actions[:first + 1]:
         env.step(a)
@@ -51,10 +48,39 @@ def classify(env, tensors, meta, success):
     return "froze holding" if near else "froze empty"
 
 
+def _reset(env, meta):
+    if meta.get("init_state", "random") == "random":
+        env.reset(init_state=None, seed=int(meta["seed"]))
+    else:
+        env.reset(init_state=int(meta["init_state"]))
+
+
+def measure(env, tensors, meta):
+    """How close an episode came, from a replay of all its actions (centimetres): the grip
+    point's least distance to the task's (first) object, that distance when the gripper first
+    closed (None if it never did), and the most the object rose above where it started."""
+    _reset(env, meta)
+    name = env.task.goals[0][1]
+    z0 = env.object_pose(name)[0][2]
+    events = set(int(e) for e in tensors["gripper_events"])
+    least, at_close, lift = np.inf, None, 0.0
+    for t, a in enumerate(tensors["actions"]):
+        env.step(a)
+        obj = env.object_pose(name)[0]
+        d = float(np.linalg.norm(env.proprio()[:3] - obj))
+        least = min(least, d)
+        if at_close is None and t in events and a[6] > 0:
+            at_close = d
+        lift = max(lift, float(obj[2] - z0))
+    cm = lambda x: None if x is None else round(100 * x, 2)  # noqa: E731
+    return {"min_grip_distance_cm": cm(least), "close_distance_cm": cm(at_close), "max_lift_cm": cm(lift)}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("dir", help="a folder written by vla-rl eval --save-episodes")
-    ap.add_argument("--json", help="also write the counts per task and each episode's class here")
+    ap.add_argument("--json", help="also write the counts per task and each episode's class and "
+                    "closest approach (`measure`) here")
     a = ap.parse_args(argv)
     from vla_rl_envs.env import TabletopEnv
 
@@ -71,9 +97,10 @@ def main(argv=None):
         task = meta["task"]
         if task not in envs:
             envs[task] = TabletopEnv(task, image_size=int(meta.get("image_size", 64)))
-        cls = classify(envs[task], load_file(file), meta, e["success"])
+        tensors = load_file(file)
+        cls = classify(envs[task], tensors, meta, e["success"])
         per_task.setdefault(task, Counter())[cls] += 1
-        classes.append({"path": e["path"], "task": task, "class": cls})
+        classes.append({"path": e["path"], "task": task, "class": cls, **measure(envs[task], tensors, meta)})
     total = sum(per_task.values(), Counter())
     n = sum(total.values())
     print("| task | " + " | ".join(CLASSES) + " |")

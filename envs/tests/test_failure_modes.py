@@ -48,3 +48,15 @@ def test_failures_are_sorted_by_what_the_replay_shows():
     assert failure_modes.classify(env, moved_on, meta, success=False) == "other"
     assert failure_modes.classify(env, moved_on, meta, success=True) == "success"
     env.close()
+
+
+def test_the_replay_measures_how_close_an_episode_came():
+    env = TabletopEnv(TASK, image_size=32)
+    meta = {"init_state": "2"}
+    lifted = failure_modes.measure(env, _episode(freeze_at_close=False), meta)
+    assert lifted["close_distance_cm"] < 3.0 and lifted["max_lift_cm"] >= 8.0, lifted
+    frozen = failure_modes.measure(env, _episode(freeze_at_close=True), meta)
+    assert frozen["close_distance_cm"] < 3.0 and frozen["max_lift_cm"] < 1.0, frozen
+    never = failure_modes.measure(env, _episode(False, close=False), meta)
+    assert never["close_distance_cm"] is None and never["min_grip_distance_cm"] < 3.0, never
+    env.close()
