@@ -17,7 +17,8 @@ The figure needs matplotlib (`.venv/bin/pip install matplotlib -c requirements.t
    success (φ of a terminal state is 0).
 2. Group advantages on episodes drawn from these (groups of --group-size, each a success with
    probability p): the share of the update's advantage mass |A| that groups without a success
-   carry, for the sparse reward and for the dense one, with A divided by the group's std
+   carry, for the sparse reward and for the dense ones (`rprm_potential`; `rprm_peak`, which
+   pays λ (max φ − φ(s_0))), with A divided by the group's std
    (GRPO, `ppo.group_std_floor = 0`) or by max(std, --floor). Under the sparse reward such
    groups agree and carry nothing; under the dense one they differ a little, and the std makes
    that little as large as a success. (Layouts differ between the saved episodes where a real group
@@ -28,6 +29,7 @@ import json
 import pathlib
 import random
 import sys
+import textwrap
 
 import numpy as np
 
@@ -152,14 +154,15 @@ def mass_shares(episodes, coef, p, group_size, groups, seed, floors):
     successes = [e for e in episodes if e["class"] == "success"]
     failures = [e for e in episodes if e["class"] != "success"]
     out = {}
-    for reward in ("sparse", "dense"):
+    pays = {"sparse": lambda e: 0.0, "rprm_potential": lambda e: shaping_return(e, coef),
+            "rprm_peak": lambda e: peak_return(e, coef)}
+    for reward, pay in pays.items():
         for floor in floors:
             no_success, total, fail_abs, succ_abs = 0.0, 0.0, [], []
             r = random.Random(seed)  # the same groups for every arm
             for _ in range(groups):
                 group = [r.choice(successes) if r.random() < p else r.choice(failures) for _ in range(group_size)]
-                ret = [(1.0 if e["class"] == "success" else 0.0) + (shaping_return(e, coef) if reward == "dense" else 0.0)
-                       for e in group]
+                ret = [(1.0 if e["class"] == "success" else 0.0) + pay(e) for e in group]
                 a = np.abs(group_advantages(ret, floor))
                 total += a.sum()
                 if all(e["class"] != "success" for e in group):
@@ -185,6 +188,11 @@ def mass_table(episodes, coef, rates, group_size, groups, seed, floors):
     return "\n".join(rows)
 
 
+def peak_return(e, coef):
+    """What `reward.kind = "rprm_peak"` pays an episode: λ (max φ − φ(s_0))."""
+    return coef * (e["phi"].max() - e["phi"][0])
+
+
 def figure(episodes, coef, out):
     try:
         import matplotlib
@@ -193,26 +201,36 @@ def figure(episodes, coef, out):
     except ImportError:
         print("(matplotlib not installed: no figure)", file=sys.stderr)
         return
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
-    colours = dict(zip(CLASSES, ["tab:green", "tab:blue", "tab:orange", "tab:red", "tab:gray"]))
-    for cls in CLASSES:
-        es = [e for e in episodes if e["class"] == cls]
-        if not es:
-            continue
+    # By the stage reached where the replay measured it, else by failure class.
+    key, names = ("stage", STAGES) if all(e["stage"] for e in episodes) else ("class", CLASSES)
+    groups = [(n, [e for e in episodes if e[key] == n]) for n in names]
+    groups = [(n, es) for n, es in groups if es]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 4.4))
+    colours = plt.get_cmap("viridis")(np.linspace(0.0, 0.9, len(groups)))
+    for (name, es), colour in zip(groups, colours):
         longest = max(len(e["phi"]) for e in es)
-        mean = [np.mean([e["phi"][t] for e in es if len(e["phi"]) > t]) for t in range(longest)]
-        ax1.plot(mean, color=colours[cls], label=f"{cls} ({len(es)})")
+        # Steps that at least 5 episodes of the group reached (a success's tail is a few long ones).
+        mean = [np.mean([e["phi"][t] for e in es if len(e["phi"]) > t]) for t in range(longest)
+                if sum(len(e["phi"]) > t for e in es) >= min(5, len(es))]
+        ax1.plot(mean, color=colour, label=f"{name} ({len(es)})")
     ax1.set_xlabel("step")
     ax1.set_ylabel("predicted progress φ (mean)")
-    ax1.set_title("RPRM progress by failure mode")
+    ax1.set_title("RPRM progress on held-out episodes, by how far they got")
     ax1.legend(fontsize=8)
-    data = [[shaping_return(e, coef) for e in episodes if e["class"] == cls] for cls in CLASSES]
-    kept = [(c, d) for c, d in zip(CLASSES, data) if d]
-    ax2.boxplot([d for _, d in kept], showfliers=True)
-    ax2.set_xticks(range(1, len(kept) + 1), [c for c, _ in kept], fontsize=8)
+    pos = np.arange(len(groups))
+    for offset, f, label, colour in [(-0.18, shaping_return, "rprm_potential: λ(φ(s_T) − φ(s_0))", "tab:red"),
+                                     (0.18, peak_return, "rprm_peak: λ(max φ − φ(s_0))", "tab:blue")]:
+        box = ax2.boxplot([[f(e, coef) for e in es] for _, es in groups], positions=pos + offset, widths=0.3,
+                          patch_artist=True, showfliers=False)
+        for patch in box["boxes"]:
+            patch.set_facecolor(colour)
+            patch.set_alpha(0.5)
+        ax2.plot([], [], color=colour, lw=6, alpha=0.5, label=label)
+    ax2.set_xticks(pos, [textwrap.fill(n, 14) for n, _ in groups], fontsize=8)
     ax2.axhline(0, color="black", lw=0.5)
     ax2.set_ylabel(f"shaping an episode collects (λ = {coef:g}, γ = 1)")
-    ax2.set_title("rprm_potential with group advantages")
+    ax2.set_title("what each dense reward pays, with group advantages")
+    ax2.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     print(f"wrote {out}", file=sys.stderr)
