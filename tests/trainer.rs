@@ -206,3 +206,29 @@ fn run_arguments_before_and_after_the_subcommand_all_apply() {
         assert!(config.lines().any(|l| l == line), "{line} missing from:\n{config}");
     }
 }
+
+/// With `sft.steps = 0` the main job's SFT policy is `model.init` itself, so `eval --policy
+/// sft` in that run folder evaluates it (and writes `eval-sft-t0.json`) rather than asking for
+/// an SFT stage that the run never has.
+#[test]
+fn eval_of_the_sft_policy_follows_model_init_when_sft_is_skipped() {
+    let runs = tempfile::tempdir().unwrap();
+    let mut base = tiny_args(runs.path(), "base");
+    base.push("sft".into());
+    let out = vla_rl(&base);
+    assert!(out.status.success(), "sft failed:\n{}", text(&out));
+    let init = runs.path().join("base/sft");
+    let mut args = tiny_args(runs.path(), "skipped");
+    for set in ["sft.steps=0".to_string(), format!("model.init={:?}", init.to_str().unwrap())] {
+        args.extend(["--set".into(), set]);
+    }
+    args.extend(["eval", "--policy", "sft"].map(String::from));
+    let out = vla_rl(&args);
+    assert!(out.status.success(), "eval --policy sft with sft.steps = 0 failed:\n{}", text(&out));
+    assert!(runs.path().join("skipped/eval-sft-t0.json").is_file(), "{}", text(&out));
+    // Without SFT steps to skip, a folder with no SFT policy is still an error that says so.
+    let mut missing = tiny_args(runs.path(), "empty");
+    missing.extend(["eval", "--policy", "sft"].map(String::from));
+    let out = vla_rl(&missing);
+    assert!(!out.status.success() && text(&out).contains("no SFT policy"), "{}", text(&out));
+}

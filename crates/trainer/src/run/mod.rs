@@ -682,8 +682,9 @@ pub fn load_policy(
     // Which policy: the SFT checkpoint alone, or an RL checkpoint on top of it, or any HF folder.
     let (init, rl, label) = match which {
         "sft" => {
+            // With sft.steps = 0 the main job's SFT policy is the initial actor (`model.init`).
             anyhow::ensure!(
-                sft_dir.join("config.json").is_file(),
+                sft_dir.join("config.json").is_file() || config.sft.steps == 0,
                 "{}: no SFT policy in this run folder (run the main job first)",
                 sft_dir.display()
             );
