@@ -123,13 +123,16 @@ def class_table(episodes, coef):
 
 def stage_table(episodes, coef):
     """φ at the last step by how far the episode got: a progress meter orders the stages."""
-    rows = ["| how far it got | episodes | φ(s_T) | max φ | shaping collected (λ = %g) |" % coef, "|---|---|---|---|---|"]
+    rows = ["| how far it got | episodes | φ(s_T) | max φ | `rprm_potential` pays (λ = %g) | `rprm_peak` pays |" % coef,
+            "|---|---|---|---|---|---|"]
     for st in STAGES:
         es = [e for e in episodes if e["stage"] == st]
         if es:
             ret = [shaping_return(e, coef) for e in es]
+            peak = [peak_return(e, coef) for e in es]
             rows.append(f"| {st} | {len(es)} | {np.mean([e['phi'][-1] for e in es]):.3f} | "
-                        f"{np.mean([e['phi'].max() for e in es]):.3f} | {np.mean(ret):+.3f} (sd {np.std(ret):.3f}) |")
+                        f"{np.mean([e['phi'].max() for e in es]):.3f} | {np.mean(ret):+.3f} (sd {np.std(ret):.3f}) | "
+                        f"{np.mean(peak):+.3f} (sd {np.std(peak):.3f}) |")
     failed = [e for e in episodes if e["stage"] not in (None, "success")]
     reached = [STAGES.index(e["stage"]) for e in failed]
     rho = {name: spearman(reached, [f(e["phi"]) for e in failed])
