@@ -16,6 +16,8 @@ import json
 import os
 import sys
 from collections import Counter
+from dataclasses import dataclass
+from typing import Optional
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -27,25 +29,50 @@ from safetensors.numpy import load_file  # noqa: E402
 CLASSES = ["success", "never closed", "froze holding", "froze empty", "other"]
 
 
-def classify(env, tensors, meta, success):
+@dataclass
+class Replay:
+    """What one replay of an episode's actions from its init state shows (metres)."""
+    near_at_first_close: Optional[bool]  # grip point within 3 cm of the object then (None: never closed)
+    least: float         # the grip point's least distance to the task's (first) object
+    at_close: Optional[float]  # that distance at the first close command (None: never closed)
+    lift: float          # the most the object rose above where it started
+
+
+def replay(env, tensors, meta):
+    """Replays all of the episode's actions once; `classify` and `measure` both read the result."""
+    _reset(env, meta)
+    name = env.task.goals[0][1]
+    z0 = env.object_pose(name)[0][2]
+    events = [int(e) for e in tensors["gripper_events"]]
+    first = events[0] if events else None
+    events = set(events)
+    near, least, at_close, lift = None, np.inf, None, 0.0
+    for t, a in enumerate(tensors["actions"]):
+        env.step(a)
+        obj = env.object_pose(name)[0]
+        ee = env.proprio()[:3]
+        d = float(np.linalg.norm(ee - obj))
+        least = min(least, d)
+        if t == first:
+            near = bool(np.hypot(*(ee[:2] - obj[:2])) < 0.03 and abs(ee[2] - obj[2]) < 0.03)
+        if at_close is None and t in events and a[6] > 0:
+            at_close = d
+        lift = max(lift, float(obj[2] - z0))
+    return Replay(near, least, at_close, lift)
+
+
+def classify(replayed, tensors, success):
+    """The episode's class (module docstring) from its replay and its actions."""
     if success:
         return "success"
     actions, events = tensors["actions"], tensors["gripper_events"]
     if len(events) == 0:
         return "never closed"
-    _reset(env, meta)
-    first = int(events[0])
-    for a in actions[:first + 1]:
-        env.step(a)
-    name = env.task.goals[0][1]
-    obj = env.object_pose(name)[0]
-    ee = env.proprio()[:3]
-    rest = actions[first + 1:]
+    rest = actions[int(events[0]) + 1:]
     still = (np.abs(rest[:, :3]).max(axis=1) < 0.05) & (rest[:, 6] > 0)
     if len(rest) == 0 or still.mean() < 0.8:
         return "other"
-    near = np.hypot(*(ee[:2] - obj[:2])) < 0.03 and abs(ee[2] - obj[2]) < 0.03
-    return "froze holding" if near else "froze empty"
+    return "froze holding" if replayed.near_at_first_close else "froze empty"
 
 
 def _reset(env, meta):
@@ -55,25 +82,13 @@ def _reset(env, meta):
         env.reset(init_state=int(meta["init_state"]))
 
 
-def measure(env, tensors, meta):
-    """How close an episode came, from a replay of all its actions (centimetres): the grip
-    point's least distance to the task's (first) object, that distance when the gripper first
-    closed (None if it never did), and the most the object rose above where it started."""
-    _reset(env, meta)
-    name = env.task.goals[0][1]
-    z0 = env.object_pose(name)[0][2]
-    events = set(int(e) for e in tensors["gripper_events"])
-    least, at_close, lift = np.inf, None, 0.0
-    for t, a in enumerate(tensors["actions"]):
-        env.step(a)
-        obj = env.object_pose(name)[0]
-        d = float(np.linalg.norm(env.proprio()[:3] - obj))
-        least = min(least, d)
-        if at_close is None and t in events and a[6] > 0:
-            at_close = d
-        lift = max(lift, float(obj[2] - z0))
+def measure(replayed):
+    """How close an episode came (centimetres): the grip point's least distance to the task's
+    (first) object, that distance when the gripper first closed (None if it never did), and the
+    most the object rose above where it started."""
     cm = lambda x: None if x is None else round(100 * x, 2)  # noqa: E731
-    return {"min_grip_distance_cm": cm(least), "close_distance_cm": cm(at_close), "max_lift_cm": cm(lift)}
+    return {"min_grip_distance_cm": cm(replayed.least), "close_distance_cm": cm(replayed.at_close),
+            "max_lift_cm": cm(replayed.lift)}
 
 
 def main(argv=None):
@@ -98,9 +113,10 @@ def main(argv=None):
         if task not in envs:
             envs[task] = TabletopEnv(task, image_size=int(meta.get("image_size", 64)))
         tensors = load_file(file)
-        cls = classify(envs[task], tensors, meta, e["success"])
+        replayed = replay(envs[task], tensors, meta)
+        cls = classify(replayed, tensors, e["success"])
         per_task.setdefault(task, Counter())[cls] += 1
-        classes.append({"path": e["path"], "task": task, "class": cls, **measure(envs[task], tensors, meta)})
+        classes.append({"path": e["path"], "task": task, "class": cls, **measure(replayed)})
     total = sum(per_task.values(), Counter())
     n = sum(total.values())
     print("| task | " + " | ".join(CLASSES) + " |")

@@ -41,22 +41,29 @@ def _episode(freeze_at_close: bool, close: bool = True):
 def test_failures_are_sorted_by_what_the_replay_shows():
     env = TabletopEnv(TASK, image_size=32)
     meta = {"init_state": "2"}
-    frozen = _episode(freeze_at_close=True)
-    assert failure_modes.classify(env, frozen, meta, success=False) == "froze holding"
-    assert failure_modes.classify(env, _episode(False, close=False), meta, success=False) == "never closed"
+
+    def classify(episode, success=False):
+        return failure_modes.classify(failure_modes.replay(env, episode, meta), episode, success)
+
+    assert classify(_episode(freeze_at_close=True)) == "froze holding"
+    assert classify(_episode(False, close=False)) == "never closed"
     moved_on = _episode(freeze_at_close=False)
-    assert failure_modes.classify(env, moved_on, meta, success=False) == "other"
-    assert failure_modes.classify(env, moved_on, meta, success=True) == "success"
+    assert classify(moved_on) == "other"
+    assert classify(moved_on, success=True) == "success"
     env.close()
 
 
 def test_the_replay_measures_how_close_an_episode_came():
     env = TabletopEnv(TASK, image_size=32)
     meta = {"init_state": "2"}
-    lifted = failure_modes.measure(env, _episode(freeze_at_close=False), meta)
+
+    def measure(episode):
+        return failure_modes.measure(failure_modes.replay(env, episode, meta))
+
+    lifted = measure(_episode(freeze_at_close=False))
     assert lifted["close_distance_cm"] < 3.0 and lifted["max_lift_cm"] >= 8.0, lifted
-    frozen = failure_modes.measure(env, _episode(freeze_at_close=True), meta)
+    frozen = measure(_episode(freeze_at_close=True))
     assert frozen["close_distance_cm"] < 3.0 and frozen["max_lift_cm"] < 1.0, frozen
-    never = failure_modes.measure(env, _episode(False, close=False), meta)
+    never = measure(_episode(False, close=False))
     assert never["close_distance_cm"] is None and never["min_grip_distance_cm"] < 3.0, never
     env.close()
