@@ -3,7 +3,8 @@
 Each --arm is LABEL=FILE[,FILE...] (a label without commas): evaluation JSONs (`eval_before.json`, `eval_after.json`,
 `eval-<policy>-t<T>.json`), one per seed, all on the same held-out episodes. Prints one markdown
 row per arm (every file's rate, then the pooled one) and, for each --pair A,B of labels, whether
-the pooled intervals are separated. E.g. the default's SFT and RL policies on three seeds:
+the pooled intervals are separated and the smallest difference from A's pooled rate that B's
+episodes could have shown separated (the design's detectable effect, in this sense). E.g. the default's SFT and RL policies on three seeds:
 
     .venv/bin/python scripts/pool_evals.py \
       --arm "SFT=runs/s0/eval_before.json,runs/s1/eval_before.json,runs/s2/eval_before.json" \
@@ -33,6 +34,16 @@ def wilson(k, n):
 def fmt(k, n):
     lo, hi = wilson(k, n)
     return f"{100 * k / n:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}] ({k}/{n})"
+
+
+def smallest_separated(k, n, m):
+    """The smallest gain and the smallest loss (rates) from k/n that m trials could show with
+    Wilson intervals separated from k/n's: (j/m - k/n) for the least j above, (k/n - j/m) for
+    the greatest j below; None where no count of m trials separates."""
+    lo, hi = wilson(k, n)
+    up = next((j for j in range(m + 1) if wilson(j, m)[0] > hi), None)
+    down = next((j for j in range(m, -1, -1) if wilson(j, m)[1] < lo), None)
+    return (None if up is None else up / m - k / n, None if down is None else k / n - down / m)
 
 
 def counts(path):
@@ -69,6 +80,12 @@ def main():
         (la, ha), (lb, hb) = (wilson(sum(r[0] for r in arms[x]), sum(r[1] for r in arms[x])) for x in (a, b))
         separated = ha < lb or hb < la
         print(f"\n{a} vs {b}: pooled intervals {'separated' if separated else 'overlap'}")
+        ka, na = sum(r[0] for r in arms[a]), sum(r[1] for r in arms[a])
+        nb = sum(r[1] for r in arms[b])
+        gain, loss = smallest_separated(ka, na, nb)
+        pts = lambda x: "none possible" if x is None else f"{100 * x:.1f} points"  # noqa: E731
+        print(f"  separated from {a}'s {100 * ka / na:.1f}% with {nb} episodes: a gain of {pts(gain)}, "
+              f"a loss of {pts(loss)}")
 
 
 if __name__ == "__main__":
