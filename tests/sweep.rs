@@ -1,7 +1,8 @@
 //! `vla-rl sweep` through the real program on a tiny budget: two dense-reward arms share one
 //! SFT and one RPRM stage; a sweep killed with SIGKILL after its first run takes its runs down
 //! with it, and the rerun skips the finished run and finishes the other; the report pools what
-//! finished; a typo fails before anything runs.
+//! finished, and `vla-rl curves` counts the same env steps to a threshold for those runs; a typo
+//! fails before anything runs.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
@@ -142,6 +143,42 @@ fn a_killed_sweep_reruns_only_what_is_unfinished_and_reports() {
         assert!(row.contains(&format!(",0,{steps},")), "{csv}");
     }
     assert!(text(&report).contains("| env steps to 0% |"), "{}", text(&report));
+
+    // `vla-rl curves` counts the same env steps for the same runs, alone or as one pooled arm
+    // (its first window ends where the later of the two first iterations does).
+    let steps: Vec<u64> = [&first, &second]
+        .iter()
+        .map(|run| {
+            let line = read(run.join("metrics.jsonl"));
+            serde_json::from_str::<serde_json::Value>(line.lines().next().unwrap()).unwrap()["env_steps"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect();
+    let (a, b) = (format!("both={}", first.display()), format!("both={}", second.display()));
+    let png = tmp.path().join("curves.png");
+    let curves = vla_rl(&[
+        "curves",
+        "--threshold",
+        "0",
+        "--window",
+        "1",
+        "--run",
+        &a,
+        "--run",
+        &b,
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    let table = text(&curves);
+    assert!(curves.status.success(), "{table}");
+    assert!(table.contains(&format!("| both | {} | {} |", first.display(), steps[0])), "{table}");
+    assert!(table.contains(&format!("| both | {} | {} |", second.display(), steps[1])), "{table}");
+    let pooled = steps.iter().max().unwrap();
+    assert!(table.contains(&format!("| **both** | 2 runs pooled | {pooled} |")), "{table}");
+    assert!(png.is_file());
+    let bad = vla_rl(&["curves", "--threshold", "30", "--run", &a, "--out", png.to_str().unwrap()]);
+    assert!(!bad.status.success() && text(&bad).contains("--threshold 30: expected a success rate in 0-1"));
 }
 
 #[test]

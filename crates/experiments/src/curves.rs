@@ -47,7 +47,7 @@ pub struct RunRecord {
 
 /// One run's (or several pooled runs') curve as plotted: (env steps, pooled success, low,
 /// high) per window.
-#[derive(Debug, Serialize)]
+#[derive(Clone, Debug, Serialize)]
 pub struct Curve {
     pub label: String,
     pub points: Vec<(f64, f64, f64, f64)>,
@@ -136,18 +136,83 @@ pub fn pool(label: &str, runs: &[RunRecord], window: usize) -> Curve {
     Curve { label: label.to_string(), points, held_out }
 }
 
-pub fn read_curve(label: &str, run: &Path, window: usize) -> Result<Curve> {
-    let record = read_run(run)?;
-    ensure!(!record.metrics.is_empty(), "{}: no iterations yet", run.join("metrics.jsonl").display());
-    Ok(pool(label, &[record], window))
+/// One arm of `vla-rl curves`: the runs given one label (its seeds), pooled, and each alone.
+#[derive(Debug)]
+pub struct ArmCurves {
+    pub pooled: Curve,
+    pub runs: Vec<(PathBuf, Curve)>,
 }
 
-/// Plots `runs` (label, run folder) into `out` (PNG) and returns the curves.
-pub fn plot_runs(runs: &[(String, PathBuf)], window: usize, out: &Path) -> Result<Vec<Curve>> {
+/// Reads `runs` (label, run folder) into arms, in the order their labels first appear: runs
+/// sharing a label pool into one curve, as a sweep's seeds do.
+pub fn read_arms(runs: &[(String, PathBuf)], window: usize) -> Result<Vec<ArmCurves>> {
     ensure!(!runs.is_empty(), "no runs to plot");
-    let curves: Vec<Curve> = runs.iter().map(|(l, d)| read_curve(l, d, window)).collect::<Result<_>>()?;
-    plot_curves(&curves, window, "success vs env steps (shaded: Wilson 95%)", out)?;
-    Ok(curves)
+    let mut labels: Vec<&str> = Vec::new();
+    for (label, _) in runs {
+        if !labels.contains(&label.as_str()) {
+            labels.push(label);
+        }
+    }
+    labels
+        .into_iter()
+        .map(|label| {
+            let dirs: Vec<&PathBuf> = runs.iter().filter(|(l, _)| l == label).map(|(_, d)| d).collect();
+            let mut records = Vec::new();
+            for dir in &dirs {
+                let record = read_run(dir)?;
+                ensure!(
+                    !record.metrics.is_empty(),
+                    "{}: no iterations yet",
+                    dir.join("metrics.jsonl").display()
+                );
+                records.push(record);
+            }
+            let each = dirs
+                .iter()
+                .zip(&records)
+                .map(|(d, r)| ((*d).clone(), pool(label, std::slice::from_ref(r), window)));
+            Ok(ArmCurves { runs: each.collect(), pooled: pool(label, &records, window) })
+        })
+        .collect()
+}
+
+/// Plots `runs` (label, run folder; a label given several runs is one pooled curve) into `out`
+/// (PNG) and returns the arms.
+pub fn plot_runs(runs: &[(String, PathBuf)], window: usize, out: &Path) -> Result<Vec<ArmCurves>> {
+    let arms = read_arms(runs, window)?;
+    let pooled: Vec<Curve> = arms.iter().map(|a| a.pooled.clone()).collect();
+    plot_curves(&pooled, window, "success vs env steps (shaded: Wilson 95%)", out)?;
+    Ok(arms)
+}
+
+/// How fast each run and arm learned on its rollouts, as markdown: env steps at the end of the
+/// first window reaching `threshold` (`Curve::first_reaching`, the sweep report's figure), the
+/// first and last windows' success, and the held-out success before → after RL.
+pub fn threshold_table(arms: &[ArmCurves], threshold: f64, window: usize) -> String {
+    let pct = |x: f64| format!("{:.1}%", 100.0 * x);
+    let row = |label: &str, run: &str, c: &Curve| {
+        let steps = c.first_reaching(threshold).map_or("not reached".to_string(), |x| format!("{x:.0}"));
+        let (first, last) = (c.points.first().map_or(0.0, |p| p.1), c.points.last().map_or(0.0, |p| p.1));
+        let held: Vec<String> = c.held_out.iter().map(|h| pct(h.1)).collect();
+        format!("| {label} | {run} | {steps} | {} | {} | {} |\n", pct(first), pct(last), held.join(" → "))
+    };
+    let mut out = format!(
+        "| arm | run | env steps to {} ({window}-iteration windows) | first window | last window | held-out before → after |\n|---|---|---|---|---|---|\n",
+        pct(threshold)
+    );
+    for arm in arms {
+        for (dir, c) in &arm.runs {
+            out += &row(&arm.pooled.label, &dir.display().to_string(), c);
+        }
+        if arm.runs.len() > 1 {
+            out += &row(
+                &format!("**{}**", arm.pooled.label),
+                &format!("{} runs pooled", arm.runs.len()),
+                &arm.pooled,
+            );
+        }
+    }
+    out
 }
 
 /// Two panels, curve k in palette colour k in both: rollout success per window and held-out
@@ -221,6 +286,41 @@ mod tests {
         assert_eq!(c.first_reaching(0.16), Some(200.0));
         assert_eq!(c.first_reaching(0.5), Some(300.0));
         assert_eq!(c.first_reaching(0.95), None);
+    }
+
+    fn write_run(dir: &Path, lines: &[(u64, u64, u64)]) {
+        std::fs::create_dir_all(dir).unwrap();
+        let text: String = lines
+            .iter()
+            .map(|&(s, n, k)| {
+                format!("{{\"env_steps\":{s},\"episodes\":{n},\"success_rate\":{}}}\n", k as f64 / n as f64)
+            })
+            .collect();
+        std::fs::write(dir.join("metrics.jsonl"), text).unwrap();
+    }
+
+    #[test]
+    fn runs_sharing_a_label_pool_into_one_arm_with_steps_to_a_threshold() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b, c) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("c"));
+        write_run(&a, &[(100, 10, 1), (200, 10, 5), (300, 10, 6)]);
+        write_run(&b, &[(100, 10, 1), (200, 10, 1), (300, 10, 2)]);
+        write_run(&c, &[(100, 10, 9), (200, 10, 9), (300, 10, 9)]);
+        let runs = [("x".to_string(), a.clone()), ("y".to_string(), c), ("x".to_string(), b)];
+        let arms = read_arms(&runs, 1).unwrap();
+        assert_eq!(arms.iter().map(|a| a.pooled.label.as_str()).collect::<Vec<_>>(), ["x", "y"]);
+        assert_eq!(arms[0].runs.len(), 2);
+        // Pooled: 2/20, 6/20, 8/20 per window; run a alone reaches 50% at 200, run b never.
+        assert_eq!(arms[0].pooled.points.iter().map(|p| p.1).collect::<Vec<_>>(), [0.1, 0.3, 0.4]);
+        assert_eq!(arms[0].pooled.first_reaching(0.3), Some(200.0));
+        let table = threshold_table(&arms, 0.5, 1);
+        assert!(table.contains(&format!("| x | {} | 200 | 10.0% | 60.0% |", a.display())), "{table}");
+        assert!(table.contains("| not reached | 10.0% | 20.0% |"), "{table}");
+        assert!(table.contains("| **x** | 2 runs pooled | not reached | 10.0% | 40.0% |"), "{table}");
+        assert!(table.contains("| y | ") && !table.contains("**y**"), "{table}");
+        let png = dir.path().join("curves.png");
+        assert_eq!(plot_runs(&runs, 1, &png).unwrap().len(), 2);
+        assert!(png.is_file());
     }
 
     #[test]
