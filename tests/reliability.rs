@@ -64,7 +64,7 @@ fn a_second_job_on_a_busy_run_folder_is_refused_and_the_first_finishes_clean() {
 
 /// Killed while recording demos, while writing the SFT policy, after the first evaluation and
 /// after the first checkpoint, rerun each time: the job ends with the uninterrupted run's
-/// numbers. A checkpoint write cut short leaves the temporary folder a kill would leave; it is
+/// numbers and TensorBoard scalars. A checkpoint write cut short leaves the temporary folder a kill would leave; it is
 /// removed and ignored.
 #[test]
 fn kill_9_at_every_stage_boundary_then_rerun_gives_the_uninterrupted_run() {
@@ -103,6 +103,20 @@ fn kill_9_at_every_stage_boundary_then_rerun_gives_the_uninterrupted_run() {
     }
     for f in ["eval_before.json", "eval_after.json"] {
         assert_eq!(table(&read(dir.join(f))), table(&read(whole_dir.join(f))), "{f}");
+    }
+    // TensorBoard, over the five processes' event files, as the uninterrupted run's.
+    for tag in [
+        "sft/loss",
+        "eval_before/success_rate",
+        "rollout/success_rate",
+        "loss/value",
+        "eval_after/success_rate",
+    ] {
+        assert_eq!(
+            tensorboard_scalars(&dir.join("tb"), tag),
+            tensorboard_scalars(&whole_dir.join("tb"), tag),
+            "{tag}"
+        );
     }
     // A refused job leaves the folder's record as it was: a bad task is refused before anything
     // is written, and so is a run without --resume over the checkpoints.
@@ -193,7 +207,8 @@ fn files(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
 
 /// `vla-rl sft` killed after its first SFT checkpoint: a rerun with other SFT settings is
 /// refused, naming the setting; the rerun with the same ones continues from the checkpoint and
-/// writes the uninterrupted SFT's policy, byte for byte, and drops the checkpoint.
+/// writes the uninterrupted SFT's policy, byte for byte, and its TensorBoard steps once each,
+/// and drops the checkpoint.
 #[test]
 fn sft_killed_midway_resumes_from_its_checkpoint_to_the_same_policy() {
     let runs = tempfile::tempdir().unwrap();
@@ -209,7 +224,16 @@ fn sft_killed_midway_resumes_from_its_checkpoint_to_the_same_policy() {
     let demos = format!("demos.dir={:?}", runs.path().join("whole/demos").to_str().unwrap());
     let killed = sft("killed", &["--set", &demos]);
     let dir = runs.path().join("killed");
-    kill_when(spawn(&killed), "the first SFT checkpoint", || dir.join("sft-checkpoint/state.json").is_file());
+    // Killed after its first checkpoint and after logging steps past it (0-5), which the
+    // resumed process logs again.
+    let logged = |dir: &Path| -> usize {
+        let files = std::fs::read_dir(dir.join("tb")).into_iter().flatten().filter_map(|e| e.ok());
+        let bytes: Vec<u8> = files.flat_map(|f| std::fs::read(f.path()).unwrap_or_default()).collect();
+        bytes.windows(8).filter(|w| w == b"sft/loss").count()
+    };
+    kill_when(spawn(&killed), "the first SFT checkpoint and 6 logged steps", || {
+        dir.join("sft-checkpoint/state.json").is_file() && logged(&dir) >= 6
+    });
     assert!(!dir.join("sft").exists());
 
     let other = vla_rl(&with(killed.clone(), &["--set", "sft.lr=1e-3"]));
@@ -221,4 +245,27 @@ fn sft_killed_midway_resumes_from_its_checkpoint_to_the_same_policy() {
     assert!(text(&resumed).contains("resuming SFT from step"), "{}", text(&resumed));
     assert_eq!(files(&dir.join("sft")), files(&runs.path().join("whole/sft")));
     assert!(!dir.join("sft-checkpoint").exists(), "the SFT checkpoint outlived the SFT policy");
+    // TensorBoard (its own reader, purging nothing itself) shows each step once, as the
+    // uninterrupted run's: the steps the killed process logged after its checkpoint are gone.
+    assert!(std::fs::read_dir(dir.join("tb")).unwrap().count() >= 2, "one event file per process");
+    assert_eq!(
+        tensorboard_scalars(&dir.join("tb"), "sft/loss"),
+        tensorboard_scalars(&runs.path().join("whole/tb"), "sft/loss")
+    );
+}
+
+/// (step, value) of `tag` in the event files of `logdir`, as TensorBoard's EventAccumulator
+/// reads them (its own purging off).
+fn tensorboard_scalars(logdir: &Path, tag: &str) -> String {
+    let script = "import sys\n\
+from tensorboard.backend.event_processing.event_multiplexer import EventMultiplexer\n\
+m = EventMultiplexer(purge_orphaned_data=False)\n\
+m.AddRunsFromDirectory(sys.argv[1]); m.Reload()\n\
+print([(e.step, e.value) for r in m.Runs() for e in m.Scalars(r, sys.argv[2])])";
+    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
+    let out = std::process::Command::new(python).args(["-c", script]).arg(logdir).arg(tag).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let scalars = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(scalars.len() > 10, "no {tag} in {}: {scalars}", logdir.display());
+    scalars
 }

@@ -471,6 +471,8 @@ fn progress_log<'a>(
             for (tag, value) in scalars {
                 log.add_scalar(tag, *value as f32, step as i64)?;
             }
+            // On disk at once: a killed stage keeps every step it logged up to its checkpoint.
+            log.flush()?;
             let done = step + 1;
             if done.is_multiple_of(every) && done < steps {
                 let loss = scalars.iter().find(|(tag, _)| *tag == loss_tag).map_or(f64::NAN, |s| s.1);

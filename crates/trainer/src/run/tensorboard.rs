@@ -4,7 +4,15 @@
 //! small enough to encode by hand, so errors stay ordinary `io::Error`s instead of panics in a
 //! background thread (as in the `tensorboard-rs` crate). Field numbers are those of TensorFlow's
 //! `event.proto` and `summary.proto`.
+//!
+//! A process that continues a run (a resumed SFT or RL, a rerun stage) writes a new event file
+//! beside the earlier processes' files. The first time it writes a tag at step s, events of that
+//! tag at steps ≥ s are removed from the earlier files: those steps were written by a process that
+//! was killed after its last checkpoint and are being written again, and TensorBoard would show
+//! them twice (its `SessionLog.START` purge is not honoured by every reader). The directory then
+//! holds what one uninterrupted run would have written.
 
+use std::collections::HashSet;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -15,6 +23,10 @@ use anyhow::{bail, Context, Result};
 pub struct EventWriter {
     path: PathBuf,
     out: BufWriter<File>,
+    /// The earlier processes' event files in the same directory.
+    earlier: Vec<PathBuf>,
+    /// Tags this writer has written (their earlier events at later steps are gone).
+    superseded: HashSet<String>,
 }
 
 impl EventWriter {
@@ -25,8 +37,17 @@ impl EventWriter {
         let host = std::fs::read_to_string("/etc/hostname").unwrap_or_else(|_| "localhost".into());
         let name = format!("events.out.tfevents.{}.{}.{}", now.as_secs(), host.trim(), std::process::id());
         let path = logdir.join(name);
+        let mut earlier: Vec<PathBuf> = std::fs::read_dir(logdir)
+            .with_context(|| format!("listing {}", logdir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("events.out.tfevents."))
+            })
+            .filter(|p| *p != path)
+            .collect();
+        earlier.sort();
         let file = File::create(&path).with_context(|| format!("creating {}", path.display()))?;
-        let mut writer = Self { path, out: BufWriter::new(file) };
+        let mut writer = Self { path, out: BufWriter::new(file), earlier, superseded: HashSet::new() };
         let mut event = Vec::new();
         put_double(&mut event, 1, wall_time());
         put_bytes(&mut event, 3, b"brain.Event:2");
@@ -40,6 +61,7 @@ impl EventWriter {
     }
 
     pub fn add_scalar(&mut self, tag: &str, value: f32, step: i64) -> Result<()> {
+        self.supersede(tag, step)?;
         let mut v = Vec::new();
         put_bytes(&mut v, 1, tag.as_bytes());
         put_float(&mut v, 2, value);
@@ -51,6 +73,7 @@ impl EventWriter {
         if rgb.len() != (height * width * 3) as usize {
             bail!("image {tag:?}: {} bytes for {height}x{width}x3", rgb.len());
         }
+        self.supersede(tag, step)?;
         let mut encoded = Vec::new();
         {
             let mut encoder = png::Encoder::new(&mut encoded, width, height);
@@ -67,6 +90,18 @@ impl EventWriter {
         put_bytes(&mut v, 1, tag.as_bytes());
         put_bytes(&mut v, 4, &image);
         self.write_summary_value(&v, step)
+    }
+
+    /// On the first write of `tag`: drops the earlier files' events of `tag` at steps ≥ `step`.
+    fn supersede(&mut self, tag: &str, step: i64) -> Result<()> {
+        if self.earlier.is_empty() || self.superseded.contains(tag) {
+            return Ok(());
+        }
+        self.superseded.insert(tag.to_string());
+        for path in &self.earlier {
+            drop_events(path, |t, s| t == tag && s >= step)?;
+        }
+        Ok(())
     }
 
     pub fn flush(&mut self) -> Result<()> {
@@ -99,6 +134,112 @@ impl Drop for EventWriter {
     fn drop(&mut self) {
         let _ = self.out.flush();
     }
+}
+
+/// Rewrites the event file `path` without the events `drop(tag, step)` selects (any of their
+/// summary values' tags); returns how many went. A record cut short by a kill mid-write ends
+/// the file: it is dropped with whatever follows. The file is replaced whole (rename).
+pub fn drop_events(path: &Path, mut drop: impl FnMut(&str, i64) -> bool) -> Result<usize> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let (mut kept, mut dropped, mut at) = (Vec::with_capacity(bytes.len()), 0, 0);
+    while let Some((record, next)) = read_record(&bytes, at) {
+        let (step, tags) = event_step_and_tags(record)
+            .with_context(|| format!("{}: a malformed event at byte {at}", path.display()))?;
+        if tags.iter().any(|t| drop(t, step)) {
+            dropped += 1;
+        } else {
+            kept.extend_from_slice(&bytes[at..next]);
+        }
+        at = next;
+    }
+    if dropped > 0 || at < bytes.len() {
+        let tmp = path.with_extension("rewrite");
+        std::fs::write(&tmp, &kept).with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::rename(&tmp, path).with_context(|| format!("replacing {}", path.display()))?;
+    }
+    Ok(dropped)
+}
+
+/// The TFRecord at `at` (its data, and where the next begins), if whole and intact.
+fn read_record(bytes: &[u8], at: usize) -> Option<(&[u8], usize)> {
+    let header = bytes.get(at..at + 12)?;
+    let len = u64::from_le_bytes(header[..8].try_into().ok()?);
+    if masked_crc32c(&header[..8]) != u32::from_le_bytes(header[8..12].try_into().ok()?) {
+        return None;
+    }
+    let end = (at + 12).checked_add(usize::try_from(len).ok()?)?;
+    let data = bytes.get(at + 12..end)?;
+    let crc = bytes.get(end..end + 4)?;
+    (masked_crc32c(data) == u32::from_le_bytes(crc.try_into().ok()?)).then_some((data, end + 4))
+}
+
+/// An `Event`'s step and the tags of its summary values.
+fn event_step_and_tags(event: &[u8]) -> Result<(i64, Vec<String>)> {
+    let (mut step, mut tags) = (0, Vec::new());
+    for (field, value) in fields(event)? {
+        match (field, value) {
+            (2, Field::Varint(v)) => step = v as i64,
+            (5, Field::Bytes(summary)) => {
+                for (f, v) in fields(summary)? {
+                    if let (1, Field::Bytes(value)) = (f, v) {
+                        for (f, v) in fields(value)? {
+                            if let (1, Field::Bytes(tag)) = (f, v) {
+                                tags.push(String::from_utf8_lossy(tag).into_owned());
+                            }
+                        }
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok((step, tags))
+}
+
+enum Field<'a> {
+    Varint(u64),
+    Bytes(&'a [u8]),
+    Fixed,
+}
+
+/// The (field number, value) pairs of a protocol buffer message.
+fn fields(mut msg: &[u8]) -> Result<Vec<(u32, Field<'_>)>> {
+    fn varint(msg: &mut &[u8]) -> Result<u64> {
+        let mut v = 0u64;
+        for shift in (0..64).step_by(7) {
+            let (&b, rest) = msg.split_first().context("a varint runs past the message")?;
+            *msg = rest;
+            v |= u64::from(b & 0x7f) << shift;
+            if b < 0x80 {
+                return Ok(v);
+            }
+        }
+        bail!("a varint longer than 10 bytes")
+    }
+    let mut out = Vec::new();
+    while !msg.is_empty() {
+        let key = varint(&mut msg)?;
+        let field = (key >> 3) as u32;
+        let value = match key & 7 {
+            0 => Field::Varint(varint(&mut msg)?),
+            1 | 5 => {
+                let n = if key & 7 == 1 { 8 } else { 4 };
+                anyhow::ensure!(msg.len() >= n, "a fixed-width field runs past the message");
+                msg = &msg[n..];
+                Field::Fixed
+            }
+            2 => {
+                let n = usize::try_from(varint(&mut msg)?)?;
+                anyhow::ensure!(msg.len() >= n, "a length-delimited field runs past the message");
+                let (bytes, rest) = msg.split_at(n);
+                msg = rest;
+                Field::Bytes(bytes)
+            }
+            w => bail!("wire type {w}"),
+        };
+        out.push((field, value));
+    }
+    Ok(out)
 }
 
 fn wall_time() -> f64 {
@@ -162,6 +303,54 @@ fn masked_crc32c(data: &[u8]) -> u32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn steps_of(path: &Path, tag: &str) -> Vec<i64> {
+        let bytes = std::fs::read(path).unwrap();
+        let (mut out, mut at) = (Vec::new(), 0);
+        while let Some((record, next)) = read_record(&bytes, at) {
+            let (step, tags) = event_step_and_tags(record).unwrap();
+            if tags.iter().any(|t| t == tag) {
+                out.push(step);
+            }
+            at = next;
+        }
+        out
+    }
+
+    #[test]
+    fn a_later_writer_supersedes_the_earlier_steps_of_the_tags_it_writes() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut first = EventWriter::create(dir.path()).unwrap();
+        for step in 0..10 {
+            first.add_scalar("sft/loss", step as f32, step).unwrap();
+            first.add_scalar("vision/loss", step as f32, step).unwrap();
+        }
+        first.add_image("eval_before/frames", &[0; 12], 2, 2, 0).unwrap();
+        let old = first.path().to_path_buf();
+        drop(first);
+        // A kill mid-write leaves half a record at the end.
+        let mut bytes = std::fs::read(&old).unwrap();
+        bytes.extend_from_slice(&[9, 0, 0]);
+        std::fs::write(&old, bytes).unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(1100)); // a later file name
+        let mut second = EventWriter::create(dir.path()).unwrap();
+        second.add_scalar("sft/loss", 0.5, 6).unwrap();
+        second.add_scalar("sft/loss", 0.5, 7).unwrap();
+        second.flush().unwrap();
+        assert_eq!(steps_of(&old, "sft/loss"), [0, 1, 2, 3, 4, 5]);
+        assert_eq!(steps_of(&old, "vision/loss"), (0..10).collect::<Vec<_>>(), "other tags stay");
+        assert_eq!(steps_of(&old, "eval_before/frames"), [0]);
+        let bytes = std::fs::read(&old).unwrap();
+        let mut at = 0;
+        while let Some((_, next)) = read_record(&bytes, at) {
+            at = next;
+        }
+        assert_eq!(at, bytes.len(), "the cut record is gone");
+        assert_eq!(steps_of(second.path(), "sft/loss"), [6, 7]);
+        // Only the first write of a tag supersedes: a later lower step drops nothing more.
+        second.add_scalar("sft/loss", 0.5, 2).unwrap();
+        assert_eq!(steps_of(&old, "sft/loss"), [0, 1, 2, 3, 4, 5]);
+    }
 
     #[test]
     fn crc32c_matches_the_standard_check_value() {
