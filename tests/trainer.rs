@@ -232,3 +232,24 @@ fn eval_of_the_sft_policy_follows_model_init_when_sft_is_skipped() {
     let out = vla_rl(&missing);
     assert!(!out.status.success() && text(&out).contains("no SFT policy"), "{}", text(&out));
 }
+
+/// A run folder records the thread count it began with; a later process with another (whose
+/// arithmetic differs) is warned, and the record stays the first's.
+#[test]
+fn a_run_folder_records_its_threads_and_warns_a_process_with_other_threads() {
+    let runs = tempfile::tempdir().unwrap();
+    let mut args = tiny_args(runs.path(), "threads");
+    args.insert(0, "demos".into());
+    let run = |threads: &str| common::command(&args).env("OMP_NUM_THREADS", threads).output().unwrap();
+    let first = run("1");
+    assert!(first.status.success(), "{}", text(&first));
+    assert!(!text(&first).contains("warning"), "{}", text(&first));
+    let record = read(runs.path().join("threads/machine.json"));
+    let machine: serde_json::Value = serde_json::from_str(&record).unwrap();
+    assert_eq!(machine["threads"], 1, "{record}");
+    assert!(machine["cpu"].as_str().unwrap().contains("cores available"), "{record}");
+    let other = run("2");
+    assert!(other.status.success(), "{}", text(&other));
+    assert!(text(&other).contains("began with 1 libtorch thread, this process has 2:"), "{}", text(&other));
+    assert_eq!(read(runs.path().join("threads/machine.json")), record);
+}

@@ -133,6 +133,9 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
             atomic::clean(&dir)?;
         }
         atomic::write(&run_dir.join("config.toml"), toml::to_string_pretty(config)?)?;
+        if let Some(warning) = super::machine::record(&run_dir, &super::machine::Machine::this())? {
+            eprintln!("{warning}");
+        }
         log = Some(EventWriter::create(&run_dir.join("tb"))?);
         demo_dir = demos_stage(config, &task_names, &run_dir, start)?;
     }

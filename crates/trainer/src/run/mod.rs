@@ -9,6 +9,7 @@ pub mod checkpoint;
 pub mod distributed;
 pub mod eval;
 pub mod lock;
+pub mod machine;
 pub mod metrics;
 pub mod record;
 pub mod rprm;
@@ -78,6 +79,9 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
         atomic::clean(&dir)?;
     }
     atomic::write(&run_dir.join("config.toml"), toml::to_string_pretty(config)?)?;
+    if let Some(warning) = machine::record(&run_dir, &machine::Machine::this())? {
+        eprintln!("{warning}");
+    }
     tch::manual_seed(config.seed as i64);
     let mut log = EventWriter::create(&run_dir.join("tb"))?;
 

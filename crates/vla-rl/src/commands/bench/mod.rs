@@ -190,25 +190,4 @@ pub fn default_python() -> PathBuf {
     }
 }
 
-/// The CPU's model name and the flags that matter for these kernels.
-pub fn cpu_line() -> String {
-    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let field = |key: &str| {
-        info.lines()
-            .find(|l| l.starts_with(key))
-            .and_then(|l| l.split_once(':'))
-            .map(|(_, v)| v.trim().to_string())
-            .unwrap_or_else(|| "?".into())
-    };
-    let flags = field("flags");
-    let keep: Vec<&str> = flags
-        .split_whitespace()
-        .filter(|f| {
-            ["sse4_2", "avx", "avx2", "fma", "f16c"].contains(f)
-                || f.starts_with("avx512")
-                || f.starts_with("amx")
-        })
-        .collect();
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
-    format!("{} ({cores} cores available; flags: {})", field("model name"), keep.join(" "))
-}
+pub use trainer::run::machine::cpu_line;
