@@ -99,7 +99,11 @@ impl EventWriter {
         }
         self.superseded.insert(tag.to_string());
         for path in &self.earlier {
-            drop_events(path, |t, s| t == tag && s >= step)?;
+            // A file this cannot read (damaged, or not an event file) is left as it is: the run
+            // goes on, its curves then show the earlier steps too.
+            if let Err(e) = drop_events(path, |t, s| t == tag && s >= step) {
+                eprintln!("warning: TensorBoard: {e:#}; left as it is");
+            }
         }
         Ok(())
     }
@@ -137,12 +141,26 @@ impl Drop for EventWriter {
 }
 
 /// Rewrites the event file `path` without the events `drop(tag, step)` selects (any of their
-/// summary values' tags); returns how many went. A record cut short by a kill mid-write ends
-/// the file: it is dropped with whatever follows. The file is replaced whole (rename).
+/// summary values' tags); returns how many went. A record cut short at the end of the file (a
+/// kill mid-write) is dropped; a damaged one before the end is an error, and the file is not
+/// touched. The file is replaced whole (rename).
 pub fn drop_events(path: &Path, mut drop: impl FnMut(&str, i64) -> bool) -> Result<usize> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let (mut kept, mut dropped, mut at) = (Vec::with_capacity(bytes.len()), 0, 0);
-    while let Some((record, next)) = read_record(&bytes, at) {
+    loop {
+        let Some((record, next)) = read_record(&bytes, at) else {
+            // A kill mid-write leaves less than a header, or an intact header announcing more
+            // than the file holds: a cut tail. Anything else is damage.
+            let rest = &bytes[at..];
+            let cut = rest.len() < 12 || {
+                let len = u64::from_le_bytes(rest[..8].try_into().unwrap());
+                let header_ok =
+                    masked_crc32c(&rest[..8]) == u32::from_le_bytes(rest[8..12].try_into().unwrap());
+                header_ok && (rest.len() as u64) < len.saturating_add(16)
+            };
+            anyhow::ensure!(cut, "{}: a damaged record at byte {at}", path.display());
+            break;
+        };
         let (step, tags) = event_step_and_tags(record)
             .with_context(|| format!("{}: a malformed event at byte {at}", path.display()))?;
         if tags.iter().any(|t| drop(t, step)) {
@@ -350,6 +368,28 @@ mod tests {
         // Only the first write of a tag supersedes: a later lower step drops nothing more.
         second.add_scalar("sft/loss", 0.5, 2).unwrap();
         assert_eq!(steps_of(&old, "sft/loss"), [0, 1, 2, 3, 4, 5]);
+    }
+
+    #[test]
+    fn a_damaged_earlier_file_is_left_as_it_is_and_logging_goes_on() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut first = EventWriter::create(dir.path()).unwrap();
+        for step in 0..4 {
+            first.add_scalar("sft/loss", 1.0, step).unwrap();
+        }
+        let old = first.path().to_path_buf();
+        drop(first);
+        // One flipped byte in the second record's data: damage, not a cut tail.
+        let mut bytes = std::fs::read(&old).unwrap();
+        let (_, second) = read_record(&bytes, 0).unwrap();
+        bytes[second + 14] ^= 0xff;
+        std::fs::write(&old, &bytes).unwrap();
+        let err = format!("{:#}", drop_events(&old, |_, _| true).unwrap_err());
+        assert!(err.contains("a damaged record at byte"), "{err}");
+        std::thread::sleep(std::time::Duration::from_millis(1100));
+        let mut second_writer = EventWriter::create(dir.path()).unwrap();
+        second_writer.add_scalar("sft/loss", 0.5, 0).unwrap();
+        assert_eq!(std::fs::read(&old).unwrap(), bytes, "the damaged file was changed");
     }
 
     #[test]
