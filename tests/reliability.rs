@@ -262,8 +262,12 @@ from tensorboard.backend.event_processing.event_multiplexer import EventMultiple
 m = EventMultiplexer(purge_orphaned_data=False)\n\
 m.AddRunsFromDirectory(sys.argv[1]); m.Reload()\n\
 print([(e.step, e.value) for r in m.Runs() for e in m.Scalars(r, sys.argv[2])])";
-    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
-    let out = std::process::Command::new(python).args(["-c", script]).arg(logdir).arg(tag).output().unwrap();
+    let out = std::process::Command::new(common::python())
+        .args(["-c", script])
+        .arg(logdir)
+        .arg(tag)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let scalars = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(scalars.len() > 10, "no {tag} in {}: {scalars}", logdir.display());

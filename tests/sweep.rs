@@ -134,27 +134,20 @@ fn a_killed_sweep_reruns_only_what_is_unfinished_and_reports() {
     let report = vla_rl(&["sweep", "report", file_arg, "--threshold", "0", "--window", "1"]);
     assert!(report.status.success(), "{}", text(&report));
     let csv = read(sweep.join("summary.csv"));
+    let mut steps = Vec::new();
     for (row, run) in csv.lines().skip(1).zip([&first, &second]) {
         let metrics = read(run.join("metrics.jsonl"));
         let first_iteration: serde_json::Value =
             serde_json::from_str(metrics.lines().next().unwrap()).unwrap();
-        let steps = first_iteration["env_steps"].as_u64().unwrap();
-        assert!((2..=2 * 12).contains(&steps), "{steps} env steps in the first iteration");
-        assert!(row.contains(&format!(",0,{steps},")), "{csv}");
+        let s = first_iteration["env_steps"].as_u64().unwrap();
+        assert!((2..=2 * 12).contains(&s), "{s} env steps in the first iteration");
+        assert!(row.contains(&format!(",0,{s},")), "{csv}");
+        steps.push(s);
     }
     assert!(text(&report).contains("| env steps to 0% |"), "{}", text(&report));
 
     // `vla-rl curves` counts the same env steps for the same runs, alone or as one pooled arm
     // (its first window ends where the later of the two first iterations does).
-    let steps: Vec<u64> = [&first, &second]
-        .iter()
-        .map(|run| {
-            let line = read(run.join("metrics.jsonl"));
-            serde_json::from_str::<serde_json::Value>(line.lines().next().unwrap()).unwrap()["env_steps"]
-                .as_u64()
-                .unwrap()
-        })
-        .collect();
     let (a, b) = (format!("both={}", first.display()), format!("both={}", second.display()));
     let png = tmp.path().join("curves.png");
     let curves = vla_rl(&[

@@ -13,8 +13,7 @@ _spec.loader.exec_module(pool_evals)
 def test_the_smallest_separated_difference_is_the_first_count_that_separates():
     k, n, m = 150, 600, 600  # 25% on 600 episodes against 600 more
     gain, loss = pool_evals.smallest_separated(k, n, m)
-    _, hi = pool_evals.wilson(k, n)
-    lo, _ = pool_evals.wilson(k, n)
+    lo, hi = pool_evals.wilson(k, n)
     up = round((gain + k / n) * m)
     assert pool_evals.wilson(up, m)[0] > hi and pool_evals.wilson(up - 1, m)[0] <= hi
     down = round((k / n - loss) * m)

@@ -49,6 +49,14 @@ pub fn command(args: &[String]) -> Command {
     c
 }
 
+/// The Python of `$VLA_RL_VENV`, else of the workspace's `.venv`.
+pub fn python() -> PathBuf {
+    std::env::var_os("VLA_RL_VENV")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv"))
+        .join("bin/python")
+}
+
 pub fn vla_rl(args: &[String]) -> Output {
     command(args).output().expect("running vla-rl")
 }

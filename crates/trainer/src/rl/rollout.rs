@@ -330,7 +330,7 @@ impl PpoTrainer {
             }
         }
         let shaping =
-            r.shaping.as_ref().map(|s| super::DenseReward { coef: s.coef, rprm_seconds: s.seconds });
+            r.shaping.as_ref().map(|s| super::DenseReward { coef: s.coef(), rprm_seconds: s.seconds });
         if let (Some(t), Some(s)) = (r.timings.as_deref_mut(), &shaping) {
             t.rprm += s.rprm_seconds;
         }

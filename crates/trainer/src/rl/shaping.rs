@@ -58,8 +58,6 @@ fn same_vision(policy: &crate::actors::openvla::Policy, rprm: &Rprm) -> bool {
 pub struct Shaping {
     /// Taken from the trainer for the rollout and handed back after it.
     pub shaper: RewardShaper,
-    /// λ at this iteration.
-    pub coef: f64,
     progress: Progress,
     /// Seconds spent in the RPRM.
     pub seconds: f64,
@@ -81,7 +79,12 @@ impl Shaping {
         // high-progress states.
         let gamma = if advantage == Advantage::Group { 1.0 } else { gamma };
         let progress = Progress::new(shaper.config.kind, coef, gamma, envs);
-        Self { shaper, coef, progress, seconds: 0.0 }
+        Self { shaper, progress, seconds: 0.0 }
+    }
+
+    /// λ at this iteration.
+    pub fn coef(&self) -> f64 {
+        self.progress.coef
     }
 
     /// Scores the current observations of envs `ids` (row k is env `ids[k]`): each env's

@@ -35,7 +35,12 @@ impl EventWriter {
         std::fs::create_dir_all(logdir).with_context(|| format!("creating {}", logdir.display()))?;
         let now = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default();
         let host = std::fs::read_to_string("/etc/hostname").unwrap_or_else(|_| "localhost".into());
-        let name = format!("events.out.tfevents.{}.{}.{}", now.as_secs(), host.trim(), std::process::id());
+        // A per-process counter after the pid (as torch's EventFileWriter): two writers of one
+        // process within one second get two files, not one truncated by the other.
+        static FILES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = FILES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let name =
+            format!("events.out.tfevents.{}.{}.{}.{n}", now.as_secs(), host.trim(), std::process::id());
         let path = logdir.join(name);
         let mut earlier: Vec<PathBuf> = std::fs::read_dir(logdir)
             .with_context(|| format!("listing {}", logdir.display()))?
@@ -144,7 +149,7 @@ impl Drop for EventWriter {
 /// summary values' tags); returns how many went. A record cut short at the end of the file (a
 /// kill mid-write) is dropped; a damaged one before the end is an error, and the file is not
 /// touched. The file is replaced whole (rename).
-pub fn drop_events(path: &Path, mut drop: impl FnMut(&str, i64) -> bool) -> Result<usize> {
+fn drop_events(path: &Path, mut drop: impl FnMut(&str, i64) -> bool) -> Result<usize> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let (mut kept, mut dropped, mut at) = (Vec::with_capacity(bytes.len()), 0, 0);
     loop {
@@ -350,7 +355,6 @@ mod tests {
         let mut bytes = std::fs::read(&old).unwrap();
         bytes.extend_from_slice(&[9, 0, 0]);
         std::fs::write(&old, bytes).unwrap();
-        std::thread::sleep(std::time::Duration::from_millis(1100)); // a later file name
         let mut second = EventWriter::create(dir.path()).unwrap();
         second.add_scalar("sft/loss", 0.5, 6).unwrap();
         second.add_scalar("sft/loss", 0.5, 7).unwrap();
@@ -386,7 +390,6 @@ mod tests {
         std::fs::write(&old, &bytes).unwrap();
         let err = format!("{:#}", drop_events(&old, |_, _| true).unwrap_err());
         assert!(err.contains("a damaged record at byte"), "{err}");
-        std::thread::sleep(std::time::Duration::from_millis(1100));
         let mut second_writer = EventWriter::create(dir.path()).unwrap();
         second_writer.add_scalar("sft/loss", 0.5, 0).unwrap();
         assert_eq!(std::fs::read(&old).unwrap(), bytes, "the damaged file was changed");
