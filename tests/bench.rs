@@ -5,6 +5,8 @@
 use std::path::Path;
 use std::process::{Command, Output};
 
+mod common;
+
 fn vla_rl(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_vla-rl"))
         .args(args)
@@ -194,9 +196,8 @@ fn baseline_actor_picks_the_rust_actors_greedy_tokens() {
         "predict",
     );
     let rust: serde_json::Value = serde_json::from_str(rust.trim()).unwrap();
-    let python = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv/bin/python");
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../benches/baseline/rollout_torch.py");
-    let out = Command::new(python)
+    let out = Command::new(common::python())
         .arg(script)
         .arg(&ck)
         .args(["--threads", "1", "--greedy-tokens", s(&png), instr])

@@ -6,36 +6,32 @@
 //! launcher variables the main job is the single process it was (a golden metrics file); the
 //! all-reduce benchmark runs both its sides.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output, Stdio};
+use std::path::Path;
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use tch::Tensor;
 
+mod common;
+use common::text;
+
 const EXE: &str = env!("CARGO_BIN_EXE_vla-rl");
 
-/// torchrun of `$VLA_RL_VENV`, else of the workspace's venv, as `python -m torch.distributed.run`
-/// (the project's thin `.venv` has no `bin/torchrun` of its own).
+/// torchrun of the tests' Python (`common::python`), as `python -m torch.distributed.run` (the
+/// project's thin `.venv` has no `bin/torchrun` of its own).
 fn torchrun(ranks: usize) -> Command {
     torchrun_with(ranks, &[])
 }
 
 /// torchrun with launcher options of its own (`--max-restarts`).
 fn torchrun_with(ranks: usize, options: &[&str]) -> Command {
-    let venv = std::env::var_os("VLA_RL_VENV")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../.venv"));
-    let mut c = Command::new(venv.join("bin/python"));
+    let mut c = Command::new(common::python());
     c.args(["-m", "torch.distributed.run", "--standalone", "--nproc-per-node"])
         .arg(ranks.to_string())
         .args(options)
         .args(["--no-python", EXE])
         .env("MUJOCO_GL", "egl");
     c
-}
-
-fn text(out: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
 }
 
 fn read(path: &Path) -> String {

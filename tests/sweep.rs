@@ -8,6 +8,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
+mod common;
+use common::text;
+
 const EXE: &str = env!("CARGO_BIN_EXE_vla-rl");
 
 fn sweep_file(dir: &Path, grid_values: &str) -> PathBuf {
@@ -38,10 +41,6 @@ set = [
 
 fn vla_rl(args: &[&str]) -> Output {
     Command::new(EXE).args(args).env("MUJOCO_GL", "egl").output().expect("running vla-rl")
-}
-
-fn text(out: &Output) -> String {
-    format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
 }
 
 fn read(path: PathBuf) -> String {
