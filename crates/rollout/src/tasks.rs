@@ -133,23 +133,26 @@ impl InitStates {
     }
 }
 
+/// The variant of `all` that `name` calls `s`; the error lists the names (`what {s:?}:
+/// expected a or b`).
+fn parse_named<T: Copy>(s: &str, all: &[T], name: fn(T) -> &'static str, what: &str) -> Result<T> {
+    all.iter().copied().find(|v| name(*v) == s).ok_or_else(|| {
+        let names: Vec<&str> = all.iter().map(|v| name(*v)).collect();
+        anyhow!("{what} {s:?}: expected {}", names.join(" or "))
+    })
+}
+
 impl std::str::FromStr for NoiseDims {
     type Err = anyhow::Error;
     fn from_str(s: &str) -> Result<Self> {
-        [NoiseDims::Motion, NoiseDims::Translation]
-            .into_iter()
-            .find(|d| d.name() == s)
-            .ok_or_else(|| anyhow!("noise dims {s:?}: expected motion or translation"))
+        parse_named(s, &[NoiseDims::Motion, NoiseDims::Translation], NoiseDims::name, "noise dims")
     }
 }
 
 impl std::str::FromStr for InitStates {
     type Err = anyhow::Error;
     fn from_str(s: &str) -> Result<Self> {
-        [InitStates::Random, InitStates::Fixed]
-            .into_iter()
-            .find(|d| d.name() == s)
-            .ok_or_else(|| anyhow!("init states {s:?}: expected random or fixed"))
+        parse_named(s, &[InitStates::Random, InitStates::Fixed], InitStates::name, "init states")
     }
 }
 
@@ -218,4 +221,23 @@ pub fn import_libero_demos(
             .map_err(|e| anyhow!("importing LIBERO demonstrations: {e}"))?;
         Ok(index.len()?)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn choices_parse_back_from_their_names_and_a_typo_lists_them() {
+        for d in [NoiseDims::Motion, NoiseDims::Translation] {
+            assert_eq!(d.name().parse::<NoiseDims>().unwrap(), d);
+        }
+        for i in [InitStates::Random, InitStates::Fixed] {
+            assert_eq!(i.name().parse::<InitStates>().unwrap(), i);
+        }
+        let e = "rotation".parse::<NoiseDims>().unwrap_err().to_string();
+        assert_eq!(e, r#"noise dims "rotation": expected motion or translation"#);
+        let e = "Fixed".parse::<InitStates>().unwrap_err().to_string();
+        assert_eq!(e, r#"init states "Fixed": expected random or fixed"#);
+    }
 }
