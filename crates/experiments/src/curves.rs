@@ -143,6 +143,16 @@ pub struct ArmCurves {
     pub runs: Vec<(PathBuf, Curve)>,
 }
 
+impl ArmCurves {
+    /// The arm's name in a plot's legend: its label, and how many runs it pools when several.
+    pub fn legend(&self) -> String {
+        match self.runs.len() {
+            0 | 1 => self.pooled.label.clone(),
+            n => format!("{} ({n} runs)", self.pooled.label),
+        }
+    }
+}
+
 /// Reads `runs` (label, run folder) into arms, in the order their labels first appear: runs
 /// sharing a label pool into one curve, as a sweep's seeds do.
 pub fn read_arms(runs: &[(String, PathBuf)], window: usize) -> Result<Vec<ArmCurves>> {
@@ -180,7 +190,7 @@ pub fn read_arms(runs: &[(String, PathBuf)], window: usize) -> Result<Vec<ArmCur
 /// (PNG) and returns the arms.
 pub fn plot_runs(runs: &[(String, PathBuf)], window: usize, out: &Path) -> Result<Vec<ArmCurves>> {
     let arms = read_arms(runs, window)?;
-    let pooled: Vec<Curve> = arms.iter().map(|a| a.pooled.clone()).collect();
+    let pooled: Vec<Curve> = arms.iter().map(|a| Curve { label: a.legend(), ..a.pooled.clone() }).collect();
     plot_curves(&pooled, window, "success vs env steps (shaded: Wilson 95%)", out)?;
     Ok(arms)
 }
@@ -318,6 +328,7 @@ mod tests {
         assert!(table.contains("| not reached | 10.0% | 20.0% |"), "{table}");
         assert!(table.contains("| **x** | 2 runs pooled | not reached | 10.0% | 40.0% |"), "{table}");
         assert!(table.contains("| y | ") && !table.contains("**y**"), "{table}");
+        assert_eq!(arms.iter().map(ArmCurves::legend).collect::<Vec<_>>(), ["x (2 runs)", "y"]);
         let png = dir.path().join("curves.png");
         assert_eq!(plot_runs(&runs, 1, &png).unwrap().len(), 2);
         assert!(png.is_file());
