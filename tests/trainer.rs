@@ -234,12 +234,13 @@ fn eval_of_the_sft_policy_follows_model_init_when_sft_is_skipped() {
 }
 
 /// A run folder records the thread count it began with; a later process with another (whose
-/// arithmetic differs) is warned, and the record stays the first's.
+/// arithmetic differs) is warned, and the record stays the first's, until nothing in the folder
+/// depends on it any more.
 #[test]
 fn a_run_folder_records_its_threads_and_warns_a_process_with_other_threads() {
     let runs = tempfile::tempdir().unwrap();
     let mut args = tiny_args(runs.path(), "threads");
-    args.insert(0, "demos".into());
+    args.insert(0, "sft".into());
     let run = |threads: &str| common::command(&args).env("OMP_NUM_THREADS", threads).output().unwrap();
     let first = run("1");
     assert!(first.status.success(), "{}", text(&first));
@@ -252,4 +253,13 @@ fn a_run_folder_records_its_threads_and_warns_a_process_with_other_threads() {
     assert!(other.status.success(), "{}", text(&other));
     assert!(text(&other).contains("began with 1 libtorch thread, this process has 2:"), "{}", text(&other));
     assert_eq!(read(runs.path().join("threads/machine.json")), record);
+    // With the SFT policy deleted, what is left (demos, initial weights) does not depend on the
+    // thread count: SFT is redone at two threads without a warning, and the record says two.
+    std::fs::remove_dir_all(runs.path().join("threads/sft")).unwrap();
+    let redone = run("2");
+    assert!(redone.status.success(), "{}", text(&redone));
+    assert!(!text(&redone).contains("warning"), "{}", text(&redone));
+    let machine: serde_json::Value =
+        serde_json::from_str(&read(runs.path().join("threads/machine.json"))).unwrap();
+    assert_eq!(machine["threads"], 2);
 }
