@@ -28,6 +28,16 @@ pub struct DemoSet {
     pub scene: std::result::Result<SceneTargets, String>,
 }
 
+/// A demonstration set as an SFT checkpoint's fingerprint names it (`DemoSet::identity`).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DemoIdentity {
+    /// Samples (steps of successful episodes).
+    pub frames: usize,
+    /// 16 hex digits; empty in checkpoints written before it was recorded (then not compared).
+    #[serde(default)]
+    pub checksum: String,
+}
+
 /// What the vision stage regresses from each image: the proprio's columns (`ee.x` ... `finger_right`)
 /// and the scene's (`red_cube.x`, `plate.y`, ...; the union over the folder's tasks).
 pub struct SceneTargets {
@@ -193,6 +203,20 @@ impl DemoSet {
 
     pub fn len(&self) -> usize {
         self.instruction_ids.len()
+    }
+
+    /// What an SFT checkpoint remembers of its demonstrations: their frame count and a checksum
+    /// of their images, actions and instructions (two folders of as many frames, e.g. recorded
+    /// with another expert or noise, differ in it).
+    pub fn identity(&self) -> DemoIdentity {
+        let mut h = dist::checksum::hash_tensor(0, "images", &self.images);
+        h = dist::checksum::hash_tensor(h, "actions", &self.actions);
+        let ids: Vec<i64> = self.instruction_ids.iter().map(|&i| i as i64).collect();
+        h = dist::checksum::hash_tensor(h, "instruction_ids", &Tensor::from_slice(&ids));
+        for (k, text) in self.instructions.iter().enumerate() {
+            h = dist::checksum::hash_tensor(h, text, &Tensor::from_slice(&[k as i64]));
+        }
+        DemoIdentity { frames: self.len(), checksum: format!("{h:016x}") }
     }
 
     pub fn is_empty(&self) -> bool {
@@ -394,6 +418,33 @@ mod tests {
         assert_eq!(set.instruction_ids, [0, 0, 0, 1, 1]);
         assert_eq!(set.episode_rows, [(0, 3), (0, 3), (0, 3), (3, 5), (3, 5)]);
         assert_eq!(set.instructions, ["do s/a", "do s/c"]);
+    }
+
+    /// The identity an SFT checkpoint keeps: equal for the same folder read twice, different for
+    /// as many frames with one action, one image or one instruction changed.
+    #[test]
+    fn the_identity_changes_with_any_frame_of_the_demos() {
+        let load = |edit: &dyn Fn(&mut Episode)| {
+            let dir = tempfile::tempdir().unwrap();
+            let mut a = Episode::still("s/a", 3, true);
+            edit(&mut a);
+            write(dir.path(), &[a, Episode::still("s/c", 2, true)]).unwrap();
+            DemoSet::load(dir.path()).unwrap()
+        };
+        let base = load(&|_| {}).identity();
+        assert_eq!((base.frames, base.checksum.len()), (5, 16));
+        assert_eq!(load(&|_| {}).identity(), base);
+        let shifted = load(&|_| {});
+        let _ = shifted.images.get(4).fill_(9);
+        let others = [
+            load(&|e| e.actions[2][3] = 0.25).identity(),
+            load(&|e| e.instruction = "do something else".into()).identity(),
+            shifted.identity(),
+        ];
+        for other in others {
+            assert_eq!(other.frames, 5);
+            assert_ne!(other.checksum, base.checksum);
+        }
     }
 
     #[test]

@@ -399,7 +399,13 @@ fn sft_stage(
     let checkpoints = SftCheckpoints::new(
         checkpoint_dir,
         config.sft.checkpoint_every,
-        SftFingerprint::new(policy.kind(), config.initial_actor(), config.seed, demos.len(), &config.sft),
+        SftFingerprint::new(
+            policy.kind(),
+            config.initial_actor(),
+            config.seed,
+            demos.identity(),
+            &config.sft,
+        ),
         group.world().is_main(),
     );
     let sft_started = Instant::now();

@@ -26,6 +26,7 @@ use tch::Tensor;
 
 use super::{atomic, checkpoint};
 use crate::config::{LrSchedule, SftConfig};
+use crate::demos::DemoIdentity;
 use crate::optim::AdamW;
 use crate::progress::LossTracker;
 
@@ -38,16 +39,18 @@ pub struct SftFingerprint {
     /// `model.init` (or the HyperVLA config): the variables SFT does not train come from it.
     pub init: String,
     pub seed: u64,
-    /// Demonstration frames (steps) SFT samples from.
-    pub demo_frames: usize,
+    /// The demonstrations SFT samples from. Checkpoints before the checksum was recorded
+    /// hold `demo_frames` (a count) instead.
+    #[serde(alias = "demo_frames", deserialize_with = "demos_or_frames")]
+    pub demos: DemoIdentity,
     /// `[sft]` (`checkpoint_every` aside: changing it does not change the run).
     pub sft: SftConfig,
 }
 
 impl SftFingerprint {
-    pub fn new(actor: impl ToString, init: &str, seed: u64, demo_frames: usize, sft: &SftConfig) -> Self {
+    pub fn new(actor: impl ToString, init: &str, seed: u64, demos: DemoIdentity, sft: &SftConfig) -> Self {
         let sft = SftConfig { checkpoint_every: 0, ..sft.clone() };
-        Self { actor: actor.to_string(), init: init.to_string(), seed, demo_frames, sft }
+        Self { actor: actor.to_string(), init: init.to_string(), seed, demos, sft }
     }
 
     /// The fields that differ, as `name = saved (this run: now)`, for a checkpoint after `step`
@@ -62,8 +65,12 @@ impl SftFingerprint {
                 ("model.actor".to_string(), f.actor.clone().into()),
                 ("the initial actor (model.init)".to_string(), f.init.clone().into()),
                 ("seed".to_string(), f.seed.into()),
-                ("demonstration frames".to_string(), f.demo_frames.into()),
+                ("demonstration frames".to_string(), f.demos.frames.into()),
             ];
+            // A checkpoint without a checksum (an older one) is compared by its frames alone.
+            if !self.demos.checksum.is_empty() {
+                out.push(("the demonstrations' checksum".to_string(), f.demos.checksum.clone().into()));
+            }
             if let Ok(serde_json::Value::Object(map)) = serde_json::to_value(&f.sft) {
                 out.extend(map.into_iter().map(|(k, v)| (format!("sft.{k}"), v)));
             }
@@ -76,6 +83,20 @@ impl SftFingerprint {
             .map(|((name, saved), (_, now))| format!("{name} = {saved} (this run: {now})"))
             .collect()
     }
+}
+
+/// `demos` as written now, or an older checkpoint's `demo_frames` count.
+fn demos_or_frames<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<DemoIdentity, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Either {
+        Now(DemoIdentity),
+        Frames(usize),
+    }
+    Ok(match Either::deserialize(d)? {
+        Either::Now(demos) => demos,
+        Either::Frames(frames) => DemoIdentity { frames, checksum: String::new() },
+    })
 }
 
 #[derive(Serialize, Deserialize)]
@@ -257,22 +278,53 @@ mod tests {
         }
     }
 
+    fn frames(frames: usize) -> DemoIdentity {
+        DemoIdentity { frames, checksum: format!("{:016x}", frames * 7) }
+    }
+
     #[test]
     fn a_fingerprint_names_what_differs_and_ignores_the_checkpoint_interval() {
-        let a = SftFingerprint::new("openvla", "tiny", 0, 500, &sft());
-        let same =
-            SftFingerprint::new("openvla", "tiny", 0, 500, &SftConfig { checkpoint_every: 3, ..sft() });
+        let a = SftFingerprint::new("openvla", "tiny", 0, frames(500), &sft());
+        let same = SftFingerprint::new(
+            "openvla",
+            "tiny",
+            0,
+            frames(500),
+            &SftConfig { checkpoint_every: 3, ..sft() },
+        );
         assert!(a.differences(&same, 50).is_empty());
-        let b = SftFingerprint::new("openvla", "tiny", 1, 500, &SftConfig { lr: 1e-3, ..sft() });
+        let b = SftFingerprint::new("openvla", "tiny", 1, frames(500), &SftConfig { lr: 1e-3, ..sft() });
         let d = a.differences(&b, 50);
         assert_eq!(d.len(), 2, "{d:?}");
         assert!(d[0].starts_with("seed = 0 (this run: 1)"), "{d:?}");
         assert!(d[1].starts_with("sft.lr = 0.0003 (this run: 0.001)"), "{d:?}");
-        let elsewhere = SftFingerprint::new("openvla", "ckpt/dir", 0, 500, &sft());
+        let elsewhere = SftFingerprint::new("openvla", "ckpt/dir", 0, frames(500), &sft());
         assert_eq!(
             a.differences(&elsewhere, 50),
             [r#"the initial actor (model.init) = "tiny" (this run: "ckpt/dir")"#]
         );
+        let redone = DemoIdentity { checksum: "00000000000000aa".into(), ..frames(500) };
+        let other_demos = SftFingerprint::new("openvla", "tiny", 0, redone, &sft());
+        assert_eq!(
+            a.differences(&other_demos, 50),
+            [r#"the demonstrations' checksum = "0000000000000dac" (this run: "00000000000000aa")"#]
+        );
+    }
+
+    /// A checkpoint written before the checksum was recorded (`demo_frames`, a count) still
+    /// reads, and is compared by its frame count.
+    #[test]
+    fn an_older_fingerprint_without_a_checksum_compares_its_frames() {
+        let mut json =
+            serde_json::to_value(SftFingerprint::new("openvla", "tiny", 0, frames(500), &sft())).unwrap();
+        let map = json.as_object_mut().unwrap();
+        map.remove("demos");
+        map.insert("demo_frames".into(), 500.into());
+        let old: SftFingerprint = serde_json::from_value(json).unwrap();
+        assert_eq!(old.demos, DemoIdentity { frames: 500, checksum: String::new() });
+        let now = |n| SftFingerprint::new("openvla", "tiny", 0, frames(n), &sft());
+        assert!(old.differences(&now(500), 50).is_empty());
+        assert_eq!(old.differences(&now(400), 50), ["demonstration frames = 500 (this run: 400)"]);
     }
 
     /// A constant-rate SFT may be continued to more steps (or fewer, not below the checkpoint);
@@ -280,7 +332,7 @@ mod tests {
     #[test]
     fn only_a_constant_rate_sft_may_change_its_step_count() {
         let at = |steps, lr_schedule| {
-            SftFingerprint::new("openvla", "tiny", 0, 500, &SftConfig { steps, lr_schedule, ..sft() })
+            SftFingerprint::new("openvla", "tiny", 0, frames(500), &SftConfig { steps, lr_schedule, ..sft() })
         };
         let constant = at(100, LrSchedule::Constant);
         assert!(constant.differences(&at(300, LrSchedule::Constant), 50).is_empty());
@@ -333,7 +385,7 @@ mod tests {
         let whole_draws = run(&mut whole, &SftCheckpoints::none(), 10);
 
         let tmp = tempfile::tempdir().unwrap();
-        let fp = SftFingerprint::new("openvla", "tiny", 7, 1, &config);
+        let fp = SftFingerprint::new("openvla", "tiny", 7, frames(1), &config);
         let ckpt = SftCheckpoints::new(tmp.path().join("sft-checkpoint"), 5, fp.clone(), true);
         tch::manual_seed(0);
         let mut first = VarStore::new(tch::Device::Cpu);
@@ -350,7 +402,7 @@ mod tests {
         let refusing = SftCheckpoints::new(
             tmp.path().join("sft-checkpoint"),
             5,
-            SftFingerprint::new("openvla", "tiny", 7, 1, &other),
+            SftFingerprint::new("openvla", "tiny", 7, frames(1), &other),
             true,
         );
         let mut vs = VarStore::new(tch::Device::Cpu);

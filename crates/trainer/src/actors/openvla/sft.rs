@@ -201,7 +201,7 @@ mod tests {
         assert!(last < 0.5 * goal_losses[0], "the goal-position head did not train: {goal_losses:?}");
 
         let dir = scratch.path().join("sft-checkpoint");
-        let fingerprint = SftFingerprint::new("openvla", "tiny", 4, demos.len(), &config);
+        let fingerprint = SftFingerprint::new("openvla", "tiny", 4, demos.identity(), &config);
         let checkpoints = SftCheckpoints::new(dir.clone(), 25, fingerprint, true);
         let mut killed = Policy::create("tiny", scratch.path(), 32, Device::Cpu, 4).unwrap();
         let mut stop = |step: usize, _: &[(&str, f64)]| -> Result<()> {
