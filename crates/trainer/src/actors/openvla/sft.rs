@@ -197,8 +197,15 @@ mod tests {
         };
         train(&mut whole, &demos, &config, 4, &mut log, &SftCheckpoints::none(), &group).unwrap();
         assert_eq!(goal_losses.len(), 60);
-        let last = goal_losses[50..].iter().sum::<f64>() / 10.0;
-        assert!(last < 0.5 * goal_losses[0], "the goal-position head did not train: {goal_losses:?}");
+        // Medians: at lr 1e-3 single steps spike (0.63 to 3.3 at step 57 on an AMD EPYC, whose
+        // float rounding differs from the Xeon's), and a mean of the last ten can catch one.
+        let median = |v: &[f64]| {
+            let mut v = v.to_vec();
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        let (first, last) = (median(&goal_losses[..5]), median(&goal_losses[40..]));
+        assert!(last < 0.5 * first, "the goal-position head did not train: {goal_losses:?}");
 
         let dir = scratch.path().join("sft-checkpoint");
         let fingerprint = SftFingerprint::new("openvla", "tiny", 4, demos.identity(), &config);
