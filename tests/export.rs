@@ -13,7 +13,7 @@ use std::process::{Command, Output};
 
 use common::*;
 use tch::{Device, Kind, Tensor};
-use trainer::actors::Actor;
+use trainer::actors::{Actor, Draws};
 use trainer::config::TrainConfig;
 
 /// The task the tiny run trains on (tests/common), whose statistics the policy decodes with.
@@ -44,7 +44,7 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
 fn greedy(policy: &mut dyn Actor, images: &Tensor, instructions: &[&str]) -> (Tensor, Tensor) {
     let b = instructions.len();
     let envs: Vec<usize> = (0..b).collect();
-    let a = policy.act(images, instructions, &envs, &vec![true; b], 0.0).unwrap();
+    let a = policy.act(images, instructions, &envs, &vec![true; b], 0.0, Draws::Global).unwrap();
     (a.action, a.logp)
 }
 

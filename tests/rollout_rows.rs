@@ -14,7 +14,7 @@ use std::path::Path;
 use anyhow::{bail, Result};
 use rollout::{VecEnv, VecEnvConfig};
 use tch::{nn, Device, Kind, Tensor};
-use trainer::actors::{Acted, Actor, Observation, Scored, SftLog, VisionInput};
+use trainer::actors::{Acted, Actor, Draws, Observation, Scored, SftLog, VisionInput};
 use trainer::config::{ActorKind, PpoSection, TrainConfig};
 use trainer::rl::curriculum::{Curriculum, CurriculumConfig, Rule};
 use trainer::rl::PpoTrainer;
@@ -75,6 +75,7 @@ impl Actor for Tagged {
         envs: &[usize],
         _new_episode: &[bool],
         _temperature: f64,
+        _draws: Draws<'_>,
     ) -> Result<Acted> {
         assert_eq!(images.size()[0], envs.len() as i64);
         let tags: Vec<i64> = envs

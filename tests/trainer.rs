@@ -233,6 +233,47 @@ fn eval_of_the_sft_policy_follows_model_init_when_sft_is_skipped() {
     assert!(!out.status.success() && text(&out).contains("no SFT policy"), "{}", text(&out));
 }
 
+/// A sampled evaluation is a function of its episodes alone: each episode draws from its own
+/// stream, so the same policy at T = 1 plays every held-out episode identically (actions,
+/// frames, rewards) with 2 envs and with 4, though the batches it samples in differ.
+#[test]
+fn a_sampled_evaluation_plays_each_episode_the_same_with_any_number_of_envs() {
+    let runs = tempfile::tempdir().unwrap();
+    let episodes = |envs: usize| {
+        let name = format!("envs{envs}");
+        let mut args = tiny_args_with(runs.path(), &name, envs, 1);
+        // The built-in tiny model's random weights: near-uniform tokens, every draw shows.
+        for set in ["sft.steps=0", "eval.temperature=1.0", "eval.episodes_per_task=5"] {
+            args.extend(["--set".into(), set.into()]);
+        }
+        let dir = runs.path().join(format!("episodes-{envs}"));
+        args.extend(["eval".into(), "--policy".into(), "sft".into(), "--save-episodes".into()]);
+        args.push(dir.to_str().unwrap().into());
+        let out = vla_rl(&args);
+        assert!(out.status.success(), "eval with {envs} envs failed:\n{}", text(&out));
+        let task = dir.join("tabletop_goal/lift_blue_can");
+        // The arrays, by name (the files' metadata is a hash map, written in any order).
+        (0..5)
+            .map(|e| {
+                let mut arrays =
+                    tch::Tensor::read_safetensors(task.join(format!("{e:04}.safetensors"))).unwrap();
+                arrays.sort_by(|a, b| a.0.cmp(&b.0));
+                arrays
+            })
+            .collect::<Vec<_>>()
+    };
+    let same = |a: &[(String, tch::Tensor)], b: &[(String, tch::Tensor)]| {
+        a.len() == b.len()
+            && a.iter().zip(b).all(|(x, y)| x.0 == y.0 && x.1.size() == y.1.size() && x.1.equal(&y.1))
+    };
+    let two = episodes(2);
+    let four = episodes(4);
+    assert!(!same(&two[0], &two[1]), "two episodes played alike: the test could not tell draws apart");
+    for (e, (a, b)) in two.iter().zip(&four).enumerate() {
+        assert!(same(a, b), "episode {e} differs between 2 and 4 envs");
+    }
+}
+
 /// A run folder records the thread count it began with; a later process with another (whose
 /// arithmetic differs) is warned, and the record stays the first's, until nothing in the folder
 /// depends on it any more.

@@ -12,7 +12,8 @@ fn mix(h: u64, word: u64) -> u64 {
     x ^ (x >> 29)
 }
 
-fn hash_bytes(mut h: u64, bytes: &[u8]) -> u64 {
+/// The checksum of `bytes`, chained onto `h` (0 to start).
+pub fn hash_bytes(mut h: u64, bytes: &[u8]) -> u64 {
     let mut chunks = bytes.chunks_exact(8);
     for c in &mut chunks {
         h = mix(h, u64::from_le_bytes(c.try_into().expect("8 bytes")));

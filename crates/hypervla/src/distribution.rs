@@ -84,6 +84,22 @@ impl ActionDistribution {
         })
     }
 
+    /// `sample` at given draws (one stream per row, e.g. an evaluation's episode's): `normals`
+    /// [B, A-1] standard normal, `uniforms` [B] in (0, 1], the gripper closing where u < σ(logit).
+    /// The same distribution as `sample`, a function of the row's draws alone.
+    pub fn sample_at(&self, normals: &Tensor, uniforms: &Tensor) -> Tensor {
+        tch::no_grad(|| {
+            if self.temperature <= 0.0 {
+                return self.sample();
+            }
+            let cont = &self.mean + normals.to_kind(Kind::Float) * self.log_std.exp();
+            let p = self.gripper_logit.sigmoid();
+            let close =
+                uniforms.view([-1]).to_kind(Kind::Float).lt_tensor(&p).to_kind(Kind::Float).unsqueeze(1);
+            Tensor::cat(&[cont, close], 1)
+        })
+    }
+
     /// The standardised noise n_t = (a - μ) / σ of actions laid out as `sample` gives them
     /// [B, A-1]: the next step's noise state.
     pub fn noise_state(&self, actions: &Tensor) -> Tensor {
@@ -147,6 +163,27 @@ mod tests {
         let want = (-1.0 + 0.5 * (LOG_2PI + 1.0)) + 0.5 * (LOG_2PI + 1.0)
             - (p * p.ln() + (1.0 - p) * (1.0 - p).ln());
         assert!((d.entropy().double_value(&[0]) - want).abs() < 1e-5);
+    }
+
+    /// At given draws: the continuous part is μ + σ z exactly, the gripper closes where u < σ(l)
+    /// (so with the probability σ(l)), and greedy reads no draws.
+    #[test]
+    fn sampling_at_given_draws_is_the_same_distribution() {
+        let head = Tensor::from_slice(&[0.3f32, -0.2, 1.5]).view([1, 1, 3]).expand([4, 1, 3], false);
+        let log_std = Tensor::from_slice(&[-1.0f32, 0.0]);
+        let d = ActionDistribution::new(&head, &log_std, 1.0);
+        let z = Tensor::from_slice(&[1.0f32, 0.0, -2.0, 0.5, 0.0, 0.0, 3.0, -1.0]).view([4, 2]);
+        let p = 1.0 / (1.0 + (-1.5f32).exp());
+        let u = Tensor::from_slice(&[1e-6f32, p - 1e-4, p + 1e-4, 1.0]);
+        let a = d.sample_at(&z, &u);
+        let got: Vec<f32> = Vec::try_from(a.view([-1])).unwrap();
+        let sd = (-1.0f32).exp();
+        let want = [0.3 + sd, -0.2, 1.0, 0.3 - 2.0 * sd, 0.3, 1.0, 0.3, -0.2, 0.0, 0.3 + 3.0 * sd, -1.2, 0.0];
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-5, "{got:?} vs {want:?}");
+        }
+        let greedy = ActionDistribution::new(&head, &log_std, 0.0).sample_at(&z, &u);
+        assert!(greedy.equal(&ActionDistribution::new(&head, &log_std, 0.0).sample()));
     }
 
     /// Correlated noise: the chain of noise states is AR(1) with correlation ρ and unit

@@ -295,20 +295,24 @@ impl OpenVla {
         opts: &SampleOptions,
         timings: Option<&mut SampleTimings>,
     ) -> Result<ActionOutput> {
-        self.sample_from_patches_decoding_with(self, patches, prompts, opts, timings)
+        self.sample_from_patches_decoding_with(self, patches, prompts, opts, None, timings)
     }
 
     /// `sample_from_patches_timed` with the prefill run by this model and the cached decode
     /// steps and every token's action head by `decoder`, a model of the same config and
     /// weights, possibly in another dtype (`ppo.rollout_dtype = "mixed"`: bf16 towers and prefill,
     /// where AMX pays, and f32 single-token steps, which bf16 makes slower on CPU). The prefill's
-    /// cache and hidden state are converted to the decoder's dtype.
+    /// cache and hidden state are converted to the decoder's dtype. `uniforms` [B, action_dim]
+    /// in (0, 1]: token k of row b is drawn by inverse CDF at `uniforms[b][k]` (the caller's
+    /// random streams, e.g. one per episode); `None` draws from libtorch's generator. Greedy
+    /// sampling reads neither.
     pub fn sample_from_patches_decoding_with(
         &self,
         decoder: &OpenVla,
         patches: &Tensor,
         prompts: &PromptBatch,
         opts: &SampleOptions,
+        uniforms: Option<&Tensor>,
         mut timings: Option<&mut SampleTimings>,
     ) -> Result<ActionOutput> {
         let dev = self.device();
@@ -325,6 +329,20 @@ impl OpenVla {
             );
         }
         ensure!(opts.action_dim > 0, "action_dim must be at least 1, got {}", opts.action_dim);
+        let uniforms = match uniforms {
+            Some(u) => {
+                let b = prompts.input_ids.size()[0];
+                ensure!(
+                    u.size() == [b, opts.action_dim],
+                    "uniforms of shape {:?} for a batch of {b} with action_dim {}: expected [{b}, {}]",
+                    u.size(),
+                    opts.action_dim,
+                    opts.action_dim
+                );
+                Some(u.to_device(dev).to_kind(Kind::Float))
+            }
+            None => None,
+        };
         tch::no_grad(|| {
             let mm = time_stage(timings.as_deref_mut().map(|t| &mut t.assemble), dev, || {
                 self.assemble(patches, &prompts.input_ids, &prompts.attention_mask, opts.action_dim - 1)
@@ -353,7 +371,8 @@ impl OpenVla {
             for step in 0..opts.action_dim {
                 let (idx, lp, ent, ok) =
                     time_stage(timings.as_deref_mut().map(|t| &mut t.sampling), dev, || {
-                        choose(&decoder.head_logits(&cur, opts), opts.temperature)
+                        let u = uniforms.as_ref().map(|u| u.select(1, step));
+                        choose(&decoder.head_logits(&cur, opts), opts.temperature, u.as_ref())
                     });
                 let tok = &idx + offset;
                 toks.push(tok.shallow_clone());
@@ -488,17 +507,33 @@ fn distribution(logits: &Tensor, temperature: f64) -> (Tensor, Tensor, Tensor) {
 /// temperature so small that the scaled logits overflow, make them NaN): such a row is drawn
 /// from uniform weights instead, since `multinomial` rejects NaN on the CPU and asserts on the
 /// GPU, and the caller turns the flags into an error once all steps are done. Rows that are
-/// finite are drawn exactly as before.
-fn choose(logits: &Tensor, temperature: f64) -> (Tensor, Tensor, Tensor, Tensor) {
+/// finite are drawn exactly as before. `uniforms` [B] in (0, 1]: each row's draw, by inverse
+/// CDF; `None`: libtorch's generator.
+fn choose(logits: &Tensor, temperature: f64, uniforms: Option<&Tensor>) -> (Tensor, Tensor, Tensor, Tensor) {
     let (logp, probs, ent) = distribution(logits, temperature);
     let finite = logp.isfinite().all_dim(-1, false);
     let idx = if temperature > 0.0 {
-        probs.where_scalarother(&finite.unsqueeze(-1), 1.0).multinomial(1, true).squeeze_dim(1)
+        let weights = probs.where_scalarother(&finite.unsqueeze(-1), 1.0);
+        match uniforms {
+            Some(u) => inverse_cdf(&weights, u),
+            None => weights.multinomial(1, true).squeeze_dim(1),
+        }
     } else {
         logits.argmax(-1, false)
     };
     let lp = logp.gather(1, &idx.view([-1, 1]), false).squeeze_dim(1);
     (idx, lp, ent, finite)
+}
+
+/// Per row of non-negative `weights` [B, V], the index drawn at `u` [B] in (0, 1]: the first
+/// whose cumulative weight reaches u times the row's total (weightless indices are never
+/// drawn), so a uniform u draws index i with probability weight i / total, as `multinomial`.
+fn inverse_cdf(weights: &Tensor, u: &Tensor) -> Tensor {
+    let cdf = weights.cumsum(-1, Kind::Float);
+    let v = cdf.size()[1];
+    let at = u.view([-1, 1]) * cdf.narrow(1, v - 1, 1);
+    // Rounding can leave u x total above the last cumulative weight: clamp into the row.
+    cdf.lt_tensor(&at).sum_dim_intlist(-1, false, Kind::Int64).clamp_max(v - 1)
 }
 
 /// The error for non-finite logits, from the sampler's [B, action_dim] flags: the first token
@@ -519,4 +554,50 @@ fn non_finite_logits(finite: &Tensor, opts: &SampleOptions) -> anyhow::Error {
         step + 1,
         opts.temperature
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn drawn(weights: &[f32], u: &[f32]) -> Vec<i64> {
+        let w = Tensor::from_slice(weights).view([1, -1]).expand([u.len() as i64, -1], false);
+        Vec::try_from(inverse_cdf(&w, &Tensor::from_slice(u))).unwrap()
+    }
+
+    #[test]
+    fn inverse_cdf_draws_where_the_cumulative_weight_reaches_u() {
+        // Cumulative weights 0, 1, 1, 4 of 4: u x 4 in (0, 1] -> 1, (1, 4] -> 3; the weightless
+        // indices 0 and 2 are never drawn, u = 1 draws the last weighted index.
+        let w = [0.0, 1.0, 0.0, 3.0];
+        assert_eq!(drawn(&w, &[1e-9, 0.25, 0.2501, 0.9, 1.0]), [1, 1, 3, 3, 3]);
+        // Rounding past the last cumulative weight stays in the row.
+        assert_eq!(drawn(&[0.5, 0.5], &[1.0 + 1e-6]), [1]);
+    }
+
+    #[test]
+    fn choose_at_uniforms_follows_the_temperature_distribution() {
+        let logits = Tensor::from_slice(&[0.0f32, 1.0, -1.0, 2.0, 0.5]).view([1, 5]);
+        let n = 40_000i64;
+        let batch = logits.expand([n, 5], false).contiguous();
+        for temperature in [1.0, 1.6] {
+            let probs: Vec<f32> =
+                Vec::try_from((&logits / temperature).softmax(-1, Kind::Float).view([-1])).unwrap();
+            // Evenly spaced uniforms in (0, 1]: the draws' frequencies are the CDF's steps.
+            let u = Tensor::arange_start(1, n + 1, (Kind::Float, Device::Cpu)) / n as f64;
+            let (idx, lp, _, finite) = choose(&batch, temperature, Some(&u));
+            assert_eq!(finite.all().int64_value(&[]), 1);
+            let counts: Vec<i64> = Vec::try_from(idx.bincount::<Tensor>(None, 5)).unwrap();
+            for (k, (&c, &p)) in counts.iter().zip(&probs).enumerate() {
+                let f = c as f64 / n as f64;
+                assert!((f - p as f64).abs() < 1e-3, "T={temperature} token {k}: {f} drawn, p = {p}");
+            }
+            // The log-probability is the drawn token's.
+            let first = idx.int64_value(&[0]) as usize;
+            assert!((lp.double_value(&[0]) - (probs[first] as f64).ln()).abs() < 1e-5);
+        }
+        // Greedy reads no uniforms.
+        let (idx, ..) = choose(&logits, 0.0, Some(&Tensor::from_slice(&[0.01f32])));
+        assert_eq!(idx.int64_value(&[0]), 3);
+    }
 }

@@ -576,7 +576,8 @@ fn decoding_with_another_model_continues_the_prefill() {
         tch::manual_seed(7);
         let alone = m.sample_from_patches(&patches, &batch, &opts).unwrap();
         tch::manual_seed(7);
-        let handed = m.sample_from_patches_decoding_with(&twin.model, &patches, &batch, &opts, None).unwrap();
+        let handed =
+            m.sample_from_patches_decoding_with(&twin.model, &patches, &batch, &opts, None, None).unwrap();
         assert!(alone.tokens.equal(&handed.tokens), "{opts:?}: tokens differ");
         assert!(alone.log_probs.equal(&handed.log_probs), "{opts:?}: log-probs differ");
         assert!(alone.hidden.equal(&handed.hidden));
@@ -587,7 +588,7 @@ fn decoding_with_another_model_continues_the_prefill() {
     let greedy = SampleOptions { temperature: 0.0, ..Default::default() };
     let bf16_patches = tch::no_grad(|| bf16.model.patch_embeddings(&pv)).unwrap();
     let mixed =
-        bf16.model.sample_from_patches_decoding_with(m, &bf16_patches, &batch, &greedy, None).unwrap();
+        bf16.model.sample_from_patches_decoding_with(m, &bf16_patches, &batch, &greedy, None, None).unwrap();
     assert_eq!(mixed.hidden.kind(), Kind::Float, "the decoder's dtype");
     let scored = m.score_from_patches(&patches, &batch, &mixed.tokens, &greedy).unwrap();
     let gap = max_abs_diff(&scored.log_probs, &mixed.log_probs);
@@ -599,11 +600,53 @@ fn decoding_with_another_model_continues_the_prefill() {
     tch::no_grad(|| {
         let _ = twin.model.language_model.lm_head.weight.narrow(0, start, n).zero_();
     });
-    let flat = m.sample_from_patches_decoding_with(&twin.model, &patches, &batch, &greedy, None).unwrap();
+    let flat =
+        m.sample_from_patches_decoding_with(&twin.model, &patches, &batch, &greedy, None, None).unwrap();
     let uniform = -(256f64).ln();
     assert!(
         to_vec_f(&flat.log_probs).iter().all(|&lp| (f64::from(lp) - uniform).abs() < 1e-5),
         "log-probs {:?}, expected {uniform} everywhere",
         to_vec_f(&flat.log_probs)
     );
+}
+
+/// Tokens drawn at given uniforms (one stream per row, as an evaluation's episodes have) are a
+/// function of the row alone: the same with the row alone, in another batch order, or after
+/// libtorch's generator moved; other uniforms draw other tokens.
+#[test]
+fn tokens_drawn_at_given_uniforms_do_not_depend_on_the_batch() {
+    let _g = serial();
+    let (_d, ck) = tiny_ckpt();
+    let m = &ck.model;
+    let tok = ck.tokenizer.as_ref().unwrap();
+    let b = INSTR.len() as i64;
+    let pv = preprocess_images(&images(b, 64, 17), 64, true).unwrap();
+    let batch = tok.encode_batch(&INSTR, Device::Cpu).unwrap();
+    let patches = tch::no_grad(|| m.patch_embeddings(&pv)).unwrap();
+    let opts = SampleOptions::default();
+    tch::manual_seed(3);
+    let u: Tensor = 1.0 - Tensor::rand([b, 7], (Kind::Float, Device::Cpu));
+    let draw = |rows: &[i64], seed: i64| {
+        tch::manual_seed(seed);
+        let at = Tensor::from_slice(rows);
+        let instr: Vec<&str> = rows.iter().map(|&r| INSTR[r as usize]).collect();
+        let prompts = tok.encode_batch(&instr, Device::Cpu).unwrap();
+        let p = patches.index_select(0, &at);
+        m.sample_from_patches_decoding_with(m, &p, &prompts, &opts, Some(&u.index_select(0, &at)), None)
+            .unwrap()
+    };
+    let all = m.sample_from_patches_decoding_with(m, &patches, &batch, &opts, Some(&u), None).unwrap();
+    for (rows, seed) in [(vec![2], 1), (vec![3, 1], 2), (vec![3, 2, 1, 0], 9)] {
+        let part = draw(&rows, seed);
+        for (k, &r) in rows.iter().enumerate() {
+            assert!(part.tokens.get(k as i64).equal(&all.tokens.get(r)), "row {r} in batch {rows:?}");
+            assert!(max_abs_diff(&part.log_probs.get(k as i64), &all.log_probs.get(r)) <= 1e-5);
+        }
+    }
+    let other = 1.0 - Tensor::rand([b, 7], (Kind::Float, Device::Cpu));
+    let moved = m.sample_from_patches_decoding_with(m, &patches, &batch, &opts, Some(&other), None).unwrap();
+    assert!(!moved.tokens.equal(&all.tokens), "other uniforms drew the same 28 tokens");
+    let bad = Tensor::ones([b, 6], (Kind::Float, Device::Cpu));
+    let err = m.sample_from_patches_decoding_with(m, &patches, &batch, &opts, Some(&bad), None).unwrap_err();
+    assert!(err.to_string().contains("expected [4, 7]"), "{err}");
 }

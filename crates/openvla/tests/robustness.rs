@@ -1371,7 +1371,7 @@ fn non_finite_logits_fail_sampling_naming_step_and_row() {
         assert!(msg.contains("action token 1 of 7") && msg.contains("row(s) [0, 1, 2]"), "{msg}");
     }
     let patches = tch::no_grad(|| m.patch_embeddings(&pv)).unwrap();
-    let msg = err_text(m.sample_from_patches_decoding_with(m, &patches, &batch, &hot, None));
+    let msg = err_text(m.sample_from_patches_decoding_with(m, &patches, &batch, &hot, None, None));
     assert!(msg.contains("action token 1 of 7"), "{msg}");
     tch::no_grad(|| w.get(start + 10).copy_(&saved));
     // An overflow that starts after the prefill (a huge embedding row of an action token, fed

@@ -11,6 +11,8 @@ pub mod openvla;
 use std::path::Path;
 
 use anyhow::{bail, Result};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
 use tch::{nn, Device, Tensor};
 
 use crate::config::{ActorKind, PpoSection, SftConfig, TrainConfig};
@@ -115,6 +117,49 @@ impl Observation {
     }
 }
 
+/// Where a sampled action's randomness comes from.
+pub enum Draws<'a> {
+    /// libtorch's generator: an RL rollout's, whose state the RL checkpoint keeps, so that a
+    /// resumed run draws as the uninterrupted one.
+    Global,
+    /// Row b draws from `streams[b]`: an evaluation keeps one per env, seeded anew by each
+    /// episode, so that an episode's actions are a function of the policy and the episode
+    /// alone, not of the envs, workers or ranks that run beside it.
+    PerRow(&'a mut [ChaCha8Rng]),
+}
+
+impl Draws<'_> {
+    /// [rows.len(), n] draws of `f` from the streams of `rows`, stream by stream; `None` for
+    /// the global generator.
+    fn draw_rows(
+        &mut self,
+        rows: &[usize],
+        n: usize,
+        device: Device,
+        mut f: impl FnMut(&mut ChaCha8Rng) -> f32,
+    ) -> Result<Option<Tensor>> {
+        let Draws::PerRow(streams) = self else { return Ok(None) };
+        let mut out = Vec::with_capacity(rows.len() * n);
+        for &r in rows {
+            let Some(stream) = streams.get_mut(r) else {
+                bail!("row {r} has no random stream: {} streams for the batch", streams.len())
+            };
+            out.extend((0..n).map(|_| f(stream)));
+        }
+        Ok(Some(Tensor::from_slice(&out).view([rows.len() as i64, n as i64]).to_device(device)))
+    }
+
+    /// Uniforms in (0, 1], [rows, n] (`None`: the global generator's turn).
+    pub fn uniforms(&mut self, rows: &[usize], n: usize, device: Device) -> Result<Option<Tensor>> {
+        self.draw_rows(rows, n, device, |s| 1.0 - s.random::<f32>())
+    }
+
+    /// Standard normals, [rows, n].
+    pub fn normals(&mut self, rows: &[usize], n: usize, device: Device) -> Result<Option<Tensor>> {
+        self.draw_rows(rows, n, device, |s| s.sample(rand_distr::StandardNormal))
+    }
+}
+
 /// One SFT step's scalars, handed to the caller's logger (`run/` writes them to TensorBoard).
 pub type SftLog<'a> = &'a mut dyn FnMut(usize, &[(&str, f64)]) -> Result<()>;
 
@@ -123,9 +168,9 @@ pub trait Actor {
 
     fn device(&self) -> Device;
 
-    /// Samples an action for each row (`temperature` 0: deterministic). Row b is env
-    /// `envs[b]`; `new_episode[b]`: its image is the first of an episode (HyperVLA generates
-    /// that env's policy from it and keeps it for the episode's later rows).
+    /// Samples an action for each row (`temperature` 0: deterministic, drawing nothing) from
+    /// `draws`. Row b is env `envs[b]`; `new_episode[b]`: its image is the first of an episode
+    /// (HyperVLA generates that env's policy from it and keeps it for the episode's later rows).
     fn act(
         &mut self,
         images: &Tensor,
@@ -133,6 +178,7 @@ pub trait Actor {
         envs: &[usize],
         new_episode: &[bool],
         temperature: f64,
+        draws: Draws<'_>,
     ) -> Result<Acted>;
 
     /// log-probs, entropy and values of stored actions, with gradients (the PPO update). The
@@ -227,4 +273,63 @@ pub fn create(config: &TrainConfig, init: &str, scratch: &Path, device: Device) 
             Box::new(policy)
         }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use tch::Kind;
+
+    /// With per-row streams, each row's action is a function of its stream: the same in a
+    /// batch of 4 as in a batch of 2 in another order, over two steps (HyperVLA's correlated
+    /// noise state included); other streams draw other actions.
+    #[test]
+    fn per_row_draws_make_each_row_independent_of_its_batch() {
+        let dirs = [tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap()];
+        let mut hyper =
+            super::hypervla::HyperPolicy::create("hypervla-tiny", dirs[0].path(), 32, Device::Cpu, 1)
+                .unwrap();
+        hyper.set_noise_correlation(0.9);
+        let actors: Vec<Box<dyn Actor>> = vec![
+            Box::new(super::openvla::Policy::create("tiny", dirs[1].path(), 32, Device::Cpu, 3).unwrap()),
+            Box::new(hyper),
+        ];
+        tch::manual_seed(5);
+        let frames = [0, 1].map(|_| Tensor::randint(256, [4, 64, 64, 3], (Kind::Uint8, Device::Cpu)));
+        let instr =
+            ["pick up the blue can", "open the top drawer", "pick up the green block", "turn on the stove"];
+        for mut actor in actors {
+            let kind = actor.kind();
+            let mut run = |rows: &[usize], seeds: &[u64]| -> Vec<Tensor> {
+                let mut streams: Vec<ChaCha8Rng> =
+                    seeds.iter().map(|&s| ChaCha8Rng::seed_from_u64(s)).collect();
+                let at = Tensor::from_slice(&rows.iter().map(|&r| r as i64).collect::<Vec<_>>());
+                let text: Vec<&str> = rows.iter().map(|&r| instr[r]).collect();
+                (0..2)
+                    .map(|step| {
+                        let images = frames[step].index_select(0, &at);
+                        let new_episode = vec![step == 0; rows.len()];
+                        tch::manual_seed(100 + step as i64 + rows.len() as i64);
+                        let acted = actor
+                            .act(&images, &text, rows, &new_episode, 1.0, Draws::PerRow(&mut streams))
+                            .unwrap();
+                        acted.action
+                    })
+                    .collect()
+            };
+            let all = run(&[0, 1, 2, 3], &[10, 11, 12, 13]);
+            let part = run(&[3, 1], &[13, 11]);
+            for step in 0..2 {
+                for (k, r) in [(0, 3), (1, 1)] {
+                    let (a, b) = (part[step].get(k), all[step].get(r));
+                    let diff =
+                        (a.to_kind(Kind::Float) - b.to_kind(Kind::Float)).abs().max().double_value(&[]);
+                    assert!(diff < 1e-5, "{kind}: row {r} at step {step} differs by {diff}");
+                }
+            }
+            let other = run(&[0, 1, 2, 3], &[20, 21, 22, 23]);
+            assert!(!other[0].equal(&all[0]), "{kind}: other streams drew the same actions");
+        }
+    }
 }

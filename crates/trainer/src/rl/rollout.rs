@@ -19,7 +19,7 @@ use tch::Tensor;
 use super::advantages::StepEnd;
 use super::shaping::Shaping;
 use super::PpoTrainer;
-use crate::actors::{Actor, Observation, VisionInput};
+use crate::actors::{Actor, Draws, Observation, VisionInput};
 use crate::config::Advantage;
 use crate::rl::curriculum::Pair;
 
@@ -367,8 +367,9 @@ impl PpoTrainer {
         let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
         let new_episode: Vec<bool> = ids.iter().map(|&i| r.new_episode[i]).collect();
         let temperature = self.config.temperature;
-        let acted =
-            timed(r.time(|t| &mut t.act), || policy.act(&batch, &instr, &ids, &new_episode, temperature))?;
+        let acted = timed(r.time(|t| &mut t.act), || {
+            policy.act(&batch, &instr, &ids, &new_episode, temperature, Draws::Global)
+        })?;
         if let Some(shaping) = r.shaping.as_mut() {
             let patches = match &acted.observation.vision {
                 VisionInput::Patches(p) => Some(p),

@@ -6,11 +6,14 @@ use std::collections::BTreeMap;
 use std::collections::VecDeque;
 
 use anyhow::Result;
+use dist::checksum::hash_bytes;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use rollout::{LiberoProtocol, ResetSpec, VecEnv};
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
-use crate::actors::Actor;
+use crate::actors::{Actor, Draws};
 use crate::progress::progress;
 use crate::run::record::EpisodeRecorder;
 use crate::stats::wilson_interval;
@@ -133,9 +136,39 @@ pub fn protocol_note(tasks: &[String], protocol: LiberoProtocol) -> String {
     }
 }
 
+/// How an evaluation draws its actions.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Sampling {
+    /// 0: greedy; > 0: sampled at this temperature.
+    pub temperature: f64,
+    /// Mixed into every episode's random stream ([`episode_stream`]): the held-out evaluations
+    /// use 0, so an episode gets the same draws whichever policy runs it (the same episodes,
+    /// the same noise: paired comparisons); the RPRM's policy rollouts use the run's seed.
+    pub salt: u64,
+}
+
+impl Sampling {
+    /// A held-out evaluation's sampling at `temperature`.
+    pub fn held_out(temperature: f64) -> Self {
+        Sampling { temperature, salt: 0 }
+    }
+}
+
+/// The random stream an episode samples its actions from, from its task, init state, seed and
+/// `salt` alone: the episode draws the same on whichever env, worker or rank runs it, beside
+/// whatever other episodes (and a rerun after an env fault draws as the cut run did).
+pub fn episode_stream(spec: &ResetSpec, salt: u64) -> ChaCha8Rng {
+    let mut h = hash_bytes(salt, spec.task.as_bytes());
+    h = hash_bytes(h, &spec.seed.to_le_bytes());
+    h = hash_bytes(h, &spec.init_state.map_or(u64::MAX, u64::from).to_le_bytes());
+    ChaCha8Rng::seed_from_u64(h)
+}
+
 /// Runs the episodes of [`episode_plan`] (the protocol is the env's, `env.libero_protocol`).
 /// An episode cut by an env fault is run again from the same init state; cut again, it is
-/// reported as lost. `shard`: which of these episodes this process runs.
+/// reported as lost. `shard`: which of these episodes this process runs. Sampled actions come
+/// from each episode's own stream ([`episode_stream`]), not libtorch's generator: the report
+/// is the same for any `env.num_envs`, worker count or rank count, at any temperature.
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     policy: &mut dyn Actor,
@@ -143,7 +176,7 @@ pub fn evaluate(
     tasks: &[String],
     episodes_per_task: usize,
     seed: u64,
-    temperature: f64,
+    sampling: Sampling,
     shard: Shard,
     mut record: Option<&mut EpisodeRecorder>,
 ) -> Result<EvalReport> {
@@ -160,6 +193,7 @@ pub fn evaluate(
     let starts: Vec<ResetSpec> =
         current.iter().enumerate().map(|(i, c)| c.clone().unwrap_or_else(|| filler(env, i))).collect();
     env.reset(&starts)?;
+    let mut streams: Vec<ChaCha8Rng> = starts.iter().map(|s| episode_stream(s, sampling.salt)).collect();
     let mut counts: BTreeMap<String, (u64, u64)> = BTreeMap::new();
     let bar = progress(total as u64, "eval");
     let image_len = env.layout().image_len();
@@ -181,7 +215,14 @@ pub fn evaluate(
             (0..n).filter(|&i| current[i].is_some()).for_each(|i| r.observe(env, i));
         }
         let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
-        let acted = policy.act(&batch, &instr, &all_envs, &new_episode, temperature)?;
+        let acted = policy.act(
+            &batch,
+            &instr,
+            &all_envs,
+            &new_episode,
+            sampling.temperature,
+            Draws::PerRow(&mut streams),
+        )?;
         let tasks: Vec<&str> = (0..n).map(|i| env.task(i)).collect();
         let actions = policy.decode_actions(&acted.action, &tasks)?;
         let next: Vec<ResetSpec> =
@@ -201,6 +242,8 @@ pub fn evaluate(
             if !s.reset {
                 continue;
             }
+            // The episode env i has just started draws from its own stream.
+            streams[i] = episode_stream(&next[i], sampling.salt);
             if i == 0 {
                 recording = false;
             }

@@ -30,7 +30,7 @@ use crate::config::TrainConfig;
 use crate::demos::DemoSet;
 use crate::rl::curriculum::{Curriculum, Pair};
 use crate::rl::{PpoTrainer, RewardShaper};
-use eval::{evaluate, table, EvalReport, Shard};
+use eval::{evaluate, table, EvalReport, Sampling, Shard};
 use record::EpisodeRecorder;
 use reward_model::shaping::Kind as RewardKind;
 use sft_checkpoint::{SftCheckpoints, SftFingerprint};
@@ -779,7 +779,7 @@ pub fn evaluate_command(config: &TrainConfig, which: &str, save_episodes: Option
         &task_names,
         e.episodes_per_task,
         e.seed,
-        e.temperature,
+        Sampling::held_out(e.temperature),
         Shard::ALL,
         recorder.as_mut(),
     )?;
@@ -811,7 +811,16 @@ fn evaluate_and_log(
 ) -> Result<EvalReport> {
     let e = &config.eval;
     let shard = Shard { rank: group.rank(), ranks: group.world_size() };
-    let mut report = evaluate(policy, env, tasks, e.episodes_per_task, e.seed, e.temperature, shard, None)?;
+    let mut report = evaluate(
+        policy,
+        env,
+        tasks,
+        e.episodes_per_task,
+        e.seed,
+        Sampling::held_out(e.temperature),
+        shard,
+        None,
+    )?;
     if group.is_distributed() {
         let parts = group
             .all_gather_bytes(&serde_json::to_vec(&report)?)

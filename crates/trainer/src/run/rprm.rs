@@ -16,7 +16,7 @@ use tch::Device;
 
 use crate::actors::Actor;
 use crate::config::TrainConfig;
-use crate::run::eval::{evaluate, Shard};
+use crate::run::eval::{evaluate, Sampling, Shard};
 use crate::run::record::EpisodeRecorder;
 
 /// `<run>/rprm`: `rollouts/` (the policy's episodes), `model/` (the trained RPRM).
@@ -49,9 +49,6 @@ pub fn collect(
         config.ppo.temperature,
         out.display()
     );
-    // Sampling draws from libtorch's generator: seed it, so the episodes do not depend on what
-    // ran before in this process (an SFT stage trained here, or loaded from disk).
-    tch::manual_seed(t.rollout_seed as i64 ^ config.seed as i64);
     let mut recorder = EpisodeRecorder::new(out, env)?;
     let report = evaluate(
         policy,
@@ -59,7 +56,9 @@ pub fn collect(
         tasks,
         t.rollout_episodes,
         t.rollout_seed,
-        config.ppo.temperature,
+        // Each episode draws from its own stream, of the run's seed: not from what ran before
+        // in this process (an SFT stage trained here, or loaded from disk).
+        Sampling { temperature: config.ppo.temperature, salt: config.seed },
         Shard::ALL,
         Some(&mut recorder),
     )?;

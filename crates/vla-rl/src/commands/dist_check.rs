@@ -28,7 +28,7 @@ use dist::{Options, ProcessGroup, World};
 use reward_model::train::{train, LabelledEpisode, TrainSettings};
 use reward_model::Rprm;
 use tch::{Device, Kind, Tensor};
-use trainer::actors::{self, Actor};
+use trainer::actors::{self, Actor, Draws};
 use trainer::config::{ActorKind, DeviceChoice, SftConfig, TrainConfig};
 use trainer::demos::DemoSet;
 use trainer::rl::curriculum::Curriculum;
@@ -213,7 +213,7 @@ fn ppo_step(a: PpoStepArgs) -> Result<()> {
     let instr: Vec<&str> = instructions.iter().map(String::as_str).collect();
     let envs: Vec<usize> = (0..s).collect();
     let started = Instant::now();
-    let acted = policy.act(&images, &instr, &envs, &vec![true; s], 1.0)?;
+    let acted = policy.act(&images, &instr, &envs, &vec![true; s], 1.0, Draws::Global)?;
     crate::commands::bench::sync(device);
     let act_s = started.elapsed().as_secs_f64();
     let logp = Vec::<f32>::try_from(&acted.logp)?;

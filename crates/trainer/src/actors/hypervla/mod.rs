@@ -13,7 +13,7 @@ use openvla::layers::WeightInit;
 use openvla::ValueHead;
 use tch::{nn, Device, Kind, Tensor};
 
-use crate::actors::{self, Actor, EpisodeContext, Observation, VisionInput};
+use crate::actors::{self, Actor, Draws, EpisodeContext, Observation, VisionInput};
 use crate::config::{ActorKind, HyperVlaTrain, PpoSection};
 
 pub mod sft;
@@ -145,6 +145,7 @@ impl HyperPolicy {
         envs: &[usize],
         new_episode: &[bool],
         class: &Tensor,
+        draws: &mut Draws<'_>,
     ) -> Result<Tensor> {
         ensure!(
             envs.len() == instructions.len(),
@@ -173,7 +174,11 @@ impl HyperPolicy {
         // (and draws nothing, so its random stream is as without the option).
         let action_dims = self.model().config.action_dim - 1;
         let fresh_noise = if self.noise_correlation > 0.0 {
-            Tensor::randn([stale.len() as i64, action_dims], (Kind::Float, self.device()))
+            let rows: Vec<usize> = stale.iter().map(|&b| b as usize).collect();
+            match draws.normals(&rows, action_dims as usize, self.device())? {
+                Some(n) => n,
+                None => Tensor::randn([stale.len() as i64, action_dims], (Kind::Float, self.device())),
+            }
         } else {
             Tensor::zeros([stale.len() as i64, action_dims], (Kind::Float, self.device()))
         };
@@ -229,11 +234,12 @@ impl Actor for HyperPolicy {
         envs: &[usize],
         new_episode: &[bool],
         temperature: f64,
+        mut draws: Draws<'_>,
     ) -> Result<actors::Acted> {
         ensure!(new_episode.len() == instructions.len(), "one new_episode flag per row");
         tch::no_grad(|| {
             let (class, patches) = self.frames(images)?;
-            let ids = self.refresh(instructions, envs, new_episode, &class)?;
+            let ids = self.refresh(instructions, envs, new_episode, &class, &mut draws)?;
             let rho = self.noise_correlation;
             let cache = self.cache.as_ref().expect("refreshed");
             let weights: Vec<Tensor> = cache.weights.iter().map(|w| w.index_select(0, &ids)).collect();
@@ -247,7 +253,18 @@ impl Actor for HyperPolicy {
                 Some(&noise),
                 rho,
             );
-            let action = dist.sample();
+            // Per-row streams: the continuous dimensions' normals, then the gripper's uniform.
+            let rows: Vec<usize> = (0..instructions.len()).collect();
+            let continuous = self.model().config.action_dim as usize - 1;
+            let normals =
+                if temperature > 0.0 { draws.normals(&rows, continuous, self.device())? } else { None };
+            let action = match normals {
+                Some(normals) => {
+                    let uniforms = draws.uniforms(&rows, 1, self.device())?.context("per-row draws")?;
+                    dist.sample_at(&normals, &uniforms)
+                }
+                None => dist.sample(),
+            };
             if rho > 0.0 && temperature > 0.0 {
                 let _ = cache.noise.shallow_clone().index_copy_(0, &ids, &dist.noise_state(&action));
             }
@@ -414,9 +431,10 @@ mod tests {
         policy.prepare_for_rl(&ppo, 0).unwrap();
         assert!(policy.vision_frozen());
         let instr = ["pick up the blue can", "open the top drawer", "pick up the blue can"];
-        let first = policy.act(&images(3, 2), &instr, &[0, 1, 2], &[true; 3], 1.0).unwrap();
+        let first = policy.act(&images(3, 2), &instr, &[0, 1, 2], &[true; 3], 1.0, Draws::Global).unwrap();
         // Step 2: env 1 starts a new episode; envs 0 and 2 keep their first-frame context.
-        let second = policy.act(&images(3, 3), &instr, &[0, 1, 2], &[false, true, false], 1.0).unwrap();
+        let second =
+            policy.act(&images(3, 3), &instr, &[0, 1, 2], &[false, true, false], 1.0, Draws::Global).unwrap();
         let tokens = |a: &actors::Acted| a.observation.episode.as_ref().unwrap().image_tokens.shallow_clone();
         assert!(tokens(&second).get(0).equal(&tokens(&first).get(0)));
         assert!(!tokens(&second).get(1).equal(&tokens(&first).get(1)));
@@ -446,8 +464,9 @@ mod tests {
         let ppo = crate::config::TrainConfig::load(None, &[]).unwrap().ppo;
         policy.prepare_for_rl(&ppo, 0).unwrap();
         let instr = ["pick up the blue can", "open the top drawer", "pick up the blue can"];
-        let first = policy.act(&images(3, 2), &instr, &[0, 1, 2], &[true; 3], 1.0).unwrap();
-        let second = policy.act(&images(3, 3), &instr, &[0, 1, 2], &[false, true, false], 1.0).unwrap();
+        let first = policy.act(&images(3, 2), &instr, &[0, 1, 2], &[true; 3], 1.0, Draws::Global).unwrap();
+        let second =
+            policy.act(&images(3, 3), &instr, &[0, 1, 2], &[false, true, false], 1.0, Draws::Global).unwrap();
         // The first step's standardised noise, from its own policy and patches.
         let context = |a: &actors::Acted| {
             let c = a.observation.episode.as_ref().unwrap();
@@ -484,7 +503,7 @@ mod tests {
         assert!((&unconditioned.logp - &second.logp).abs().max().double_value(&[]) > 0.1);
         // White noise keeps no state.
         policy.set_noise_correlation(0.0);
-        let third = policy.act(&images(3, 5), &instr, &[0, 1, 2], &[true; 3], 1.0).unwrap();
+        let third = policy.act(&images(3, 5), &instr, &[0, 1, 2], &[true; 3], 1.0, Draws::Global).unwrap();
         assert_eq!(context(&third).1.abs().sum(Kind::Float).double_value(&[]), 0.0);
     }
 
@@ -498,7 +517,7 @@ mod tests {
         ppo.hypervla_train = HyperVlaTrain::HeadBiases;
         policy.prepare_for_rl(&ppo, 0).unwrap();
         let instr = ["pick up the blue can", "open the top drawer"];
-        let acted = policy.act(&images(2, 5), &instr, &[0, 1], &[true; 2], 1.0).unwrap();
+        let acted = policy.act(&images(2, 5), &instr, &[0, 1], &[true; 2], 1.0, Draws::Global).unwrap();
         let scored = policy.score(&acted.observation, &instr, &acted.action, 1.0).unwrap();
         scored.logp.sum(Kind::Float).backward();
         let vars = policy.checkpoint.vs.variables();

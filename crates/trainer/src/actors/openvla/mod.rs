@@ -15,7 +15,7 @@ use openvla::{
 };
 use tch::{nn, Device, Kind, Tensor};
 
-use crate::actors::{self, Observation, VisionInput};
+use crate::actors::{self, Draws, Observation, VisionInput};
 use crate::config::{PpoSection, RolloutDtype};
 use crate::unnorm::{self, Gripper};
 
@@ -290,8 +290,20 @@ impl Policy {
         instructions: &[S],
         temperature: f64,
     ) -> Result<Acted> {
+        self.act_at(images, instructions, temperature, None)
+    }
+
+    /// `act` with token k of row b drawn at `uniforms[b][k]` in (0, 1] ([B, 7]; `None`:
+    /// libtorch's generator).
+    pub fn act_at<S: AsRef<str>>(
+        &mut self,
+        images: &Tensor,
+        instructions: &[S],
+        temperature: f64,
+        uniforms: Option<&Tensor>,
+    ) -> Result<Acted> {
         let mut timings = self.stage_timings.take();
-        let acted = self.act_timed(images, instructions, temperature, timings.as_mut());
+        let acted = self.act_timed(images, instructions, temperature, uniforms, timings.as_mut());
         self.stage_timings = timings;
         acted
     }
@@ -306,13 +318,13 @@ impl Policy {
         self.stage_timings.as_ref()
     }
 
-    /// `act`, adding each stage's wall time to `timings` when given (`vla-rl bench rollout`);
-    /// with `None` nothing is measured.
+    /// `act_at`, adding each stage's wall time to `timings` when given (`vla-rl bench rollout`); with `None` nothing is measured.
     fn act_timed<S: AsRef<str>>(
         &mut self,
         images: &Tensor,
         instructions: &[S],
         temperature: f64,
+        uniforms: Option<&Tensor>,
         mut timings: Option<&mut ActTimings>,
     ) -> Result<Acted> {
         let dev = self.device();
@@ -329,6 +341,7 @@ impl Policy {
             &patches,
             &prompts,
             &Self::options(temperature),
+            uniforms,
             timings.as_deref_mut().map(|t| &mut t.sample),
         )?;
         let values = time_stage(timings.map(|t| &mut t.value), dev, || {
@@ -432,8 +445,15 @@ impl actors::Actor for Policy {
         _envs: &[usize],
         _new_episode: &[bool],
         temperature: f64,
+        mut draws: Draws<'_>,
     ) -> Result<actors::Acted> {
-        let a = Policy::act(self, images, instructions, temperature)?;
+        let rows: Vec<usize> = (0..instructions.len()).collect();
+        let uniforms = if temperature > 0.0 {
+            draws.uniforms(&rows, Self::options(temperature).action_dim as usize, self.device())?
+        } else {
+            None
+        };
+        let a = self.act_at(images, instructions, temperature, uniforms.as_ref())?;
         // Frozen vision: the update starts from the patch embeddings; else from the images.
         let vision = if self.vision_frozen() {
             VisionInput::Patches(a.patches)

@@ -15,7 +15,7 @@ use openvla::OpenVlaConfig;
 use tch::{Device, Kind, Tensor};
 use trainer::actors::hypervla::HyperPolicy;
 use trainer::actors::openvla::Policy;
-use trainer::actors::Actor;
+use trainer::actors::{Actor, Draws};
 
 use super::{parse_device, sync, time_median, write_json};
 use crate::commands::model_configs::{medium_config, resolve_config, small_config};
@@ -121,17 +121,17 @@ pub fn run(args: ActorBenchArgs) -> Result<()> {
             let (fresh, warm) = (vec![true; b as usize], vec![false; b as usize]);
             let envs: Vec<usize> = (0..b as usize).collect();
             let openvla_ms = median_ms(args.reps, || {
-                Actor::act(&mut openvla, &images, &instr, &envs, &warm, 1.0)?;
+                Actor::act(&mut openvla, &images, &instr, &envs, &warm, 1.0, Draws::Global)?;
                 sync(device);
                 Ok(())
             })?;
             let hypervla_ms = median_ms(args.reps, || {
-                hyper.act(&images, &instr, &envs, &warm, 1.0)?;
+                hyper.act(&images, &instr, &envs, &warm, 1.0, Draws::Global)?;
                 sync(device);
                 Ok(())
             })?;
             let with_generation = median_ms(args.reps, || {
-                hyper.act(&images, &instr, &envs, &fresh, 1.0)?;
+                hyper.act(&images, &instr, &envs, &fresh, 1.0, Draws::Global)?;
                 sync(device);
                 Ok(())
             })?;
