@@ -249,3 +249,25 @@ fn envs_bench_writes_a_row_per_worker_count() {
         assert!(cells[8].starts_with("0 restarts"), "{cells:?}");
     }
 }
+
+/// `vla-rl bench sft` at a few steps: a row for trained and for frozen vision, each a positive
+/// step time, the frames' encoding rate, and the JSON's figures the same as the table's.
+#[test]
+fn sft_bench_times_trained_and_frozen_vision() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (md, json) = (tmp.path().join("sft.md"), tmp.path().join("sft.json"));
+    let args =
+        ["bench", "sft", "--steps", "2", "--reps", "1", "--batch", "8", "--out", s(&md), "--json", s(&json)];
+    let printed = ok(vla_rl(&args), "bench sft");
+    let table = std::fs::read_to_string(&md).expect("bench sft wrote no --out file");
+    assert_eq!(printed, table);
+    let figures: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for (vision, key) in [("train", "sft_step_s"), ("frozen", "sft_step_frozen_vision_s")] {
+        let cells = row(&table, &format!("tiny | {vision} |"));
+        positive(number(cells[3]), "SFT step");
+        let from_json = figures[key].as_f64().unwrap_or_else(|| panic!("no {key} in {figures}"));
+        assert!((number(cells[3]) - from_json).abs() < 1e-3, "{key}: {from_json} against {cells:?}");
+    }
+    positive(figures["encode_frames_per_s"].as_f64().unwrap(), "frames encoded per second");
+    assert!(table.contains("frames/s"), "{table}");
+}

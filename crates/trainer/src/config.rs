@@ -191,6 +191,9 @@ pub struct SftConfig {
     /// must learn, which object the words name. OpenVLA actor only; 0: off.
     #[serde(default)]
     pub goal_position_coef: f64,
+    /// Whether SFT trains the vision towers and the projector (`SftVision`).
+    #[serde(default)]
+    pub vision: SftVision,
 }
 
 fn default_sft_checkpoint_every() -> usize {
@@ -208,6 +211,19 @@ impl SftConfig {
             }
         }
     }
+}
+
+/// `sft.vision`: what SFT does with the OpenVLA actor's vision towers and projector.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SftVision {
+    /// Trained with the LLM: every step encodes its batch's images.
+    #[default]
+    Train,
+    /// Frozen, as RL leaves them (after the vision stage, if `vision.steps` > 0): each demo
+    /// frame is encoded once before the first step, and the steps train the LLM on the kept
+    /// patch embeddings, with no vision forward or backward.
+    Frozen,
 }
 
 /// `sft.lr_schedule`.
@@ -450,6 +466,21 @@ impl TrainConfig {
                 self.sft.goal_position_coef > 0.0 && self.model.actor == ActorKind::Hypervla,
                 "sft.goal_position_coef > 0: the goal-position loss reads the OpenVLA actor's LLM hidden \
                  state, which model.actor = \"hypervla\" has not (set sft.goal_position_coef = 0)"
+                    .to_string(),
+            ),
+            (
+                self.sft.vision == SftVision::Frozen && self.sft.random_shift_px > 0,
+                format!(
+                    "sft.vision = \"frozen\" encodes each demo frame once, and sft.random_shift_px = {} \
+                     shifts the images anew every step (set one of them back: sft.random_shift_px = 0 \
+                     or sft.vision = \"train\")",
+                    self.sft.random_shift_px
+                ),
+            ),
+            (
+                self.sft.vision == SftVision::Frozen && self.model.actor == ActorKind::Hypervla,
+                "sft.vision = \"frozen\": the OpenVLA actor's towers; model.actor = \"hypervla\" \
+                 has its own image encoder (set sft.vision = \"train\")"
                     .to_string(),
             ),
             (!finite_nonneg(self.sft.lr) || !finite_nonneg(self.sft.weight_decay), format!("sft.lr = {} and sft.weight_decay = {}: expected finite numbers ≥ 0", self.sft.lr, self.sft.weight_decay)),
@@ -846,6 +877,21 @@ mod tests {
             let err = refused(set);
             assert!(err.contains(field), "{set}: {err}");
         }
+    }
+
+    /// Frozen-vision SFT keeps one encoding per demo frame: random shifts, which change the
+    /// images every step, and the HyperVLA actor, which has no such towers, are refused.
+    #[test]
+    fn frozen_vision_sft_refuses_shifts_and_the_hypervla_actor() {
+        let load =
+            |sets: &[&str]| TrainConfig::load(None, &sets.iter().map(|s| s.to_string()).collect::<Vec<_>>());
+        let c = load(&["sft.vision=\"frozen\""]).unwrap();
+        assert_eq!(c.sft.vision, SftVision::Frozen);
+        assert_eq!(TrainConfig::load(None, &[]).unwrap().sft.vision, SftVision::Train);
+        let err = format!("{:#}", load(&["sft.vision=\"frozen\"", "sft.random_shift_px=2"]).unwrap_err());
+        assert!(err.contains("sft.random_shift_px = 2") && err.contains("sft.vision"), "{err}");
+        let err = format!("{:#}", load(&["sft.vision=\"frozen\"", "model.actor=\"hypervla\""]).unwrap_err());
+        assert!(err.contains("hypervla") && err.contains("sft.vision"), "{err}");
     }
 
     /// Every choice is an enum: unknown values are refused with the allowed ones listed.

@@ -264,6 +264,7 @@ impl SftCheckpoints {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::SftVision;
 
     fn sft() -> SftConfig {
         SftConfig {
@@ -275,6 +276,7 @@ mod tests {
             random_shift_px: 0,
             checkpoint_every: 10,
             goal_position_coef: 0.0,
+            vision: SftVision::Train,
         }
     }
 

@@ -9,6 +9,10 @@
 //! instruction names (`DemoSet::goal_targets`, standardised), and that loss, weighted, joins
 //! the cross-entropy. The head trains with the actor (one AdamW, one checkpoint) and is
 //! dropped after SFT.
+//!
+//! With `sft.vision = "frozen"` the towers and projector are frozen and every demo frame is
+//! encoded once, before the first step: a step then runs the LLM alone on its batch's kept
+//! patch embeddings (what the PPO update does with a rollout's).
 
 use anyhow::Result;
 use dist::{check_batch_size, BatchShard, ProcessGroup};
@@ -19,7 +23,7 @@ use tch::{Device, Kind, Tensor};
 use super::Policy;
 use crate::actors::SftLog;
 use crate::augment::{draw_shifts, shift};
-use crate::config::SftConfig;
+use crate::config::{SftConfig, SftVision};
 use crate::demos::{DemoSet, StandardisedTargets};
 use crate::run::sft_checkpoint::SftCheckpoints;
 
@@ -41,6 +45,14 @@ pub fn train(
     let tokens = demos.action_tokens(&stats, &policy.action_tokenizer)?;
     policy.set_action_stats(stats);
     let hidden = policy.checkpoint.model.config.text_config.hidden_size;
+    // Before the optimiser is built: frozen variables get no moments and no updates.
+    let encoded = match config.vision {
+        SftVision::Train => None,
+        SftVision::Frozen => {
+            policy.freeze_vision();
+            Some(encode_frames(policy, &demos.images)?)
+        }
+    };
     let mut goal = (config.goal_position_coef > 0.0)
         .then(|| GoalHead::new(demos, hidden, policy.device(), seed))
         .transpose()?;
@@ -56,10 +68,18 @@ pub fn train(
         let idx = shard.take(&batch);
         let idx_t = Tensor::from_slice(idx);
         let offsets = draw_shifts(batch.len(), config.random_shift_px, &mut state.rng);
-        let images = shift(&demos.images.index_select(0, &idx_t), shard.take(&offsets));
         let instructions: Vec<&str> =
             idx.iter().map(|&i| demos.instructions[demos.instruction_ids[i as usize]].as_str()).collect();
-        let acted = policy.score(&images, &instructions, &tokens.index_select(0, &idx_t), 1.0)?;
+        let targets = tokens.index_select(0, &idx_t);
+        let acted = match &encoded {
+            Some(patches) => {
+                policy.score_patches(&patches.index_select(0, &idx_t), &instructions, &targets, 1.0)?
+            }
+            None => {
+                let images = shift(&demos.images.index_select(0, &idx_t), shard.take(&offsets));
+                policy.score(&images, &instructions, &targets, 1.0)?
+            }
+        };
         let loss = -acted.out.log_probs.mean(Kind::Float);
         let goal_loss = goal.as_ref().map(|g| g.loss(&acted.out.hidden, &idx_t));
         let total = match &goal_loss {
@@ -90,6 +110,51 @@ pub fn train(
         checkpoints.after_step(step + 1, config.steps, &stores, &state)?;
     }
     Ok(state.tracker.finish())
+}
+
+/// Every frame of `images` [N, H, W, 3] through the frozen towers and projector, in chunks:
+/// [N, P, hidden] patch embeddings, as `Policy::score` computes them from the images.
+pub fn encode_frames(policy: &Policy, images: &Tensor) -> Result<Tensor> {
+    const CHUNK: i64 = 256;
+    let n = images.size()[0];
+    let model = &policy.checkpoint.model;
+    let per_frame = model.dims.num_patches
+        * model.config.text_config.hidden_size
+        * model.kind().elt_size_in_bytes() as i64;
+    fits_in_memory(n, per_frame, available_memory())?;
+    let bar = crate::progress::progress(n as u64, "encode");
+    let mut chunks = Vec::new();
+    for start in (0..n).step_by(CHUNK as usize) {
+        let len = CHUNK.min(n - start);
+        chunks.push(policy.patch_embeddings(&images.narrow(0, start, len))?);
+        bar.inc(len as u64);
+    }
+    bar.finish_and_clear();
+    Ok(Tensor::cat(&chunks, 0))
+}
+
+/// Whether `frames` patch embeddings of `per_frame` bytes fit in half of `available` bytes
+/// (the demos, the model and the steps' activations need the rest); `None`: not known, go on.
+fn fits_in_memory(frames: i64, per_frame: i64, available: Option<u64>) -> Result<()> {
+    let (n, bytes) = (frames, (frames * per_frame) as u64);
+    let Some(available) = available else { return Ok(()) };
+    anyhow::ensure!(
+        bytes <= available / 2,
+        "sft.vision = \"frozen\" keeps every demo frame's patch embeddings: {n} frames x {per_frame} bytes \
+         = {:.1} GB, more than half of the {:.1} GB of memory available (use fewer demos, or \
+         sft.vision = \"train\", which encodes each batch anew)",
+        bytes as f64 / 1e9,
+        available as f64 / 1e9
+    );
+    Ok(())
+}
+
+/// `MemAvailable` of /proc/meminfo in bytes (None where there is none: not Linux).
+fn available_memory() -> Option<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = info.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
 }
 
 /// The goal-position loss's head and targets.
@@ -133,6 +198,7 @@ mod tests {
     use crate::config::TrainConfig;
     use crate::demos::SceneTargets;
     use crate::run::sft_checkpoint::SftFingerprint;
+    use openvla::OpenVla;
 
     /// Frames of a cube and a plate at places spread over the image (no draws from the global
     /// generator, which tests running beside this one share); "put the red cube on the plate"
@@ -165,6 +231,95 @@ mod tests {
         }
     }
 
+    /// Kept encodings that would take more than half the free memory are refused before any
+    /// is computed, with the sizes and the way out; unknown memory does not stop a run.
+    #[test]
+    fn kept_encodings_must_fit_in_half_the_free_memory() {
+        // OpenVLA-7B's 256 patches x 4096 f32 (4 MiB a frame), 80,000 frames, 24 GB free.
+        let err = format!("{:#}", fits_in_memory(80_000, 256 * 4096 * 4, Some(24_000_000_000)).unwrap_err());
+        assert!(
+            err.contains("80000 frames") && err.contains("335.5 GB") && err.contains("sft.vision"),
+            "{err}"
+        );
+        // The tiny model's 64 x 128 f32 fit.
+        fits_in_memory(80_000, 64 * 128 * 4, Some(24_000_000_000)).unwrap();
+        fits_in_memory(80_000, 256 * 4096 * 4, None).unwrap();
+    }
+
+    /// The actor's variables by name, as plain numbers.
+    fn weights(p: &Policy) -> Vec<(String, Vec<f32>)> {
+        let mut v: Vec<_> = p
+            .checkpoint
+            .vs
+            .variables()
+            .into_iter()
+            .map(|(n, t)| (n, Vec::<f32>::try_from(t.flatten(0, -1)).unwrap()))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    /// Frozen-vision SFT trains on the frames' encodings kept from before the first step: its
+    /// first loss is the image path's (same weights, same batch), its towers and projector end
+    /// as they began while the LLM moves, and a killed run continues exactly.
+    #[test]
+    fn frozen_vision_sft_trains_the_llm_on_kept_encodings_and_resumes_exactly() {
+        let demos = cube_and_plate(64);
+        let mut config = TrainConfig::load(None, &[]).unwrap().sft;
+        (config.steps, config.batch_size, config.lr) = (12, 16, 1e-3);
+        let group = ProcessGroup::single();
+        let scratch = tempfile::tempdir().unwrap();
+        let run = |vision: SftVision, checkpoints: &SftCheckpoints, stop_at: usize| {
+            let config = SftConfig { vision, ..config.clone() };
+            let mut policy = Policy::create("tiny", scratch.path(), 32, Device::Cpu, 4).unwrap();
+            let mut losses = Vec::new();
+            let mut log = |step: usize, scalars: &[(&str, f64)]| -> Result<()> {
+                anyhow::ensure!(step < stop_at, "killed");
+                losses.extend(scalars.iter().filter(|(k, _)| *k == "sft/loss").map(|s| s.1));
+                Ok(())
+            };
+            let finished = train(&mut policy, &demos, &config, 4, &mut log, checkpoints, &group).is_ok();
+            (policy, losses, finished)
+        };
+        let initial = weights(&Policy::create("tiny", scratch.path(), 32, Device::Cpu, 4).unwrap());
+        let (trained, trained_losses, _) = run(SftVision::Train, &SftCheckpoints::none(), usize::MAX);
+        let (frozen, frozen_losses, _) = run(SftVision::Frozen, &SftCheckpoints::none(), usize::MAX);
+        assert!(
+            (trained_losses[0] - frozen_losses[0]).abs() < 1e-5,
+            "first losses {} (images) and {} (kept encodings)",
+            trained_losses[0],
+            frozen_losses[0]
+        );
+        // Which variables moved: (vision, LLM and the rest) counts.
+        let moved = |p: &Policy| {
+            initial.iter().zip(&weights(p)).filter(|((_, before), (_, after))| before != after).fold(
+                (0, 0),
+                |(vision, other), ((name, _), _)| {
+                    if OpenVla::is_vision_variable(name) {
+                        (vision + 1, other)
+                    } else {
+                        (vision, other + 1)
+                    }
+                },
+            )
+        };
+        let (frozen_vision, frozen_other) = moved(&frozen);
+        let (trained_vision, _) = moved(&trained);
+        assert_eq!(frozen_vision, 0, "frozen SFT moved vision variables");
+        assert!(trained_vision > 0, "the image path trained no vision variable: the check could not fail");
+        assert!(frozen_other > 0, "frozen SFT trained nothing");
+
+        let config = SftConfig { vision: SftVision::Frozen, ..config.clone() };
+        let fingerprint = SftFingerprint::new("openvla", "tiny", 4, demos.identity(), &config);
+        let checkpoints = SftCheckpoints::new(scratch.path().join("sft-checkpoint"), 5, fingerprint, true);
+        assert!(!run(SftVision::Frozen, &checkpoints, 7).2, "the run was not killed");
+        let (resumed, _, finished) = run(SftVision::Frozen, &checkpoints, usize::MAX);
+        assert!(
+            finished && weights(&resumed) == weights(&frozen),
+            "the resumed SFT left the uninterrupted one"
+        );
+    }
+
     /// With the goal-position loss the SFT logs it every step and trains its head (a loss that
     /// reached no variable would leave the head's first-step error in place); a run stopped
     /// after its checkpoint and rerun ends with the uninterrupted run's weights, the head's
@@ -178,17 +333,6 @@ mod tests {
         (config.steps, config.batch_size, config.lr, config.goal_position_coef) = (60, 16, 1e-3, 1.0);
         let group = ProcessGroup::single();
         let scratch = tempfile::tempdir().unwrap();
-        let weights = |p: &Policy| -> Vec<(String, Vec<f32>)> {
-            let mut v: Vec<_> = p
-                .checkpoint
-                .vs
-                .variables()
-                .into_iter()
-                .map(|(n, t)| (n, Vec::<f32>::try_from(t.flatten(0, -1)).unwrap()))
-                .collect();
-            v.sort_by(|a, b| a.0.cmp(&b.0));
-            v
-        };
         let mut whole = Policy::create("tiny", scratch.path(), 32, Device::Cpu, 4).unwrap();
         let mut goal_losses = Vec::new();
         let mut log = |_: usize, scalars: &[(&str, f64)]| -> Result<()> {

@@ -1,7 +1,8 @@
 //! `vla-rl bench sft`: seconds per behaviour-cloning step of the OpenVLA actor, through the
-//! trainer's own loop (`actors::openvla::sft::train`, `configs/default.toml`'s `[sft]`), and the
-//! optimiser's share of it: AdamW's clip + step on the same gradients, row-sparse (the trainer's)
-//! against a dense sweep over every row.
+//! trainer's own loop (`actors::openvla::sft::train`, `configs/default.toml`'s `[sft]`), with the
+//! vision trained (the default) and frozen (`sft.vision = "frozen"`: the frames encoded once,
+//! timed apart), and the optimiser's share of it: AdamW's clip + step on the same gradients,
+//! row-sparse (the trainer's) against a dense sweep over every row.
 
 use std::fmt::Write as _;
 use std::time::Instant;
@@ -10,7 +11,7 @@ use anyhow::{Context, Result};
 use clap::Args;
 use tch::{Device, Kind, Tensor};
 use trainer::actors::openvla::{sft, Policy};
-use trainer::config::TrainConfig;
+use trainer::config::{SftConfig, SftVision, TrainConfig};
 use trainer::demos::DemoSet;
 use trainer::optim::AdamW;
 use trainer::run::sft_checkpoint::SftCheckpoints;
@@ -70,30 +71,40 @@ pub fn run(args: SftBenchArgs) -> Result<()> {
     let mut config = defaults.sft.clone();
     config.batch_size = args.batch.unwrap_or(config.batch_size);
     let tmp = tempfile::tempdir().context("creating a temporary folder")?;
-    let mut policy =
-        Policy::create(&args.init, tmp.path(), defaults.model.value_mlp_dim, Device::Cpu, args.seed)?;
+    let create =
+        || Policy::create(&args.init, tmp.path(), defaults.model.value_mlp_dim, Device::Cpu, args.seed);
+    let mut policy = create()?;
     let image_size = policy.checkpoint.model.dims.image_size;
     let demos = synthetic_demos(512.max(config.batch_size), image_size, args.seed);
-
-    // The trainer's loop: 3 warm-up steps, then `steps` timed ones.
-    let mut stamps: Vec<Instant> = Vec::new();
-    let mut log = |_step: usize, _scalars: &[(&str, f64)]| -> Result<()> {
-        stamps.push(Instant::now());
-        Ok(())
-    };
     config.steps = args.steps + 3;
-    eprintln!("bench sft: {} steps of batch {} ({})", config.steps, config.batch_size, args.init);
-    sft::train(
-        &mut policy,
-        &demos,
-        &config,
-        args.seed,
-        &mut log,
-        &SftCheckpoints::none(),
-        &dist::ProcessGroup::single(),
-    )?;
-    let step_s: Vec<f64> = stamps.windows(2).skip(2).map(|w| (w[1] - w[0]).as_secs_f64()).collect();
-    let step_median = median(step_s.clone());
+
+    // The trainer's loop: 3 warm-up steps, then `steps` timed ones (median seconds per step).
+    let steps = |policy: &mut Policy, config: &SftConfig| -> Result<f64> {
+        let mut stamps: Vec<Instant> = Vec::new();
+        let mut log = |_step: usize, _scalars: &[(&str, f64)]| -> Result<()> {
+            stamps.push(Instant::now());
+            Ok(())
+        };
+        eprintln!(
+            "bench sft: {} steps of batch {} ({}, vision {:?})",
+            config.steps, config.batch_size, args.init, config.vision
+        );
+        sft::train(
+            policy,
+            &demos,
+            config,
+            args.seed,
+            &mut log,
+            &SftCheckpoints::none(),
+            &dist::ProcessGroup::single(),
+        )?;
+        Ok(median(stamps.windows(2).skip(2).map(|w| (w[1] - w[0]).as_secs_f64()).collect()))
+    };
+    let step_median = steps(&mut policy, &config)?;
+    let mut frozen = create()?;
+    let frozen_median = steps(&mut frozen, &SftConfig { vision: SftVision::Frozen, ..config.clone() })?;
+    // What frozen vision pays once, before its first step: every demo frame through the towers.
+    let encode = time_median(3, || sft::encode_frames(&frozen, &demos.images).map(|_| ()))?;
 
     // The optimiser alone, on one step's gradients: dense sweep vs the trainer's row-sparse one.
     let tokens = demos.action_tokens(&demos.action_stats(), &policy.action_tokenizer)?;
@@ -141,15 +152,26 @@ pub fn run(args: SftBenchArgs) -> Result<()> {
 
     let mut report = String::new();
     let _ = writeln!(report, "CPU: {}; threads: {}", cpu_line(), tch::get_num_threads());
-    let _ = writeln!(report, "\n| actor | batch | SFT step (s, median of {}) | samples/s |", step_s.len());
-    let _ = writeln!(report, "|---|---|---|---|");
     let _ = writeln!(
         report,
-        "| {} | {} | {:.3} | {:.0} |",
-        args.init,
-        config.batch_size,
-        step_median,
-        config.batch_size as f64 / step_median
+        "\n| actor | vision (`sft.vision`) | batch | SFT step (s, median of {}) | samples/s |",
+        args.steps
+    );
+    let _ = writeln!(report, "|---|---|---|---|---|");
+    for (vision, s) in [("train", step_median), ("frozen", frozen_median)] {
+        let _ = writeln!(
+            report,
+            "| {} | {vision} | {} | {s:.3} | {:.0} |",
+            args.init,
+            config.batch_size,
+            config.batch_size as f64 / s
+        );
+    }
+    let frames = demos.len();
+    let _ = writeln!(
+        report,
+        "\nFrozen vision first encodes every demo frame once: {frames} frames in {encode:.2} s ({:.0} frames/s).",
+        frames as f64 / encode
     );
     let _ = writeln!(report, "\n| AdamW clip + step over {trained} trained weights | ms |\n|---|---|");
     let _ = writeln!(report, "| dense (every row) | {:.1} |", dense * 1e3);
@@ -171,6 +193,8 @@ pub fn run(args: SftBenchArgs) -> Result<()> {
                 "init": args.init,
                 "batch": config.batch_size,
                 "sft_step_s": step_median,
+                "sft_step_frozen_vision_s": frozen_median,
+                "encode_frames_per_s": demos.len() as f64 / encode,
                 "optimizer_dense_s": dense,
                 "optimizer_row_sparse_s": sparse,
                 "trained_weights": trained,
