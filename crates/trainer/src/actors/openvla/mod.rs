@@ -243,6 +243,15 @@ impl Policy {
         }
     }
 
+    /// Undoes `freeze_vision`: the towers and projector train again.
+    pub fn unfreeze_vision(&mut self) {
+        for (name, mut t) in self.checkpoint.vs.variables() {
+            if OpenVla::is_vision_variable(&name) {
+                let _ = t.requires_grad_(true);
+            }
+        }
+    }
+
     /// True when no vision or projector weight is trained: patch embeddings can be cached.
     pub fn vision_frozen(&self) -> bool {
         !self

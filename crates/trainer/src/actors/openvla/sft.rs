@@ -45,7 +45,10 @@ pub fn train(
     let tokens = demos.action_tokens(&stats, &policy.action_tokenizer)?;
     policy.set_action_stats(stats);
     let hidden = policy.checkpoint.model.config.text_config.hidden_size;
-    // Before the optimiser is built: frozen variables get no moments and no updates.
+    // Before the optimiser is built: frozen variables get no moments and no updates. The
+    // freeze is SFT's alone: the policy leaves as trainable as it came, so that RL in this
+    // process (`ppo.train_vision`) trains what RL from the saved `sft/` would.
+    let unfreeze_after = config.vision == SftVision::Frozen && !policy.vision_frozen();
     let encoded = match config.vision {
         SftVision::Train => None,
         SftVision::Frozen => {
@@ -109,6 +112,9 @@ pub fn train(
         state.tracker.step(loss);
         checkpoints.after_step(step + 1, config.steps, &stores, &state)?;
     }
+    if unfreeze_after {
+        policy.unfreeze_vision();
+    }
     Ok(state.tracker.finish())
 }
 
@@ -136,11 +142,11 @@ pub fn encode_frames(policy: &Policy, images: &Tensor) -> Result<Tensor> {
 /// Whether `frames` patch embeddings of `per_frame` bytes fit in half of `available` bytes
 /// (the demos, the model and the steps' activations need the rest); `None`: not known, go on.
 fn fits_in_memory(frames: i64, per_frame: i64, available: Option<u64>) -> Result<()> {
-    let (n, bytes) = (frames, (frames * per_frame) as u64);
+    let bytes = (frames * per_frame) as u64;
     let Some(available) = available else { return Ok(()) };
     anyhow::ensure!(
         bytes <= available / 2,
-        "sft.vision = \"frozen\" keeps every demo frame's patch embeddings: {n} frames x {per_frame} bytes \
+        "sft.vision = \"frozen\" keeps every demo frame's patch embeddings: {frames} frames x {per_frame} bytes \
          = {:.1} GB, more than half of the {:.1} GB of memory available (use fewer demos, or \
          sft.vision = \"train\", which encodes each batch anew)",
         bytes as f64 / 1e9,
@@ -308,6 +314,7 @@ mod tests {
         assert_eq!(frozen_vision, 0, "frozen SFT moved vision variables");
         assert!(trained_vision > 0, "the image path trained no vision variable: the check could not fail");
         assert!(frozen_other > 0, "frozen SFT trained nothing");
+        assert!(!frozen.vision_frozen(), "frozen SFT left the towers frozen for what follows it");
 
         let config = SftConfig { vision: SftVision::Frozen, ..config.clone() };
         let fingerprint = SftFingerprint::new("openvla", "tiny", 4, demos.identity(), &config);
