@@ -16,7 +16,7 @@ use rollout::{VecEnv, VecEnvConfig};
 use tch::{nn, Device, Kind, Tensor};
 use trainer::actors::{Acted, Actor, Draws, Observation, Scored, SftLog, VisionInput};
 use trainer::config::{ActorKind, PpoSection, TrainConfig};
-use trainer::rl::curriculum::{Curriculum, CurriculumConfig, Rule};
+use trainer::rl::curriculum::{Candidates, Curriculum, CurriculumConfig, Rule};
 use trainer::rl::PpoTrainer;
 
 const LIFT: &str = "tabletop_goal/lift_blue_can"; // 36 steps at most
@@ -190,7 +190,7 @@ fn check(overlap: bool) {
     let mut env = VecEnv::new(env_config).unwrap();
     let mut actor = Tagged::new();
     let curriculum = Curriculum::new(CurriculumConfig { rule: Rule::Uniform, ..CurriculumConfig::default() });
-    let candidates = vec![(LIFT.to_string(), 0), (PUT.to_string(), 0)];
+    let candidates = Candidates::new(vec![LIFT.to_string(), PUT.to_string()], 1);
     let mut trainer =
         PpoTrainer::new(&actor, ppo.clone(), config.actor_lr(), curriculum, candidates, 3).unwrap();
     trainer.overlap = overlap;

@@ -49,7 +49,7 @@ use advantages::{
     episode_lengths, gae, group_advantages, normalize, scale_by_episode_length, standardize, update_samples,
     weight_by_episode,
 };
-use curriculum::{Curriculum, Pair};
+use curriculum::{Candidates, Curriculum, Pair};
 pub use rollout::{Buffer, Episode, Rollout, RolloutTimings};
 pub use shaping::RewardShaper;
 use update::UpdateStats;
@@ -61,7 +61,7 @@ pub struct PpoTrainer {
     critic_opt: AdamW,
     pub curriculum: Curriculum,
     /// Every (task, init state) an RL episode may start from.
-    candidates: Vec<Pair>,
+    candidates: Candidates,
     rng: ChaCha8Rng,
     /// Per env: the pair it runs, and the one it starts when that episode ends.
     current: Vec<Pair>,
@@ -206,7 +206,7 @@ impl PpoTrainer {
         config: PpoSection,
         actor_lr: f64,
         curriculum: Curriculum,
-        candidates: Vec<Pair>,
+        candidates: Candidates,
         seed: u64,
     ) -> Result<Self> {
         let actor_opt = AdamW::new(policy.actor_vs(), actor_lr, 0.0).eps(1e-5);

@@ -221,7 +221,7 @@ fn final_frames(env: &VecEnv, ids: &[usize], side: i64) -> Tensor {
 impl PpoTrainer {
     /// Which (task, init state) an env runs next.
     fn draw(&mut self) -> Pair {
-        self.curriculum.sample(&self.candidates, &mut self.rng).clone()
+        self.curriculum.sample(&self.candidates, &mut self.rng)
     }
 
     /// A pair's index is a fixed init state, or with `random_init_states` a random layout's seed.

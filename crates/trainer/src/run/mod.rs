@@ -28,7 +28,7 @@ use tch::Device;
 use crate::actors::{self, Actor};
 use crate::config::TrainConfig;
 use crate::demos::DemoSet;
-use crate::rl::curriculum::{Curriculum, Pair};
+use crate::rl::curriculum::{Candidates, Curriculum};
 use crate::rl::{PpoTrainer, RewardShaper};
 use eval::{evaluate, table, EvalReport, Sampling, Shard};
 use record::EpisodeRecorder;
@@ -541,12 +541,12 @@ fn rprm_stage(
 
 /// Every (task, init state) RL episodes start from: the fixed init states, or
 /// `ppo.random_init_states` random layouts.
-pub fn rl_candidates(config: &TrainConfig, task_names: &[String]) -> Vec<Pair> {
+pub fn rl_candidates(config: &TrainConfig, task_names: &[String]) -> Candidates {
     let per_task = match config.ppo.random_init_states {
         0 => config.demos.train_init_states,
         n => n,
     };
-    task_names.iter().flat_map(|t| (0..per_task).map(move |k| (t.clone(), k))).collect()
+    Candidates::new(task_names.to_vec(), per_task)
 }
 
 /// Stage 4: PPO with checkpoints, continuing from the newest one with `resume`. Returns the

@@ -31,7 +31,7 @@ use tch::{Device, Kind, Tensor};
 use trainer::actors::{self, Actor, Draws};
 use trainer::config::{ActorKind, DeviceChoice, SftConfig, TrainConfig};
 use trainer::demos::DemoSet;
-use trainer::rl::curriculum::Curriculum;
+use trainer::rl::curriculum::{Candidates, Curriculum};
 use trainer::rl::{Buffer, PpoTrainer};
 
 // The variants name the subcommands: ppo-step, sft-step, rprm-step.
@@ -235,7 +235,7 @@ fn ppo_step(a: PpoStepArgs) -> Result<()> {
         config.ppo.clone(),
         config.actor_lr(),
         Curriculum::new(config.curriculum),
-        Vec::new(),
+        Candidates::default(),
         config.seed,
     )?;
     trainer.group = group.clone();
