@@ -306,6 +306,23 @@ mod tests {
     use super::super::fixtures::{err, plan, sweep_file, write};
     use super::*;
 
+    /// The sweep files the repository ships resolve: every arm's config, stages and names.
+    #[test]
+    fn the_shipped_sweep_files_plan() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/sweeps");
+        let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+            .collect();
+        files.sort();
+        assert!(files.len() >= 2, "{files:?}");
+        for f in &files {
+            let plan = Plan::load(f, &[]).unwrap_or_else(|e| panic!("{}: {e:#}", f.display()));
+            assert!(!plan.runs.is_empty(), "{}", f.display());
+        }
+    }
+
     #[test]
     fn a_bad_field_fails_up_front_naming_the_arm_and_the_field() {
         let dir = tempfile::tempdir().unwrap();

@@ -94,10 +94,6 @@ impl Candidates {
     pub fn is_empty(&self) -> bool {
         self.tasks.is_empty() || self.per_task == 0
     }
-
-    pub fn len(&self) -> usize {
-        self.tasks.len() * self.per_task as usize
-    }
 }
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
