@@ -549,6 +549,38 @@ pub fn rl_candidates(config: &TrainConfig, task_names: &[String]) -> Candidates 
     Candidates::new(task_names.to_vec(), per_task)
 }
 
+/// With group advantages a first episode that has not ended within the rollout is no sample,
+/// and failures run to the step limit: a rollout shorter than a task's limit leaves that task's
+/// failures out of every update (the groups then hold its fast successes). `limits`: each
+/// task's step limit, before `env.max_episode_steps` caps it.
+pub fn rollout_window_warning(config: &TrainConfig, limits: &[(String, u32)]) -> Option<String> {
+    if config.ppo.advantage != crate::config::Advantage::Group {
+        return None;
+    }
+    let cap = |limit: u32| match config.env.max_episode_steps {
+        0 => limit,
+        n => limit.min(n),
+    };
+    let short: Vec<String> = limits
+        .iter()
+        .filter(|(_, limit)| cap(*limit) as usize > config.ppo.rollout_steps)
+        .map(|(task, limit)| format!("{task} ({})", cap(*limit)))
+        .collect();
+    let longest = limits.iter().map(|(_, l)| cap(*l)).max()?;
+    (!short.is_empty()).then(|| {
+        format!(
+            "warning: ppo.rollout_steps = {} is shorter than the step limit of {} of the {} tasks: {}{}. \
+             With group advantages their failures, which run to the limit, never end within a rollout \
+             and so never enter the update; --set ppo.rollout_steps={longest} covers every task",
+            config.ppo.rollout_steps,
+            short.len(),
+            limits.len(),
+            short.iter().take(3).cloned().collect::<Vec<_>>().join(", "),
+            if short.len() > 3 { ", ..." } else { "" },
+        )
+    })
+}
+
 /// Stage 4: PPO with checkpoints, continuing from the newest one with `resume`. Returns the
 /// env steps at its end. With several ranks (`group`) every rank runs it on its own envs;
 /// rank 0's weights are broadcast first, and only rank 0 writes files (`log` is `None` on the
@@ -567,6 +599,15 @@ fn rl_stage(
     device: Device,
 ) -> Result<u64> {
     policy.prepare_for_rl(&config.ppo, config.seed)?;
+    if group.world().is_main() {
+        let limits = task_names
+            .iter()
+            .map(|t| Ok((t.clone(), tasks::task_info(t)?.max_steps)))
+            .collect::<Result<Vec<_>>>()?;
+        if let Some(warning) = rollout_window_warning(config, &limits) {
+            eprintln!("{warning}");
+        }
+    }
     let mut trainer = PpoTrainer::new(
         &*policy,
         config.ppo.clone(),
@@ -858,4 +899,27 @@ fn write_eval(path: &Path, report: &EvalReport, log: &mut EventWriter, tag: &str
         log.add_image(&format!("{tag}/frames"), &strip, side as u32, width as u32, step)?;
     }
     log.flush()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(overrides: &[&str]) -> TrainConfig {
+        let overrides: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
+        TrainConfig::load(None, &overrides).unwrap()
+    }
+
+    #[test]
+    fn a_rollout_shorter_than_a_tasks_limit_is_warned_of_under_group_advantages() {
+        let limits = vec![("lift".to_string(), 36), ("put".to_string(), 64)];
+        let w = rollout_window_warning(&config(&[]), &limits).unwrap();
+        assert!(w.contains("ppo.rollout_steps = 40") && w.contains("1 of the 2 tasks: put (64)"), "{w}");
+        assert!(w.contains("--set ppo.rollout_steps=64"), "{w}");
+        assert_eq!(rollout_window_warning(&config(&["ppo.rollout_steps=64"]), &limits), None);
+        assert_eq!(rollout_window_warning(&config(&[]), &limits[..1]), None, "the lift fits in 40");
+        // Episodes capped to fit; GAE bootstraps truncated episodes, so every step counts there.
+        assert_eq!(rollout_window_warning(&config(&["env.max_episode_steps=40"]), &limits), None);
+        assert_eq!(rollout_window_warning(&config(&["ppo.advantage=\"gae\""]), &limits), None);
+    }
 }
