@@ -207,9 +207,10 @@ fn run_arguments_before_and_after_the_subcommand_all_apply() {
     }
 }
 
-/// With `sft.steps = 0` the main job's SFT policy is `model.init` itself, so `eval --policy
-/// sft` in that run folder evaluates it (and writes `eval-sft-t0.json`) rather than asking for
-/// an SFT stage that the run never has.
+/// With `sft.steps = 0` the main job's SFT policy is `model.init` itself: the job records no
+/// demonstrations (on the sparse reward nothing reads them), and `eval --policy sft` in that
+/// run folder evaluates `model.init` (and writes `eval-sft-t0.json`) rather than asking for an
+/// SFT stage that the run never has.
 #[test]
 fn eval_of_the_sft_policy_follows_model_init_when_sft_is_skipped() {
     let runs = tempfile::tempdir().unwrap();
@@ -222,6 +223,10 @@ fn eval_of_the_sft_policy_follows_model_init_when_sft_is_skipped() {
     for set in ["sft.steps=0".to_string(), format!("model.init={:?}", init.to_str().unwrap())] {
         args.extend(["--set".into(), set]);
     }
+    let out = vla_rl(&args);
+    assert!(out.status.success(), "RL from model.init failed:\n{}", text(&out));
+    assert!(text(&out).contains("demonstrations: none needed"), "{}", text(&out));
+    assert!(!runs.path().join("skipped/demos").exists(), "demos recorded for RL that reads none");
     args.extend(["eval", "--policy", "sft"].map(String::from));
     let out = vla_rl(&args);
     assert!(out.status.success(), "eval --policy sft with sft.steps = 0 failed:\n{}", text(&out));

@@ -27,6 +27,15 @@ pub fn suites() -> Result<BTreeMap<String, Vec<String>>> {
     })
 }
 
+/// A task's step limit under the engine's cap `max_episode_steps` (`VecEnvConfig`; 0: none):
+/// where the workers end its episodes as truncated.
+pub fn capped_max_steps(task_max_steps: u32, max_episode_steps: u32) -> u32 {
+    match max_episode_steps {
+        0 => task_max_steps,
+        cap => task_max_steps.min(cap),
+    }
+}
+
 pub fn task_info(name: &str) -> Result<TaskInfo> {
     python::init()?;
     Python::attach(|py| {

@@ -131,10 +131,7 @@ impl Worker {
 
     /// A task's step limit under the cap.
     fn cap(&self, task_max_steps: u32) -> u32 {
-        match self.max_episode_steps {
-            0 => task_max_steps,
-            cap => task_max_steps.min(cap),
-        }
+        crate::tasks::capped_max_steps(task_max_steps, self.max_episode_steps)
     }
 
     fn env_index(&self, slot: usize) -> Result<usize> {

@@ -419,6 +419,12 @@ impl TrainConfig {
         }
     }
 
+    /// Whether the stages after the demonstrations read them: SFT (`sft.steps > 0`) or the RPRM
+    /// of a dense reward. RL from `model.init` on the sparse reward reads none.
+    pub fn reads_demos(&self) -> bool {
+        self.sft.steps > 0 || self.reward.kind != reward_model::shaping::Kind::Sparse
+    }
+
     /// Every check that needs no file: values out of range, settings that contradict each
     /// other, sizes that would exhaust memory. Runs before anything is written or started.
     fn validate(&self) -> Result<()> {

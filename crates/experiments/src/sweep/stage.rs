@@ -56,11 +56,13 @@ impl Stage {
 
 /// The folders of a stage's output that a run of `config` takes, each with the file in it that
 /// marks it complete (the same markers the pipeline's cache uses): for SFT the demos (unless
-/// `demos.dir` gives them) and the SFT policy (unless `sft.steps` = 0), for the RPRM its model.
+/// `demos.dir` gives them or the run reads none) and the SFT policy (unless `sft.steps` = 0), for
+/// the RPRM its model.
 fn outputs(config: &TrainConfig, kind: StageKind) -> Vec<(&'static str, &'static str)> {
     match kind {
         StageKind::Sft => {
-            let demos = config.demos.dir.is_empty().then_some(("demos", "index.json"));
+            let demos =
+                (config.demos.dir.is_empty() && config.reads_demos()).then_some(("demos", "index.json"));
             let sft = (config.sft.steps > 0).then_some(("sft", "config.json"));
             let vision =
                 (config.sft.steps > 0 && config.vision.steps > 0).then_some(("vision", "config.json"));
@@ -86,7 +88,7 @@ pub(super) fn has_stage(dir: &Path, config: &TrainConfig, kind: StageKind) -> bo
 /// SFT (`demos/`, `vision/`, `sft/`): `seed`, `tasks` and the `[model]`, `[env]`, `[demos]`,
 /// `[vision]` (only when on, so keys from before it keep their hash) and `[sft]` sections
 /// (everything `vla-rl sft` reads; `[env]` is more than it needs, kept to be safe).
-/// Nothing to share when `demos.dir` is given and `sft.steps` = 0.
+/// Nothing to share when `sft.steps` = 0 and the demos are given in `demos.dir` or not read.
 ///
 /// RPRM (`rprm/model/`): the SFT key plus `[rprm]` and `ppo.temperature` (its negative episodes
 /// are sampled at the RL temperature). Only for a dense reward (`reward.kind` not sparse) trained
@@ -298,5 +300,39 @@ set = ["vision.steps=10"]
         assert!(
             plan.stages[2].key.contains("[rprm.train]") && plan.stages[2].key.contains("ppo_temperature")
         );
+    }
+
+    /// RL from `model.init` on the sparse reward reads no demonstrations, so its arms share no
+    /// stage (the run records none: a stage waiting for `demos/` would never be done); with a
+    /// dense reward the RPRM reads them, and the arms share their recording.
+    #[test]
+    fn rl_from_a_policy_shares_demos_only_when_its_reward_reads_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let plan = plan(
+            dir.path(),
+            r#"
+name = "from-init"
+seeds = [0]
+set = [RUNS_DIR, "sft.steps=0"]
+[[arms]]
+name = "sparse-a"
+[[arms]]
+name = "sparse-b"
+set = ["curriculum.rule=uniform"]
+[[arms]]
+name = "dense-a"
+set = ["reward.kind=rprm"]
+[[arms]]
+name = "dense-b"
+set = ["reward.kind=rprm", "curriculum.rule=uniform"]
+"#,
+        );
+        let stages: Vec<(StageKind, Vec<&str>)> = plan
+            .stages
+            .iter()
+            .map(|s| (s.kind, s.users.iter().map(|&r| plan.arms[plan.runs[r].arm].name.as_str()).collect()))
+            .collect();
+        assert_eq!(stages, [(StageKind::Sft, vec!["dense-a", "dense-b"])]);
+        assert_eq!(outputs(&plan.stages[0].config, StageKind::Sft), [("demos", "index.json")]);
     }
 }

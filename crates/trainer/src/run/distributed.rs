@@ -137,14 +137,14 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
             eprintln!("{warning}");
         }
         log = Some(EventWriter::create(&run_dir.join("tb"))?);
-        demo_dir = demos_stage(config, &task_names, &run_dir, start)?;
+        demo_dir = demos_stage(config, &task_names, &run_dir, start, until)?;
     }
     group.wait_for_stage("rank 0's demonstrations")?;
     if until == Until::Demos {
         return Ok(());
     }
     if !world.is_main() {
-        demo_dir = follower_demos(config, start);
+        demo_dir = follower_demos(config, start, until);
         if let Some(dir) = demo_dir.as_deref().filter(|d| !d.join("index.json").is_file()) {
             return Err(unseen(world, &run_dir, dir));
         }
@@ -168,9 +168,9 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until, world: &World
     rest.run(&mut *policy, &mut env, log.as_mut())
 }
 
-/// The demonstrations rank 0's stage used (none when the run starts from a checkpoint).
-fn follower_demos(config: &TrainConfig, start: Start) -> Option<PathBuf> {
-    if start == Start::Checkpoint {
+/// The demonstrations rank 0's stage used (none when the run reads none).
+fn follower_demos(config: &TrainConfig, start: Start, until: Until) -> Option<PathBuf> {
+    if !start.needs_demos(config, until) {
         None
     } else if config.demos.dir.is_empty() {
         Some(config.run_dir().join("demos"))

@@ -85,7 +85,7 @@ pub fn run_until(config: &TrainConfig, resume: bool, until: Until) -> Result<()>
     tch::manual_seed(config.seed as i64);
     let mut log = EventWriter::create(&run_dir.join("tb"))?;
 
-    let demo_dir = demos_stage(config, &task_names, &run_dir, start)?;
+    let demo_dir = demos_stage(config, &task_names, &run_dir, start, until)?;
     if until == Until::Demos {
         return Ok(());
     }
@@ -272,6 +272,13 @@ impl Start {
     pub fn sft(self, config: &TrainConfig) -> bool {
         self == Start::Demos && config.sft.steps > 0
     }
+
+    /// Whether a run that goes `until` needs demonstrations: `vla-rl demos` itself, or a later
+    /// stage that reads them (`TrainConfig::reads_demos`); none are recorded for RL from
+    /// `model.init` on the sparse reward.
+    pub fn needs_demos(self, config: &TrainConfig, until: Until) -> bool {
+        self == Start::Demos && (until == Until::Demos || config.reads_demos())
+    }
 }
 
 /// The OpenVLA checkpoint folder `init` (a built-in name has one key) holds each task's action
@@ -286,15 +293,23 @@ fn check_unnorm_keys(config: &TrainConfig, init: &str, tasks: &[String]) -> Resu
 }
 
 /// Stage 1: the expert demonstrations (`demos.dir`, or recorded into `<run>/demos`); `None` when
-/// the run starts from a checkpoint.
+/// the run reads none (`Start::needs_demos`).
 fn demos_stage(
     config: &TrainConfig,
     task_names: &[String],
     run_dir: &Path,
     start: Start,
+    until: Until,
 ) -> Result<Option<PathBuf>> {
     if start == Start::Checkpoint {
         println!("[1/4] demonstrations: none (LIBERO from the checkpoint {})", config.initial_actor());
+        return Ok(None);
+    }
+    if !start.needs_demos(config, until) {
+        println!(
+            "[1/4] demonstrations: none needed (sft.steps = 0 and the sparse reward: RL starts from {})",
+            config.initial_actor()
+        );
         return Ok(None);
     }
     let demo_dir =
@@ -557,10 +572,7 @@ pub fn rollout_window_warning(config: &TrainConfig, limits: &[(String, u32)]) ->
     if config.ppo.advantage != crate::config::Advantage::Group {
         return None;
     }
-    let cap = |limit: u32| match config.env.max_episode_steps {
-        0 => limit,
-        n => limit.min(n),
-    };
+    let cap = |limit: u32| tasks::capped_max_steps(limit, config.env.max_episode_steps);
     let short: Vec<String> = limits
         .iter()
         .filter(|(_, limit)| cap(*limit) as usize > config.ppo.rollout_steps)
