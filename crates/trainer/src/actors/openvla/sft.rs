@@ -129,14 +129,22 @@ pub fn encode_frames(policy: &Policy, images: &Tensor) -> Result<Tensor> {
         * model.kind().elt_size_in_bytes() as i64;
     fits_in_memory(n, per_frame, available_memory())?;
     let bar = crate::progress::progress(n as u64, "encode");
-    let mut chunks = Vec::new();
+    // Written chunk by chunk into one tensor: concatenating the chunks at the end held the
+    // encodings twice at its peak, where the memory check counts them once.
+    let mut out: Option<Tensor> = None;
     for start in (0..n).step_by(CHUNK as usize) {
         let len = CHUNK.min(n - start);
-        chunks.push(policy.patch_embeddings(&images.narrow(0, start, len))?);
+        let chunk = policy.patch_embeddings(&images.narrow(0, start, len))?;
+        let out = out.get_or_insert_with(|| {
+            let mut shape = chunk.size();
+            shape[0] = n;
+            Tensor::empty(shape, (chunk.kind(), chunk.device()))
+        });
+        out.narrow(0, start, len).copy_(&chunk);
         bar.inc(len as u64);
     }
     bar.finish_and_clear();
-    Ok(Tensor::cat(&chunks, 0))
+    out.ok_or_else(|| anyhow::anyhow!("no frames to encode"))
 }
 
 /// Whether `frames` patch embeddings of `per_frame` bytes fit in half of `available` bytes
@@ -263,6 +271,21 @@ mod tests {
             .collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v
+    }
+
+    /// The kept encodings are each frame's patch embeddings, in order, across the chunks they
+    /// are computed in (300 frames: a chunk of 256, then 44).
+    #[test]
+    fn kept_encodings_are_each_frames_patch_embeddings_across_chunks() {
+        let demos = cube_and_plate(300);
+        let scratch = tempfile::tempdir().unwrap();
+        let policy = Policy::create("tiny", scratch.path(), 32, Device::Cpu, 4).unwrap();
+        let kept = encode_frames(&policy, &demos.images).unwrap();
+        assert_eq!(kept.size()[0], 300);
+        for i in [0, 255, 256, 299] {
+            let alone = policy.patch_embeddings(&demos.images.narrow(0, i, 1)).unwrap();
+            assert!(kept.narrow(0, i, 1).allclose(&alone, 1e-5, 1e-6, false), "frame {i}");
+        }
     }
 
     /// Frozen-vision SFT trains on the frames' encodings kept from before the first step: its
