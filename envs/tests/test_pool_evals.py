@@ -36,3 +36,21 @@ def test_a_pair_prints_its_separation_and_detectable_effect(tmp_path):
     assert "**12.5% [9.6, 16.1] (50/400)**" in out, out
     assert "A vs B T=1: pooled intervals separated" in out, out
     assert "separated from A's 12.5% with 400 episodes: a gain of" in out, out
+
+
+def test_the_per_task_table_pools_each_task_over_the_files(tmp_path):
+    def write(name, lift, put):
+        path = tmp_path / name
+        tasks = {"s/lift": {"successes": lift, "episodes": 20}, "s/put": {"successes": put, "episodes": 20}}
+        k = lift + put
+        path.write_text(json.dumps({"tasks": tasks, "overall": {"successes": k, "episodes": 40}}))
+        return str(path)
+
+    out = subprocess.run(
+        [sys.executable, _path, "--arm", f"SFT={write('s0', 2, 1)},{write('s1', 4, 3)}",
+         "--arm", f"RL={write('r0', 15, 2)},{write('r1', 17, 1)}", "--pair", "SFT,RL", "--per-task"],
+        capture_output=True, text=True, check=True).stdout
+    rows = {line.split(" | ")[0]: line for line in out.splitlines() if line.startswith("| s/")}
+    # lift: 6/40 -> 32/40, separated; put: 4/40 -> 3/40, not.
+    assert rows["| s/lift"].startswith("| s/lift | 15.0% [7.1, 29.1] (6/40) | 80.0% [65.2, 89.5] (32/40) | +65.0 (separated) |"), out
+    assert rows["| s/put"].endswith("| -2.5 |"), out
