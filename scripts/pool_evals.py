@@ -129,8 +129,7 @@ def main():
         pairs.append((a, b))
         total = {x: (sum(r[0] for r in arms[x]), sum(r[1] for r in arms[x])) for x in (a, b)}
         print(f"\n{a} vs {b}: pooled intervals {'separated' if separated(total[a], total[b]) else 'overlap'}")
-        ka, na = sum(r[0] for r in arms[a]), sum(r[1] for r in arms[a])
-        nb = sum(r[1] for r in arms[b])
+        (ka, na), nb = total[a], total[b][1]
         gain, loss = smallest_separated(ka, na, nb)
         pts = lambda x: "none possible" if x is None else f"{100 * x:.1f} points"  # noqa: E731
         print(f"  separated from {a}'s {100 * ka / na:.1f}% with {nb} episodes: a gain of {pts(gain)}, "
